@@ -1,0 +1,35 @@
+"""Stage 6 — batch filter, eq. (4): which stored batches the update reuses.
+
+Computed once per iteration with ρ = π_k/μ, before the epochs. Inputs are per slot in time order
+(oldest → newest); the newest batch is always kept.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def mean_rho_prime(log_rho: jax.Array) -> jax.Array:
+    """Per-slot mean of ρ' = |ρ − 1| + 1 over all other axes of ``log_rho`` ([M, ...])."""
+    rho_prime = jnp.abs(jnp.exp(log_rho) - 1.0) + 1.0
+    return rho_prime.reshape(rho_prime.shape[0], -1).mean(axis=1)
+
+
+def _keep_newest(included: jax.Array) -> jax.Array:
+    return included.at[-1].set(True)
+
+
+def joint_batch_filter(log_rho: jax.Array, slot_valid: jax.Array, eps_b) -> tuple[jax.Array, jax.Array]:
+    """GeDISC: keep slot b if mean_t(|ρ_t − 1| + 1) ≤ 1 + ε_b (the code's ``<=``; the paper writes ``<``).
+
+    ``log_rho``: [M, ...] joint log-ratios. Returns (included [M] bool, mean ρ' [M])."""
+    m = mean_rho_prime(log_rho)
+    return _keep_newest(slot_valid & (m <= 1.0 + eps_b)), m
+
+
+def no_batch_filter(log_rho: jax.Array, slot_valid: jax.Array, eps_b) -> tuple[jax.Array, jax.Array]:
+    """PPO / GePPO: every stored batch is used."""
+    return _keep_newest(slot_valid), mean_rho_prime(log_rho)
+
+
+BATCH_FILTERS = {"joint": joint_batch_filter, "none": no_batch_filter}

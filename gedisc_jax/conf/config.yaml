@@ -1,0 +1,36 @@
+# Defaults of `python -m experiments.run`. `algo=` picks a preset from algo/ (Table II); any key can
+# be overridden on the command line, e.g. `env=humanoid seeds=5 eps1=0.3`.
+defaults:
+  - _self_
+  - algo: gedisc
+
+# --- run ----------------------------------------------------------------------------------------
+env: inverted_pendulum
+seeds: 5            # vmapped in one compiled program
+seed: 0             # seed i uses fold_in(PRNGKey(seed), i)
+out: runs           # each run writes a new directory under this folder
+progress: true
+chunks: 20          # about this many host round-trips (progress, logs) per run
+
+# --- structure (static) ---------------------------------------------------------------------------
+num_envs: 64        # E parallel envs; N = E × T (64 × 32 on a GPU; num_envs=1 is the paper's single stream)
+batch_size: 2048    # N
+epochs: 10
+minibatches: 32
+total_steps: 1000000
+eval_every: 4096
+eval_episodes: 5
+episode_length: 1000
+truncation: bootstrap   # bootstrap | terminal (the authors' code treats time limits as terminal)
+alpha_rule: code        # code (×2/÷2, clip [2^-10, 64]) | paper (eq. 7)
+hidden: [64, 64]
+
+# --- traced hyperparameters (shared by all algos unless the preset sets them) -------------------------
+gamma: 0.99
+lam: 0.95
+lr_init: 3.0e-4
+lr_floor: 1.0e-4
+j_target: 1.0e-3
+alpha_init: 1.0
+vf_coef: 0.5
+ent_coef: 0.0

@@ -1,0 +1,203 @@
+"""Configuration: static structure (``TrainConfig``) and traced hyperparameters (``Hyperparams``).
+
+Anything that changes array shapes or which functions are plugged in is static; every number a
+sweep may vary is a leaf of ``Hyperparams`` so that a grid is a ``vmap``, not a recompile.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+from pathlib import Path
+from typing import Any, Mapping
+
+import jax.numpy as jnp
+from flax import struct
+
+from .envs import BRAX_ENVS
+
+ALGOS = ("gedisc", "ppo")
+TRUNCATION_MODES = ("bootstrap", "terminal")
+ALPHA_RULES = ("code", "paper")
+CENTERS = ("behaviour", "one")
+SAMPLERS = ("replacement", "shuffle")
+FILTERS = ("joint", "none")
+
+
+class ConfigError(ValueError):
+    """A bad configuration value; the message is one line naming the value and the valid choices."""
+
+
+@struct.dataclass
+class Hyperparams:
+    """Traced hyperparameters (pytree leaves)."""
+
+    gamma: Any = 0.99
+    lam: Any = 0.95
+    eps1: Any = 0.4  # inner clip around ρ_k (PPO: its clip range)
+    eps2: Any = 0.8  # outer clip around 1 (inf = none)
+    eps_b: Any = 0.45  # batch-filter threshold
+    lr_init: Any = 3e-4
+    lr_floor: Any = 1e-4
+    j_target: Any = 1e-3
+    alpha_init: Any = 1.0
+    vf_coef: Any = 0.5
+    ent_coef: Any = 0.0
+    value_clip: Any = None  # None: follow eps1, as the GeDISC code does (vf clip = ε1)
+    max_grad_norm: Any = math.inf
+
+    def as_arrays(self) -> "Hyperparams":
+        return Hyperparams(**{f.name: jnp.asarray(getattr(self, f.name), jnp.float32)
+                              for f in dataclasses.fields(self)})
+
+
+HYPERPARAM_KEYS = tuple(f.name for f in dataclasses.fields(Hyperparams))
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Static structure of a run."""
+
+    env: str = "inverted_pendulum"
+    algo: str = "gedisc"
+    num_envs: int = 64  # E; N = E × T
+    batch_size: int = 2048  # N samples per batch (per iteration)
+    num_batches: int = 64  # M batches kept in the ring buffer
+    epochs: int = 10
+    minibatches: int = 32  # gradient steps per epoch
+    total_steps: int = 1_000_000
+    eval_every: int = 4096
+    eval_episodes: int = 5
+    episode_length: int = 1000
+    truncation: str = "bootstrap"  # 'bootstrap': V(true final obs) at a time limit; 'terminal': the authors' code
+    alpha_rule: str = "code"  # 'code': ×2/÷2 at 1.5·J_targ, clip [2^-10, 64]; 'paper': eq. (7)
+    center: str = "behaviour"  # inner-clip centre ρ_k = π_k/μ ('behaviour') or 1 ('one', PPO)
+    is_penalty: bool = True  # add α_IS·J_IS and adapt α_IS
+    sampler: str = "replacement"  # 'replacement' (GeDISC code) or 'shuffle' (PPO: without replacement)
+    batch_filter: str = "joint"
+    hidden: tuple = (64, 64)
+
+    @property
+    def num_steps(self) -> int:  # T
+        return self.batch_size // self.num_envs
+
+    @property
+    def iters_per_eval(self) -> int:
+        return self.eval_every // self.batch_size
+
+    @property
+    def num_evals(self) -> int:
+        return self.total_steps // self.eval_every
+
+    @property
+    def num_iterations(self) -> int:  # K
+        return self.num_evals * self.iters_per_eval
+
+    @property
+    def env_steps(self) -> int:
+        """Env steps actually trained on (total_steps rounded down to whole eval periods)."""
+        return self.num_iterations * self.batch_size
+
+
+def _choice(name, value, choices):
+    if value not in choices:
+        raise ConfigError(f"{name}={value!r} is not valid; choose one of: {', '.join(map(str, choices))}")
+
+
+def _positive_int(name, value):
+    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
+        raise ConfigError(f"{name}={value!r} must be a positive integer")
+
+
+def _number(name, value, low, high, low_open=False, high_open=False):
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and not math.isnan(value)
+    if ok:
+        ok = (value > low if low_open else value >= low) and (value < high if high_open else value <= high)
+    if not ok:
+        lo = "(" if low_open else "["
+        hi = ")" if high_open else "]"
+        raise ConfigError(f"{name}={value!r} is out of range; valid: {lo}{low}, {high}{hi}")
+
+
+def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
+    """Raise ConfigError (one line) on the first bad value. Runs before anything compiles."""
+    _choice("env", cfg.env, sorted(BRAX_ENVS))
+    _choice("algo", cfg.algo, ALGOS)
+    for name in ("num_envs", "batch_size", "num_batches", "epochs", "minibatches", "total_steps",
+                 "eval_every", "eval_episodes", "episode_length"):
+        _positive_int(name, getattr(cfg, name))
+    if cfg.batch_size % cfg.num_envs:
+        raise ConfigError(f"batch_size={cfg.batch_size} is not divisible by num_envs={cfg.num_envs}; "
+                          f"choose num_envs among the divisors of {cfg.batch_size}")
+    if cfg.batch_size % cfg.minibatches:
+        raise ConfigError(f"batch_size={cfg.batch_size} is not divisible by minibatches={cfg.minibatches}")
+    if cfg.eval_every % cfg.batch_size:
+        raise ConfigError(f"eval_every={cfg.eval_every} must be a multiple of batch_size={cfg.batch_size}")
+    if cfg.total_steps < cfg.eval_every:
+        raise ConfigError(f"total_steps={cfg.total_steps} must be at least eval_every={cfg.eval_every}")
+    _choice("truncation", cfg.truncation, TRUNCATION_MODES)
+    _choice("alpha_rule", cfg.alpha_rule, ALPHA_RULES)
+    _choice("center", cfg.center, CENTERS)
+    _choice("sampler", cfg.sampler, SAMPLERS)
+    _choice("batch_filter", cfg.batch_filter, FILTERS)
+    if not isinstance(cfg.is_penalty, bool):
+        raise ConfigError(f"is_penalty={cfg.is_penalty!r} must be true or false")
+    if not cfg.hidden or any(not isinstance(h, int) or h <= 0 for h in cfg.hidden):
+        raise ConfigError(f"hidden={list(cfg.hidden)!r} must be a non-empty list of positive integers")
+    _number("gamma", hp.gamma, 0.0, 1.0, low_open=True)
+    _number("lam", hp.lam, 0.0, 1.0)
+    _number("eps1", hp.eps1, 0.0, math.inf, low_open=True)
+    _number("eps2", hp.eps2, 0.0, math.inf, low_open=True)
+    _number("eps_b", hp.eps_b, 0.0, math.inf)
+    _number("lr_init", hp.lr_init, 0.0, math.inf, low_open=True, high_open=True)
+    _number("lr_floor", hp.lr_floor, 0.0, math.inf, high_open=True)
+    _number("j_target", hp.j_target, 0.0, math.inf, low_open=True, high_open=True)
+    _number("alpha_init", hp.alpha_init, 0.0, math.inf, high_open=True)
+    _number("vf_coef", hp.vf_coef, 0.0, math.inf, high_open=True)
+    _number("ent_coef", hp.ent_coef, 0.0, math.inf, high_open=True)
+    _number("value_clip", hp.value_clip, 0.0, math.inf, low_open=True)
+    _number("max_grad_norm", hp.max_grad_norm, 0.0, math.inf, low_open=True)
+
+
+def split_config(flat: Mapping[str, Any]) -> tuple[TrainConfig, Hyperparams]:
+    """Build (TrainConfig, Hyperparams) from one flat mapping (e.g. a resolved Hydra config)."""
+    static_keys = {f.name for f in dataclasses.fields(TrainConfig)}
+    unknown = set(flat) - static_keys - set(HYPERPARAM_KEYS)
+    if unknown:
+        valid = ", ".join(sorted(static_keys | set(HYPERPARAM_KEYS)))
+        raise ConfigError(f"unknown config key(s) {', '.join(sorted(unknown))}; valid: {valid}")
+    static = {k: v for k, v in flat.items() if k in static_keys}
+    if "hidden" in static:
+        static["hidden"] = tuple(static["hidden"])
+    hp = Hyperparams(**{k: _to_float(v) for k, v in flat.items() if k in HYPERPARAM_KEYS})
+    if hp.value_clip is None:
+        hp = hp.replace(value_clip=hp.eps1)
+    return TrainConfig(**static), hp
+
+
+def _to_float(v):
+    if isinstance(v, str) and v.strip().lower() in ("inf", "+inf", "infinity", ".inf"):
+        return math.inf
+    return v
+
+
+CONF_DIR = Path(__file__).parent / "conf"
+RUN_KEYS = ("seeds", "seed", "out", "progress", "chunks")  # keys of the CLI, not of the train config
+
+
+def load_defaults(algo: str = "gedisc") -> dict[str, Any]:
+    """The flat default config for ``algo`` (config.yaml merged with algo/<algo>.yaml), run keys dropped."""
+    from omegaconf import OmegaConf
+
+    _choice("algo", algo, ALGOS)
+    base = OmegaConf.load(CONF_DIR / "config.yaml")
+    base.pop("defaults", None)
+    merged = OmegaConf.to_container(OmegaConf.merge(base, OmegaConf.load(CONF_DIR / "algo" / f"{algo}.yaml")))
+    return {k: v for k, v in merged.items() if k not in RUN_KEYS}
+
+
+def preset(algo: str, **overrides) -> tuple[TrainConfig, Hyperparams]:
+    """Config of ``algo``'s Table II preset with ``overrides``; validated."""
+    flat = {**load_defaults(algo), **overrides}
+    cfg, hp = split_config(flat)
+    validate(cfg, hp)
+    return cfg, hp

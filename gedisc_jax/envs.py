@@ -1,0 +1,136 @@
+"""Stage 0 — environments: a vectorised Brax/MJX adapter with auto-reset.
+
+Brax's own AutoResetWrapper hands back the *reset* observation at an episode end, and folds
+time limits into ``done``. GeDISC's V-trace needs the true final observation s_{t+1} and separate
+termination/truncation flags, so this adapter does the auto-reset itself.
+"""
+from __future__ import annotations
+
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+# Every Brax task takes actions in [-1, 1] (those with other actuator ranges rescale inside step).
+ACTION_LOW, ACTION_HIGH = -1.0, 1.0
+
+# env name -> physics backend. MJX wherever brax 0.14.2 supports it; swimmer has only 'generalized'.
+BRAX_ENVS = {
+    "ant": "mjx",
+    "halfcheetah": "mjx",
+    "hopper": "mjx",
+    "humanoid": "mjx",
+    "humanoidstandup": "mjx",
+    "inverted_pendulum": "mjx",
+    "inverted_double_pendulum": "mjx",
+    "walker2d": "mjx",
+    "reacher": "mjx",
+    "pusher": "mjx",
+    "swimmer": "generalized",
+}
+
+
+class EnvState(struct.PyTreeNode):
+    """State of E environments (leading axis E on every leaf)."""
+
+    physics: Any  # brax.envs.State, batched over envs
+    reset_pool: Any  # fresh initial states used to auto-reset envs that end during a rollout
+    step_count: jax.Array  # [E] int32, steps in the current episode
+    episode_return: jax.Array  # [E] float32, raw return of the current episode
+
+    @property
+    def obs(self) -> jax.Array:
+        return self.physics.obs
+
+
+class StepResult(struct.PyTreeNode):
+    """What one vectorised env step reports (all [E, ...])."""
+
+    obs: jax.Array  # observation the agent sees next (a reset observation where the episode ended)
+    final_obs: jax.Array  # the true s_{t+1}, also at episode ends
+    reward: jax.Array
+    termination: jax.Array  # bool: the MDP terminated (no bootstrap)
+    truncation: jax.Array  # bool: the time limit cut the episode
+    finished_return: jax.Array  # raw return of the episode that just ended (0 where none ended)
+
+
+def _select(mask, on_true, on_false):
+    """Per-env select between two batched pytrees (mask shape [E])."""
+
+    def pick(a, b):
+        m = mask.reshape(mask.shape + (1,) * (a.ndim - mask.ndim))
+        return jnp.where(m, a, b)
+
+    return jax.tree_util.tree_map(pick, on_true, on_false)
+
+
+@functools.lru_cache(maxsize=None)
+def _load_brax(name: str):
+    from brax import envs as brax_envs  # imported lazily: brax's import is slow
+
+    return brax_envs.get_environment(name, backend=BRAX_ENVS[name])
+
+
+class BraxEnv:
+    """A Brax task as pure functions over batched ``EnvState``.
+
+    Auto-reset draws from a pool of fresh initial states that is refreshed at every rollout
+    (``refresh_reset_pool``): one reset per env per rollout instead of a reset computed at
+    every step, which would cost a physics forward pass per step.
+    """
+
+    def __init__(self, name: str, episode_length: int = 1000):
+        if name not in BRAX_ENVS:
+            raise ValueError(f"unknown env {name!r}; valid: {', '.join(sorted(BRAX_ENVS))}")
+        self.name = name
+        self.episode_length = episode_length
+        self.backend = BRAX_ENVS[name]
+        self._env = _load_brax(name)
+        self.obs_size = int(self._env.observation_size)
+        self.action_size = int(self._env.action_size)
+
+    def _reset_many(self, key: jax.Array, num_envs: int):
+        return jax.vmap(self._env.reset)(jax.random.split(key, num_envs))
+
+    def reset(self, key: jax.Array, num_envs: int) -> EnvState:
+        k1, k2 = jax.random.split(key)
+        return EnvState(
+            physics=self._reset_many(k1, num_envs),
+            reset_pool=self._reset_many(k2, num_envs),
+            step_count=jnp.zeros((num_envs,), jnp.int32),
+            episode_return=jnp.zeros((num_envs,), jnp.float32),
+        )
+
+    def refresh_reset_pool(self, state: EnvState, key: jax.Array) -> EnvState:
+        return state.replace(reset_pool=self._reset_many(key, state.step_count.shape[0]))
+
+    def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult]:
+        """Step every env with ``action`` clipped to the action bounds, then auto-reset ended ones."""
+        action = jnp.clip(action, ACTION_LOW, ACTION_HIGH)
+        nxt = jax.vmap(self._env.step)(state.physics, action)
+        step_count = state.step_count + 1
+        episode_return = state.episode_return + nxt.reward
+        termination = nxt.done > 0.5
+        truncation = (step_count >= self.episode_length) & ~termination
+        done = termination | truncation
+        physics = _select(done, state.reset_pool, nxt)
+        result = StepResult(
+            obs=physics.obs,
+            final_obs=nxt.obs,
+            reward=nxt.reward,
+            termination=termination,
+            truncation=truncation,
+            finished_return=jnp.where(done, episode_return, 0.0),
+        )
+        new_state = state.replace(
+            physics=physics,
+            step_count=jnp.where(done, 0, step_count),
+            episode_return=jnp.where(done, 0.0, episode_return),
+        )
+        return new_state, result
+
+
+def make_env(name: str, episode_length: int = 1000) -> BraxEnv:
+    return BraxEnv(name, episode_length)

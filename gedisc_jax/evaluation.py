@@ -1,0 +1,32 @@
+"""Stage 10 — evaluation inside the compiled program: deterministic (mean) policy, frozen
+normalisation, raw returns, on separate env instances."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from .envs import BraxEnv
+from .networks import Networks
+from .normalization import RunningMeanStd, normalize_obs
+
+
+def evaluate(env: BraxEnv, networks: Networks, params, obs_rms: RunningMeanStd, key, episodes: int):
+    """Mean raw return of ``episodes`` episodes run in parallel. A ``while_loop`` stops as soon as
+    every episode has ended, so short early-training episodes cost little."""
+    state = env.reset(key, episodes)
+
+    def cond(carry):
+        t, _, _, alive = carry
+        return (t < env.episode_length) & jnp.any(alive)
+
+    def body(carry):
+        t, state, returns, alive = carry
+        mean, _ = networks.policy(params, normalize_obs(obs_rms, state.obs))
+        state, res = env.step(state, mean)
+        returns = returns + jnp.where(alive, res.reward, 0.0)
+        alive = alive & ~(res.termination | res.truncation)
+        return t + 1, state, returns, alive
+
+    init = (jnp.zeros((), jnp.int32), state, jnp.zeros((episodes,)), jnp.ones((episodes,), bool))
+    _, _, returns, _ = jax.lax.while_loop(cond, body, init)
+    return returns.mean()

@@ -1,0 +1,61 @@
+"""Stage 1b — running observation normalisation and discounted-return reward scaling (spec §1.2)."""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+CLIP = 10.0
+EPS = 1e-8
+
+
+class RunningMeanStd(struct.PyTreeNode):
+    mean: jax.Array
+    var: jax.Array
+    count: jax.Array
+
+    @classmethod
+    def create(cls, shape=()) -> "RunningMeanStd":
+        # count starts at 1e-4 with var 1, as in baselines' RunningMeanStd
+        return cls(jnp.zeros(shape, jnp.float32), jnp.ones(shape, jnp.float32), jnp.asarray(1e-4, jnp.float32))
+
+    def update(self, batch: jax.Array) -> "RunningMeanStd":
+        """Merge a batch (leading axis = samples) with the parallel-variance formula."""
+        batch_mean = jnp.mean(batch, axis=0)
+        batch_var = jnp.var(batch, axis=0)
+        batch_count = jnp.asarray(batch.shape[0], jnp.float32)
+        delta = batch_mean - self.mean
+        total = self.count + batch_count
+        mean = self.mean + delta * batch_count / total
+        m2 = self.var * self.count + batch_var * batch_count + delta**2 * self.count * batch_count / total
+        return RunningMeanStd(mean, m2 / total, total)
+
+
+def normalize_obs(rms: RunningMeanStd, obs: jax.Array) -> jax.Array:
+    return jnp.clip((obs - rms.mean) / jnp.sqrt(rms.var + EPS), -CLIP, CLIP)
+
+
+def scale_reward(rms: RunningMeanStd, reward: jax.Array) -> jax.Array:
+    """Divide by the std of the discounted return (no centring), as VecNormalize does."""
+    return jnp.clip(reward / jnp.sqrt(rms.var + EPS), -CLIP, CLIP)
+
+
+class Normalizer(struct.PyTreeNode):
+    """Per-seed statistics: observations, discounted return, and the running return per env."""
+
+    obs_rms: RunningMeanStd
+    ret_rms: RunningMeanStd
+    running_return: jax.Array  # [E]
+
+    @classmethod
+    def create(cls, obs_size: int, num_envs: int) -> "Normalizer":
+        return cls(RunningMeanStd.create((obs_size,)), RunningMeanStd.create(()), jnp.zeros((num_envs,), jnp.float32))
+
+    def observe(self, next_obs: jax.Array, reward: jax.Array, done: jax.Array, gamma) -> "Normalizer":
+        """One env step: update obs stats with the obs the agent sees next, and the return stats."""
+        running_return = gamma * self.running_return + reward
+        return Normalizer(
+            obs_rms=self.obs_rms.update(next_obs),
+            ret_rms=self.ret_rms.update(running_return),
+            running_return=jnp.where(done, 0.0, running_return),
+        )

@@ -1,0 +1,53 @@
+"""Stage 8a — loss terms of one minibatch step: double clip (5), objective (6), J_IS, value loss.
+
+Every function takes a ``mask`` (1 for samples in the minibatch, 0 for padding) so that
+minibatches keep one fixed shape while the number of reused batches changes.
+"""
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+
+def masked_mean(x, mask):
+    return jnp.sum(x * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+def double_clip(ratio, center, eps1, eps2):
+    """clip(clip(ratio, center − ε1, center + ε1), 1 − ε2, 1 + ε2), elementwise, broadcasting (eq. 5)."""
+    inner = jnp.clip(ratio, center - eps1, center + eps1)
+    return jnp.clip(inner, 1.0 - eps2, 1.0 + eps2)
+
+
+def normalize_advantages(advantages, trace_weight, mask, eps=1e-8):
+    """Per-minibatch normalisation with c = min(1, ρ_k) (spec §8.6): centre Σc·A/Σc over the
+    masked samples, scale = std of the product c·A (not a weighted std)."""
+    w = trace_weight * mask
+    centre = jnp.sum(w * advantages) / jnp.maximum(jnp.sum(w), 1e-12)
+    product = trace_weight * advantages
+    mean_product = masked_mean(product, mask)
+    scale = jnp.sqrt(masked_mean((product - mean_product) ** 2, mask))
+    return (advantages - centre) / (scale + eps)
+
+
+def clipped_policy_loss(ratio, center, norm_adv, eps1, eps2, mask):
+    """L_π = −mean(min(ρ_θ Â, dclip(ρ_θ) Â)), eq. (6). The outer clip acts only inside the clipped branch.
+
+    Returns (loss, inner clip fraction, outer clip fraction)."""
+    inner = jnp.clip(ratio, center - eps1, center + eps1)
+    clipped = jnp.clip(inner, 1.0 - eps2, 1.0 + eps2)
+    loss = -masked_mean(jnp.minimum(ratio * norm_adv, clipped * norm_adv), mask)
+    inner_frac = masked_mean((inner != ratio).astype(ratio.dtype), mask)
+    outer_frac = masked_mean((clipped != inner).astype(ratio.dtype), mask)
+    return loss, inner_frac, outer_frac
+
+
+def is_penalty(log_prob, behaviour_log_prob, on_policy_mask):
+    """J_IS = ½ mean over the newest batch's samples of (log π_θ − log μ)²."""
+    return 0.5 * masked_mean((log_prob - behaviour_log_prob) ** 2, on_policy_mask)
+
+
+def clipped_value_loss(values, old_values, targets, value_clip, mask):
+    """½ mean(max((V − tgt)², (V_old + clip(V − V_old, ±clip) − tgt)²)); clip = ∞ gives plain MSE."""
+    clipped = old_values + jnp.clip(values - old_values, -value_clip, value_clip)
+    return 0.5 * masked_mean(jnp.maximum((values - targets) ** 2, (clipped - targets) ** 2), mask)

@@ -1,0 +1,185 @@
+"""The pipeline, composed: ``make_train(cfg)`` → pure functions of (key, hyperparams).
+
+One iteration (spec §9): rollout → ring buffer → re-normalise → pre-update pass (values, current
+log-probs, IS weights) → V-trace GAE → batch filter → epochs of minibatch updates → α_IS.
+Iterations run in blocks of ``eval_every`` env steps, each followed by an evaluation; blocks are
+grouped into chunks so that the host can report progress between compiled calls.
+"""
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from .advantage import vtrace_gae
+from .batch_filter import BATCH_FILTERS
+from .buffer import ReplayBuffer, add_batch, init_buffer, time_ordered
+from .config import Hyperparams, TrainConfig
+from .envs import BraxEnv, EnvState, make_env
+from .evaluation import evaluate
+from .networks import Networks, log_prob, make_networks
+from .normalization import Normalizer, normalize_obs, scale_reward
+from .rollout import collect_rollout
+from .update import Samples, adapt_alpha, learning_rate, make_optimizer, run_epochs
+
+
+class TrainState(struct.PyTreeNode):
+    params: dict
+    opt_state: object
+    normalizer: Normalizer
+    env_state: EnvState
+    buffer: ReplayBuffer
+    alpha: jax.Array  # α_IS
+    iteration: jax.Array  # k, number of updates done
+    key: jax.Array
+    train_return: jax.Array  # mean raw return of the latest finished training episodes
+
+
+class PreUpdate(NamedTuple):
+    samples: Samples
+    included: jax.Array  # [M] bool, time order
+    rho_prime: jax.Array  # [M] mean ρ' per slot
+    slot_valid: jax.Array
+    explained_variance: jax.Array
+
+
+def explained_variance(pred, target, mask):
+    def mvar(x):
+        m = jnp.sum(x * mask) / jnp.sum(mask)
+        return jnp.sum((x - m) ** 2 * mask) / jnp.sum(mask)
+
+    return 1.0 - mvar(target - pred) / jnp.maximum(mvar(target), 1e-12)
+
+
+class Trainer:
+    """Holds the static parts of a run (env, networks, config) and exposes pure functions."""
+
+    def __init__(self, cfg: TrainConfig, env: BraxEnv | None = None):
+        self.cfg = cfg
+        self.env = env or make_env(cfg.env, cfg.episode_length)
+        self.networks: Networks = make_networks(self.env.action_size, cfg.hidden)
+
+    # -- initialisation ------------------------------------------------------------------------
+    def init(self, key: jax.Array, hp: Hyperparams) -> TrainState:
+        """Networks, optimiser, envs, and the warm-up rollout (spec §1.1): one batch collected only
+        to initialise the normalisation statistics, then discarded and not counted."""
+        cfg = self.cfg
+        k_net, k_env, k_warm, key = jax.random.split(key, 4)
+        params = self.networks.init(k_net, self.env.obs_size)
+        env_state = self.env.reset(k_env, cfg.num_envs)
+        normalizer = Normalizer.create(self.env.obs_size, cfg.num_envs)
+        env_state, normalizer, warm_batch, _ = collect_rollout(
+            self.env, self.networks, params, env_state, normalizer, k_warm, cfg.num_steps, hp.gamma)
+        return TrainState(
+            params=params,
+            opt_state=make_optimizer().init(params),
+            normalizer=normalizer,
+            env_state=env_state,
+            buffer=init_buffer(warm_batch, cfg.num_batches),
+            alpha=jnp.asarray(hp.alpha_init, jnp.float32),
+            iteration=jnp.zeros((), jnp.int32),
+            key=key,
+            train_return=jnp.asarray(jnp.nan, jnp.float32),
+        )
+
+    # -- one iteration -------------------------------------------------------------------------
+    def pre_update(self, params, normalizer: Normalizer, buffer: ReplayBuffer, hp: Hyperparams) -> PreUpdate:
+        """Re-normalise the whole buffer with the current statistics, evaluate V and log π_k on it,
+        and compute V-trace advantages and the batch filter. No gradients."""
+        cfg = self.cfg
+        data, slot_valid = time_ordered(buffer)  # [M·T, E, ...]
+        rows = cfg.num_batches * cfg.num_steps
+        row_valid = jnp.repeat(slot_valid, cfg.num_steps)[:, None]  # [M·T, 1]
+        obs = normalize_obs(normalizer.obs_rms, data.obs)
+        next_obs = normalize_obs(normalizer.obs_rms, data.next_obs)
+        rewards = scale_reward(normalizer.ret_rms, data.reward)
+        values = self.networks.value(params, obs)
+        next_values = self.networks.value(params, next_obs)
+        mean, log_std = self.networks.policy(params, obs)
+        logp_k, _ = log_prob(mean, log_std, data.action)
+        if cfg.center == "behaviour":
+            log_rho = jnp.where(row_valid, logp_k - data.behaviour_log_prob, 0.0)
+        else:  # PPO: ratios are taken against the behaviour policy with centre 1, c = 1
+            log_rho = jnp.zeros_like(logp_k)
+        if cfg.truncation == "bootstrap":
+            terminations = data.termination
+        else:  # the authors' code: a time limit ends the return like a termination
+            terminations = data.termination | data.truncation
+        dones = data.termination | data.truncation
+        advantages, targets = vtrace_gae(rewards, values, next_values, terminations, dones, log_rho,
+                                         hp.gamma, hp.lam)
+        per_slot = lambda x: x.reshape((cfg.num_batches, -1) + x.shape[2:])
+        included, rho_prime = BATCH_FILTERS[cfg.batch_filter](per_slot(log_rho), slot_valid, hp.eps_b)
+        flat = lambda x: x.reshape((rows * cfg.num_envs,) + x.shape[2:])
+        on_policy = jnp.zeros((cfg.num_batches, cfg.num_steps * cfg.num_envs)).at[-1].set(1.0)
+        samples = Samples(
+            obs=flat(obs), action=flat(data.action), behaviour_log_prob=flat(data.behaviour_log_prob),
+            log_rho=flat(log_rho), advantage=flat(advantages), target=flat(targets),
+            old_value=flat(values), on_policy=on_policy.reshape(-1))
+        ev = explained_variance(values, targets, jnp.broadcast_to(row_valid, values.shape).astype(jnp.float32))
+        return PreUpdate(samples, included, rho_prime, slot_valid, ev)
+
+    def iteration(self, state: TrainState, hp: Hyperparams):
+        cfg = self.cfg
+        key, k_roll, k_upd = jax.random.split(state.key, 3)
+        env_state, normalizer, batch, stats = collect_rollout(
+            self.env, self.networks, state.params, state.env_state, state.normalizer, k_roll,
+            cfg.num_steps, hp.gamma)
+        buffer = add_batch(state.buffer, batch)
+        pre = self.pre_update(state.params, normalizer, buffer, hp)
+        k = state.iteration + 1
+        lr = learning_rate(hp, k.astype(jnp.float32), cfg.num_iterations)
+        params, opt_state, step_metrics = run_epochs(
+            k_upd, state.params, state.opt_state, pre.samples, pre.included, self.networks, hp,
+            state.alpha, lr, batch_size=cfg.batch_size, epochs=cfg.epochs, minibatches=cfg.minibatches,
+            sampler=cfg.sampler, use_is_penalty=cfg.is_penalty)
+        alpha = adapt_alpha(state.alpha, step_metrics["j_is"], hp.j_target, cfg.alpha_rule) \
+            if cfg.is_penalty else state.alpha
+        train_return = jnp.where(stats.finished_episodes > 0,
+                                 stats.finished_return_sum / jnp.maximum(stats.finished_episodes, 1),
+                                 state.train_return)
+        n_act = pre.included.sum()
+        metrics = dict(
+            step_metrics,
+            n_act=n_act,
+            mean_rho_prime=jnp.sum(pre.rho_prime * pre.included) / n_act,
+            alpha_is=state.alpha,  # the coefficient used during this iteration's update
+            lr=lr,
+            explained_variance=pre.explained_variance,
+            train_return=train_return,
+        )
+        new_state = TrainState(params, opt_state, normalizer, env_state, buffer, alpha, k, key, train_return)
+        return new_state, metrics
+
+    # -- evaluation, blocks, chunks, whole run ------------------------------------------------
+    def evaluate(self, state: TrainState) -> jax.Array:
+        """Mean raw return of ``eval_episodes`` deterministic episodes (key derived from the state,
+        so evaluation never changes the training random stream)."""
+        key = jax.random.fold_in(state.key, 7919)
+        return evaluate(self.env, self.networks, state.params, state.normalizer.obs_rms, key,
+                        self.cfg.eval_episodes)
+
+    def block(self, state: TrainState, hp: Hyperparams):
+        """``eval_every`` env steps of training, then one evaluation."""
+        state, metrics = jax.lax.scan(lambda s, _: self.iteration(s, hp), state, None,
+                                      length=self.cfg.iters_per_eval)
+        return state, (metrics, self.evaluate(state))
+
+    def run_chunk(self, state: TrainState, hp: Hyperparams, num_blocks: int):
+        """``num_blocks`` blocks in one compiled call: metrics [num_blocks, iters_per_eval] and
+        eval returns [num_blocks]."""
+        return jax.lax.scan(lambda s, _: self.block(s, hp), state, None, length=num_blocks)
+
+    def train(self, key: jax.Array, hp: Hyperparams):
+        """The whole run as one pure function: (final state, per-iteration metrics, eval returns
+        with the evaluation at step 0 first)."""
+        state = self.init(key, hp)
+        eval0 = self.evaluate(state)
+        state, (metrics, evals) = self.run_chunk(state, hp, self.cfg.num_evals)
+        return state, metrics, jnp.concatenate([eval0[None], evals])
+
+
+def make_train(cfg: TrainConfig) -> Trainer:
+    return Trainer(cfg)
