@@ -112,6 +112,8 @@ def _number(name, value, low, high, low_open=False, high_open=False):
     ok = isinstance(value, (int, float)) and not isinstance(value, bool) and not math.isnan(value)
     if ok:
         ok = (value > low if low_open else value >= low) and (value < high if high_open else value <= high)
+    if not isinstance(value, (int, float)) or isinstance(value, bool):
+        raise ConfigError(f"{name}={value!r} must be a number")
     if not ok:
         lo = "(" if low_open else "["
         hi = ")" if high_open else "]"

@@ -1,0 +1,8 @@
+"""Command-line experiments (python -m experiments.run ...)."""
+import os as _os
+
+# XLA:CPU can hang with vmapped seeds under the default scheduler (shared/NOTES-PLATFORM.md); the flag
+# must be set before jax is imported. It is harmless on GPU.
+_flag = "--xla_cpu_enable_concurrency_optimized_scheduler=false"
+if _flag.split("=")[0] not in _os.environ.get("XLA_FLAGS", ""):
+    _os.environ["XLA_FLAGS"] = (_os.environ.get("XLA_FLAGS", "") + " " + _flag).strip()

@@ -1,0 +1,170 @@
+"""Train one (env, algo) on S seeds as one compiled program and write a run directory.
+
+    python -m experiments.run env=humanoid seeds=5
+    python -m experiments.run env=hopper algo=ppo total_steps=2000000 num_envs=32
+
+Overrides are Hydra-style ``key=value``; defaults live in gedisc_jax/conf (config.yaml and algo/*.yaml).
+"""
+from __future__ import annotations
+
+import sys
+import time
+
+from gedisc_jax.config import ALGOS, CONF_DIR, ConfigError, RUN_KEYS, split_config, validate
+
+USAGE = "usage: python -m experiments.run [key=value ...]   (e.g. env=humanoid seeds=5 algo=ppo)"
+
+
+def fail(message: str) -> "NoReturn":
+    print(f"error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def compose(overrides: list[str]) -> dict:
+    """Resolve the config with Hydra, checking every override key first (one-line errors)."""
+    from hydra import compose as hydra_compose, initialize_config_dir
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from omegaconf import OmegaConf
+
+    try:
+        parsed = OverridesParser.create().parse_overrides(overrides)
+    except Exception as e:  # Hydra's grammar errors are multi-line
+        fail(f"cannot parse overrides {' '.join(overrides)!r}: {str(e).splitlines()[0]}")
+    base = OmegaConf.load(CONF_DIR / "config.yaml")
+    algo_cfg = OmegaConf.load(CONF_DIR / "algo" / "gedisc.yaml")
+    known = (set(base.keys()) | set(algo_cfg.keys())) - {"defaults"}
+    for o in parsed:
+        key = o.key_or_group
+        if o.package or key.startswith(("+", "~")) or o.is_add() or o.is_delete():
+            fail(f"override {o.input_line!r} adds or deletes keys; only key=value of existing keys is allowed")
+        if key not in known:
+            fail(f"unknown config key {key!r}; valid keys: {', '.join(sorted(known))}")
+        if key == "algo" and o.value() not in ALGOS:
+            fail(f"algo={o.value()!r} is not valid; choose one of: {', '.join(ALGOS)}")
+        if o.is_sweep_override():
+            fail(f"{o.input_line!r} is a sweep; use python -m experiments.sweep for grids")
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
+        try:
+            cfg = hydra_compose(config_name="config", overrides=overrides)
+        except Exception as e:
+            fail(str(e).splitlines()[0])
+    return OmegaConf.to_container(cfg, resolve=True)
+
+
+def check_run_keys(flat: dict) -> None:
+    for k in ("seeds", "chunks"):
+        v = flat[k]
+        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
+            fail(f"{k}={v!r} must be a positive integer")
+    if isinstance(flat["seed"], bool) or not isinstance(flat["seed"], int) or flat["seed"] < 0:
+        fail(f"seed={flat['seed']!r} must be a non-negative integer")
+    if not isinstance(flat["progress"], bool):
+        fail(f"progress={flat['progress']!r} must be true or false")
+
+
+class Progress:
+    """A rich progress bar on a terminal; one plain line per chunk otherwise (logs, CI)."""
+
+    def __init__(self, total_steps: int, seeds: int, enabled: bool):
+        self.total, self.seeds, self.enabled = total_steps, seeds, enabled
+        self.t0 = time.perf_counter()
+        self.bar = None
+        if enabled and sys.stdout.isatty():
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress as RichProgress, TextColumn, \
+                TimeElapsedColumn
+
+            self.bar = RichProgress(TextColumn("[bold]train"), BarColumn(), MofNCompleteColumn(),
+                                    TextColumn("{task.fields[info]}"), TimeElapsedColumn())
+            self.task = self.bar.add_task("train", total=total_steps, info="")
+            self.bar.start()
+
+    def update(self, steps: int, eval_mean: float) -> None:
+        if not self.enabled:
+            return
+        elapsed = time.perf_counter() - self.t0
+        sps = self.seeds * steps / max(elapsed, 1e-9)
+        info = f"SPS {sps:,.0f} (all seeds) | eval return {eval_mean:,.1f}"
+        if self.bar:
+            self.bar.update(self.task, completed=steps, info=info)
+        else:
+            print(f"steps {steps:,}/{self.total:,} | {info} | {elapsed:.0f}s", flush=True)
+
+    def close(self) -> None:
+        if self.bar:
+            self.bar.stop()
+
+
+def print_table(summary: dict) -> None:
+    from rich.console import Console
+    from rich.table import Table
+
+    table = Table(title=f"{summary['algo']} on {summary['env']}: {summary['seeds']} seeds × "
+                        f"{summary['env_steps_trained']:,} steps")
+    for col in ("seed", "final eval return", "mean eval return"):
+        table.add_column(col, justify="right")
+    for row in summary["per_seed"]:
+        table.add_row(str(row["seed"]), f"{row['final_eval_return']:.1f}", f"{row['mean_eval_return']:.1f}")
+    table.add_row("mean ± std", f"{summary['final_eval_return_mean']:.1f} ± {summary['final_eval_return_std']:.1f}",
+                  f"{summary['mean_eval_return_mean']:.1f}")
+    console = Console(width=100)
+    console.print(table)
+    console.print(f"wall {summary['wall_s']:.1f} s (compile {summary['compile_s']:.1f} s) | "
+                  f"{summary['env_steps_per_s']:,.0f} env steps/s over all seeds | {summary['run_dir']}")
+
+
+def main(argv: list[str] | None = None) -> dict:
+    argv = sys.argv[1:] if argv is None else argv
+    if any(a in ("-h", "--help") for a in argv):
+        print(__doc__ + "\n" + USAGE)
+        raise SystemExit(0)
+    flat = compose(argv)
+    check_run_keys(flat)
+    run_opts = {k: flat.pop(k) for k in RUN_KEYS}
+    try:
+        cfg, hp = split_config(flat)
+        validate(cfg, hp)
+    except ConfigError as e:
+        fail(str(e))
+
+    # Heavy imports only once the input is known to be good.
+    from omegaconf import OmegaConf
+
+    from gedisc_jax.results import RunWriter, new_run_dir, plot_curve, summarize, write_summary
+    from gedisc_jax.runner import run
+
+    try:
+        run_dir = new_run_dir(run_opts["out"], f"{cfg.env}_{cfg.algo}")
+    except OSError as e:
+        fail(f"cannot create a run directory under out={run_opts['out']!r}: {e.strerror or e}")
+    OmegaConf.save(OmegaConf.create({**flat, **run_opts}), run_dir / "config.yaml")
+    seeds = run_opts["seeds"]
+    print(f"{cfg.algo} on {cfg.env}: {seeds} seeds × {cfg.env_steps:,} env steps "
+          f"(N = {cfg.num_envs} envs × {cfg.num_steps} steps, M = {cfg.num_batches}) → {run_dir}", flush=True)
+    print("compiling (one program for all seeds)…", flush=True)
+    writer = RunWriter(run_dir, seeds, cfg.batch_size)
+    progress = None
+
+    def on_chunk(done_evals, steps, evals, metrics):
+        nonlocal progress
+        if progress is None:
+            progress = Progress(cfg.env_steps, seeds, run_opts["progress"])
+        writer.write_chunk(steps, evals, metrics)
+        progress.update(int(steps[-1]), float(evals[:, -1].mean()))
+
+    try:
+        result = run(cfg, hp, seeds=seeds, seed=run_opts["seed"], chunks=run_opts["chunks"], on_chunk=on_chunk)
+    finally:
+        if progress:
+            progress.close()
+        writer.close()
+    summary = summarize(result, cfg.env, cfg.algo)
+    summary["run_dir"] = str(run_dir)
+    write_summary(run_dir / "summary.json", summary)
+    plot_curve(run_dir / "curve.png", result.eval_steps, result.eval_returns, cfg.algo,
+               f"{cfg.env}: {cfg.algo}, {seeds} seeds (mean ± std)")
+    print_table(summary)
+    return summary
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,132 @@
+"""Run directories: a new folder per run (never overwritten) with config, CSV logs, TensorBoard
+events, a learning curve and a summary."""
+from __future__ import annotations
+
+import csv
+import datetime as _dt
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+
+def new_run_dir(base: str | os.PathLike, name: str) -> Path:
+    """Create ``base/name_<timestamp>`` (``_1``, ``_2``… appended if taken) atomically."""
+    base = Path(base)
+    base.mkdir(parents=True, exist_ok=True)
+    stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
+    for i in range(10_000):
+        path = base / (f"{name}_{stamp}" + (f"_{i}" if i else ""))
+        try:
+            path.mkdir()
+            return path
+        except FileExistsError:
+            continue
+    raise RuntimeError(f"could not create a new run directory under {base}")
+
+
+class RunWriter:
+    """Streams eval.csv, metrics.csv and TensorBoard scalars while a run progresses."""
+
+    def __init__(self, run_dir: Path, seeds: int, batch_size: int, tensorboard: bool = True):
+        self.dir, self.seeds, self.batch_size = Path(run_dir), seeds, batch_size
+        self._eval = open(self.dir / "eval.csv", "w", newline="")
+        self._eval_csv = csv.writer(self._eval)
+        self._eval_csv.writerow(["seed", "env_steps", "return"])
+        self._metrics = None
+        self._metrics_csv = None
+        self._metric_names: list[str] = []
+        self._iteration = 0
+        self._tb = None
+        if tensorboard:
+            from tensorboardX import SummaryWriter
+
+            self._tb = [SummaryWriter(str(self.dir / "tb" / f"seed_{s}")) for s in range(seeds)]
+
+    def write_chunk(self, eval_steps, eval_returns, metrics: dict) -> None:
+        for j, step in enumerate(eval_steps):
+            for s in range(self.seeds):
+                self._eval_csv.writerow([s, int(step), float(eval_returns[s, j])])
+                if self._tb:
+                    self._tb[s].add_scalar("eval/return", float(eval_returns[s, j]), int(step))
+        self._eval.flush()
+        if not metrics:
+            return
+        if self._metrics is None:
+            self._metric_names = sorted(metrics)
+            self._metrics = open(self.dir / "metrics.csv", "w", newline="")
+            self._metrics_csv = csv.writer(self._metrics)
+            self._metrics_csv.writerow(["seed", "iteration", "env_steps"] + self._metric_names)
+        n = next(iter(metrics.values())).shape[1]
+        for i in range(n):
+            it = self._iteration + i + 1
+            for s in range(self.seeds):
+                row = [float(metrics[k][s, i]) for k in self._metric_names]
+                self._metrics_csv.writerow([s, it, it * self.batch_size] + row)
+                if self._tb:
+                    for k, v in zip(self._metric_names, row):
+                        self._tb[s].add_scalar(f"train/{k}", v, it * self.batch_size)
+        self._iteration += n
+        self._metrics.flush()
+
+    def close(self) -> None:
+        self._eval.close()
+        if self._metrics:
+            self._metrics.close()
+        for w in self._tb or []:
+            w.close()
+
+
+def summarize(result, env: str, algo: str) -> dict:
+    """summary.json content: per seed final and whole-training mean eval return, plus run facts."""
+    ret = result.eval_returns
+    return {
+        "env": env,
+        "algo": algo,
+        "seeds": result.seeds,
+        "seed": result.seed,
+        "total_steps": result.cfg.total_steps,
+        "env_steps_trained": result.cfg.env_steps,
+        "wall_s": round(result.wall_s, 2),
+        "compile_s": round(result.compile_s, 2),
+        "env_steps_per_s": round(result.sps, 1),
+        "per_seed": [
+            {"seed": s, "final_eval_return": float(ret[s, -1]), "mean_eval_return": float(ret[s].mean())}
+            for s in range(result.seeds)
+        ],
+        "final_eval_return_mean": float(ret[:, -1].mean()),
+        "final_eval_return_std": float(ret[:, -1].std()),
+        "mean_eval_return_mean": float(ret.mean(axis=1).mean()),
+    }
+
+
+def plot_curve(path: Path, steps, returns, label: str, title: str) -> None:
+    """Mean ± std over seeds of the eval return, as the paper's Fig 4."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    mean, std = returns.mean(axis=0), returns.std(axis=0)
+    fig, ax = plt.subplots(figsize=(6, 4))
+    ax.plot(steps, mean, label=label)
+    ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
+    ax.set_xlabel("env steps")
+    ax.set_ylabel("eval return (5 episodes, deterministic)")
+    ax.set_title(title)
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def write_summary(path: Path, summary: dict) -> None:
+    def clean(x):
+        if isinstance(x, float) and not math.isfinite(x):
+            return str(x)
+        return x
+
+    path.write_text(json.dumps(json.loads(json.dumps(summary, default=clean)), indent=2) + "\n")

@@ -1,0 +1,119 @@
+"""Host side of a run: compile once for all seeds, then call the compiled chunk repeatedly,
+reporting progress and streaming logs between chunks (the only host round-trips)."""
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from .config import Hyperparams, TrainConfig, validate
+from .train import Trainer, make_train
+
+
+def seed_keys(seed: int, seeds: int) -> jax.Array:
+    """Seed i's key is fold_in(PRNGKey(seed), i): it does not depend on how many seeds run."""
+    base = jax.random.PRNGKey(seed)
+    return jnp.stack([jax.random.fold_in(base, i) for i in range(seeds)])
+
+
+def seed_sharding(seeds: int):
+    """Shard the seed axis over all local devices when it divides evenly; else one device."""
+    devices = jax.local_devices()
+    if len(devices) > 1 and seeds % len(devices) == 0:
+        return NamedSharding(Mesh(np.array(devices), ("seeds",)), PartitionSpec("seeds"))
+    return NamedSharding(Mesh(np.array(devices[:1]), ("seeds",)), PartitionSpec("seeds"))
+
+
+def blocks_per_chunk(num_evals: int, chunks: int) -> int:
+    """Largest divisor of num_evals not above ceil(num_evals / chunks), so every chunk has the same
+    shape and the chunk program compiles once."""
+    target = max(1, -(-num_evals // max(chunks, 1)))
+    return max(d for d in range(1, target + 1) if num_evals % d == 0)
+
+
+@dataclasses.dataclass
+class RunResult:
+    cfg: TrainConfig
+    hp: Hyperparams
+    seeds: int
+    seed: int
+    eval_steps: np.ndarray  # [num_evals + 1] env steps of each evaluation (0 first)
+    eval_returns: np.ndarray  # [seeds, num_evals + 1]
+    metrics: dict  # name -> [seeds, num_iterations]
+    final_state: object
+    compile_s: float
+    wall_s: float  # whole run, compile included
+    train_s: float  # compiled execution only
+
+    @property
+    def env_steps(self) -> int:
+        return self.cfg.env_steps
+
+    @property
+    def sps(self) -> float:
+        """Env steps per second over all seeds, compile excluded."""
+        return self.seeds * self.cfg.env_steps / max(self.train_s, 1e-9)
+
+
+class CompiledRun:
+    """AOT-compiled init / evaluate / chunk programs for one (config, seeds) pair."""
+
+    def __init__(self, trainer: Trainer, hp: Hyperparams, seeds: int, seed: int, chunks: int):
+        cfg = trainer.cfg
+        self.trainer, self.seeds, self.seed = trainer, seeds, seed
+        self.hp = hp.as_arrays()
+        self.blocks = blocks_per_chunk(cfg.num_evals, chunks)
+        self.num_chunks = cfg.num_evals // self.blocks
+        sharding = seed_sharding(seeds)
+        self.keys = jax.device_put(seed_keys(seed, seeds), sharding)
+        t0 = time.perf_counter()
+        init = jax.jit(jax.vmap(trainer.init, in_axes=(0, None)))
+        self.init = init.lower(self.keys, self.hp).compile()
+        state_shape = jax.eval_shape(init, self.keys, self.hp)
+        evaluate = jax.jit(jax.vmap(trainer.evaluate))
+        self.evaluate = evaluate.lower(state_shape).compile()
+        chunk = jax.jit(jax.vmap(lambda s, h: trainer.run_chunk(s, h, self.blocks), in_axes=(0, None)),
+                        donate_argnums=0)
+        self.chunk = chunk.lower(state_shape, self.hp).compile()
+        self.compile_s = time.perf_counter() - t0
+
+
+def run(cfg: TrainConfig, hp: Hyperparams, seeds: int = 1, seed: int = 0, chunks: int = 20,
+        on_chunk: Callable | None = None, trainer: Trainer | None = None) -> RunResult:
+    """Train ``seeds`` seeds of ``cfg`` as one compiled program.
+
+    ``on_chunk(done_evals, eval_steps, eval_returns [seeds, n], metrics {name: [seeds, iters]})``
+    is called on the host after each chunk with the new rows only (for progress bars and logs)."""
+    validate(cfg, hp)
+    t_start = time.perf_counter()
+    compiled = CompiledRun(trainer or make_train(cfg), hp, seeds, seed, chunks)
+    t_run = time.perf_counter()
+    state = compiled.init(compiled.keys, compiled.hp)
+    evals = [np.asarray(compiled.evaluate(state))[:, None]]
+    if on_chunk:
+        on_chunk(0, np.zeros(1, np.int64), evals[0], {})
+    metrics: list[dict] = []
+    per_block = cfg.iters_per_eval * cfg.batch_size
+    for c in range(compiled.num_chunks):
+        state, (m, ev) = compiled.chunk(state, compiled.hp)
+        ev = np.asarray(ev)  # [seeds, blocks]; this transfer is the chunk's one host round-trip
+        m = {k: np.asarray(v).reshape(seeds, -1) for k, v in m.items()}
+        evals.append(ev)
+        metrics.append(m)
+        if on_chunk:
+            done = (c + 1) * compiled.blocks
+            steps = per_block * np.arange(done - compiled.blocks + 1, done + 1)
+            on_chunk(done, steps, ev, m)
+    jax.block_until_ready(state)
+    t_end = time.perf_counter()
+    eval_returns = np.concatenate(evals, axis=1)
+    all_metrics = {k: np.concatenate([m[k] for m in metrics], axis=1) for k in metrics[0]}
+    return RunResult(cfg=cfg, hp=hp, seeds=seeds, seed=seed,
+                     eval_steps=per_block * np.arange(cfg.num_evals + 1),
+                     eval_returns=eval_returns, metrics=all_metrics, final_state=state,
+                     compile_s=compiled.compile_s, wall_s=t_end - t_start, train_s=t_end - t_run)
