@@ -11,7 +11,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from .config import Hyperparams, TrainConfig, validate
+from .config import HYPERPARAM_KEYS, Hyperparams, TrainConfig, validate
 from .train import Trainer, make_train
 
 
@@ -61,26 +61,50 @@ class RunResult:
 
 
 class CompiledRun:
-    """AOT-compiled init / evaluate / chunk programs for one (config, seeds) pair."""
+    """AOT-compiled init / evaluate / chunk programs for one (config, seeds, seed, chunks).
 
-    def __init__(self, trainer: Trainer, hp: Hyperparams, seeds: int, seed: int, chunks: int):
+    Hyperparameters are arguments, not constants, so one CompiledRun serves any values of them."""
+
+    def __init__(self, trainer: Trainer, seeds: int, seed: int, chunks: int):
         cfg = trainer.cfg
         self.trainer, self.seeds, self.seed = trainer, seeds, seed
-        self.hp = hp.as_arrays()
         self.blocks = blocks_per_chunk(cfg.num_evals, chunks)
         self.num_chunks = cfg.num_evals // self.blocks
-        sharding = seed_sharding(seeds)
+        self.sharding = sharding = seed_sharding(seeds)  # every leaf of the vmapped state: seed axis first
+        self.replicated = replicated = NamedSharding(sharding.mesh, PartitionSpec())
         self.keys = jax.device_put(seed_keys(seed, seeds), sharding)
+        scalar = jax.ShapeDtypeStruct((), jnp.float32, sharding=replicated)
+        hp_shape = Hyperparams(**{k: scalar for k in HYPERPARAM_KEYS})
         t0 = time.perf_counter()
-        init = jax.jit(jax.vmap(trainer.init, in_axes=(0, None)))
-        self.init = init.lower(self.keys, self.hp).compile()
-        state_shape = jax.eval_shape(init, self.keys, self.hp)
-        evaluate = jax.jit(jax.vmap(trainer.evaluate))
+        init = jax.jit(jax.vmap(trainer.init, in_axes=(0, None)), in_shardings=(sharding, replicated),
+                       out_shardings=sharding)
+        self.init = init.lower(self.keys, hp_shape).compile()
+        state_shape = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding),
+                                             jax.eval_shape(init, self.keys, hp_shape))
+        evaluate = jax.jit(jax.vmap(trainer.evaluate), in_shardings=sharding, out_shardings=sharding)
         self.evaluate = evaluate.lower(state_shape).compile()
         chunk = jax.jit(jax.vmap(lambda s, h: trainer.run_chunk(s, h, self.blocks), in_axes=(0, None)),
-                        donate_argnums=0)
-        self.chunk = chunk.lower(state_shape, self.hp).compile()
+                        in_shardings=(sharding, replicated), out_shardings=sharding, donate_argnums=0)
+        self.chunk = chunk.lower(state_shape, hp_shape).compile()
         self.compile_s = time.perf_counter() - t0
+
+    def put_hyperparams(self, hp: Hyperparams) -> Hyperparams:
+        return jax.device_put(hp.as_arrays(), self.replicated)
+
+
+_COMPILED: dict = {}
+
+
+def compiled_run(cfg: TrainConfig, seeds: int, seed: int, chunks: int) -> tuple[CompiledRun, bool]:
+    """Compile once per process for each (config, seeds, seed, chunks); later runs reuse the programs.
+    Returns (programs, whether they came from this cache)."""
+    key = (cfg, seeds, seed, chunks)
+    if key in _COMPILED:
+        return _COMPILED[key], True
+    if len(_COMPILED) >= 8:
+        _COMPILED.pop(next(iter(_COMPILED)))
+    _COMPILED[key] = CompiledRun(make_train(cfg), seeds, seed, chunks)
+    return _COMPILED[key], False
 
 
 def run(cfg: TrainConfig, hp: Hyperparams, seeds: int = 1, seed: int = 0, chunks: int = 20,
@@ -91,16 +115,21 @@ def run(cfg: TrainConfig, hp: Hyperparams, seeds: int = 1, seed: int = 0, chunks
     is called on the host after each chunk with the new rows only (for progress bars and logs)."""
     validate(cfg, hp)
     t_start = time.perf_counter()
-    compiled = CompiledRun(trainer or make_train(cfg), hp, seeds, seed, chunks)
+    if trainer is None:
+        compiled, cached = compiled_run(cfg, seeds, seed, chunks)
+    else:
+        compiled, cached = CompiledRun(trainer, seeds, seed, chunks), False
+    compile_s = 0.0 if cached else compiled.compile_s
+    hp_dev = compiled.put_hyperparams(hp)
     t_run = time.perf_counter()
-    state = compiled.init(compiled.keys, compiled.hp)
+    state = compiled.init(compiled.keys, hp_dev)
     evals = [np.asarray(compiled.evaluate(state))[:, None]]
     if on_chunk:
         on_chunk(0, np.zeros(1, np.int64), evals[0], {})
     metrics: list[dict] = []
     per_block = cfg.iters_per_eval * cfg.batch_size
     for c in range(compiled.num_chunks):
-        state, (m, ev) = compiled.chunk(state, compiled.hp)
+        state, (m, ev) = compiled.chunk(state, hp_dev)
         ev = np.asarray(ev)  # [seeds, blocks]; this transfer is the chunk's one host round-trip
         m = {k: np.asarray(v).reshape(seeds, -1) for k, v in m.items()}
         evals.append(ev)
@@ -116,4 +145,4 @@ def run(cfg: TrainConfig, hp: Hyperparams, seeds: int = 1, seed: int = 0, chunks
     return RunResult(cfg=cfg, hp=hp, seeds=seeds, seed=seed,
                      eval_steps=per_block * np.arange(cfg.num_evals + 1),
                      eval_returns=eval_returns, metrics=all_metrics, final_state=state,
-                     compile_s=compiled.compile_s, wall_s=t_end - t_start, train_s=t_end - t_run)
+                     compile_s=compile_s, wall_s=t_end - t_start, train_s=t_end - t_run)

@@ -1,0 +1,95 @@
+"""GPU benchmark: raw physics SPS vs trainer SPS at the same env count, compile time, and 5 seeds vs 1.
+
+    python benchmarks/throughput.py --envs humanoid,ant --num-envs 64 --steps 131072 --out bench.json
+
+Raw physics = jit(lax.scan(vmap(brax env.step))) with uniform random actions in [-1, 1], as in
+shared/BENCHMARKS-ANCHORS.md. Trainer SPS = env steps trained ÷ execution time of the compiled run
+(rollouts, updates and the in-program evaluations; compile excluded). Not part of the test suite.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+import experiments  # noqa: F401,E402  (sets the XLA:CPU flag before jax is imported)
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+
+from gedisc_jax import preset  # noqa: E402
+from gedisc_jax.envs import make_env  # noqa: E402
+from gedisc_jax.runner import run  # noqa: E402
+
+
+def raw_physics_sps(env_name: str, num_envs: int, steps: int = 200, repeats: int = 3) -> dict:
+    brax_env = make_env(env_name)._env
+    reset = jax.jit(jax.vmap(brax_env.reset))
+    state = reset(jax.random.split(jax.random.PRNGKey(0), num_envs))
+
+    @jax.jit
+    def rollout(state, key):
+        def body(s, k):
+            a = jax.random.uniform(k, (num_envs, brax_env.action_size), minval=-1.0, maxval=1.0)
+            return jax.vmap(brax_env.step)(s, a), ()
+        s, _ = jax.lax.scan(body, state, jax.random.split(key, steps))
+        return s
+
+    t0 = time.perf_counter()
+    jax.block_until_ready(rollout(state, jax.random.PRNGKey(1)))
+    compile_s = time.perf_counter() - t0
+    best = float("inf")
+    for r in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(rollout(state, jax.random.PRNGKey(2 + r)))
+        best = min(best, time.perf_counter() - t0)
+    return {"num_envs": num_envs, "sps": num_envs * steps / best, "compile_s": compile_s}
+
+
+def trainer_sps(env_name: str, algo: str, num_envs: int, total_steps: int, seeds: int) -> dict:
+    cfg, hp = preset(algo, env=env_name, num_envs=num_envs, total_steps=total_steps)
+    r = run(cfg, hp, seeds=seeds, chunks=4)
+    return {"algo": algo, "seeds": seeds, "num_envs": num_envs, "env_steps": cfg.env_steps,
+            "sps": r.sps, "train_s": r.train_s, "compile_s": r.compile_s, "wall_s": r.wall_s,
+            "final_eval_mean": float(r.eval_returns[:, -1].mean())}
+
+
+def main():
+    p = argparse.ArgumentParser()
+    p.add_argument("--envs", default="humanoid,ant")
+    p.add_argument("--num-envs", type=int, default=64)
+    p.add_argument("--steps", type=int, default=131072, help="env steps per trainer measurement")
+    p.add_argument("--seeds-env", default="humanoid", help="env of the 5-seeds-vs-1 measurement ('' to skip)")
+    p.add_argument("--out", default="bench.json")
+    a = p.parse_args()
+    import brax
+    import flax
+    import mujoco
+    import optax
+
+    info = {"date": time.strftime("%Y-%m-%d %H:%M"), "device": str(jax.devices()[0].device_kind),
+            "backend": jax.default_backend(), "python": platform.python_version(),
+            "versions": {"jax": jax.__version__, "flax": flax.__version__, "optax": optax.__version__,
+                         "brax": brax.__version__, "mujoco": mujoco.__version__},
+            "command": " ".join(sys.argv), "results": []}
+    print(json.dumps({k: v for k, v in info.items() if k != "results"}), flush=True)
+
+    def emit(row):
+        info["results"].append(row)
+        print(json.dumps(row), flush=True)
+        Path(a.out).write_text(json.dumps(info, indent=2))
+
+    for env_name in [e for e in a.envs.split(",") if e]:
+        for n in (a.num_envs, 5 * a.num_envs):
+            emit({"kind": "raw", "env": env_name, **raw_physics_sps(env_name, n)})
+        for algo in ("ppo", "gedisc"):
+            emit({"kind": "trainer", "env": env_name, **trainer_sps(env_name, algo, a.num_envs, a.steps, 1)})
+    if a.seeds_env:
+        emit({"kind": "trainer", "env": a.seeds_env, **trainer_sps(a.seeds_env, "gedisc", a.num_envs, a.steps, 5)})
+
+
+if __name__ == "__main__":
+    main()

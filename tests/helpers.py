@@ -1,0 +1,19 @@
+"""Shared tiny configurations: the in-process learning tests and the CLI test use the very same
+overrides, so their programs are identical and compile once (persistent compilation cache)."""
+from __future__ import annotations
+
+# inverted_pendulum (MJX), N = 16 envs × 32 steps = 512, eval every 2048 steps.
+SMALL = ["env=inverted_pendulum", "num_envs=16", "batch_size=512", "eval_every=2048", "chunks=2"]
+GEDISC_SMALL = SMALL + ["algo=gedisc", "total_steps=16384"]
+PPO_SMALL = SMALL + ["algo=ppo", "total_steps=16384"]
+
+
+def config_from_overrides(overrides):
+    """(TrainConfig, Hyperparams, run options) exactly as the CLI resolves them."""
+    from experiments.run import compose
+    from gedisc_jax.config import RUN_KEYS, split_config
+
+    flat = compose(list(overrides))
+    run_opts = {k: flat.pop(k) for k in RUN_KEYS}
+    cfg, hp = split_config(flat)
+    return cfg, hp, run_opts

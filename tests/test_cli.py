@@ -1,0 +1,97 @@
+"""experiments.run: one-line errors with exit code 2 before anything compiles, and the files a run writes."""
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from gedisc_jax.results import new_run_dir
+from helpers import GEDISC_SMALL
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _cli(args, cwd, timeout=900):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
+    return subprocess.run([sys.executable, "-m", "experiments.run", *args], cwd=cwd, env=env,
+                          capture_output=True, text=True, timeout=timeout)
+
+
+BAD = [
+    (["env=walker3d"], "env='walker3d'", "humanoid"),
+    (["algo=trpo"], "algo='trpo'", "gedisc, ppo"),
+    (["num_envs=0"], "num_envs=0", "positive integer"),
+    (["num_envs=100"], "num_envs=100", "divisors of 2048"),
+    (["seeds=-1"], "seeds=-1", "positive integer"),
+    (["total_steps=0"], "total_steps=0", "positive integer"),
+    (["eps1=0"], "eps1=0", "(0.0, inf]"),
+    (["eps2=-0.5"], "eps2=-0.5", "(0.0, inf]"),
+    (["eps_b=-1"], "eps_b=-1", "[0.0, inf]"),
+    (["gamma=1.5"], "gamma=1.5", "(0.0, 1.0]"),
+    (["truncation=maybe"], "truncation='maybe'", "bootstrap, terminal"),
+    (["learning_rate=3"], "'learning_rate'", "valid keys"),
+    (["eval_every=1000"], "eval_every=1000", "multiple of batch_size"),
+]
+
+
+@pytest.mark.parametrize("args,names,choices", BAD, ids=[b[0][0] for b in BAD])
+def test_bad_input_is_one_line_exit_2(tmp_path, args, names, choices):
+    res = _cli(args + [f"out={tmp_path}"], cwd=tmp_path, timeout=120)
+    assert res.returncode == 2, res.stderr
+    lines = [l for l in res.stderr.splitlines() if l.strip()]
+    assert len(lines) == 1, res.stderr
+    assert names in lines[0] and choices in lines[0], lines[0]
+    assert "compiling" not in res.stdout
+    assert not any(tmp_path.iterdir()), "nothing may be written for bad input"
+
+
+def test_run_writes_every_file(tmp_path, capsys):
+    # In-process, with the overrides of the learning test: the compiled programs are reused.
+    from experiments.run import main
+
+    main(GEDISC_SMALL + ["seeds=2", f"out={tmp_path}", "progress=true"])
+    stdout = capsys.readouterr().out
+    (run_dir,) = list(tmp_path.iterdir())
+    names = {p.name for p in run_dir.iterdir()}
+    assert {"config.yaml", "eval.csv", "metrics.csv", "summary.json", "curve.png", "tb"} <= names
+    summary = json.loads((run_dir / "summary.json").read_text())
+    for key in ("env", "algo", "seeds", "total_steps", "wall_s", "compile_s", "env_steps_per_s"):
+        assert key in summary
+    assert summary["env"] == "inverted_pendulum" and summary["algo"] == "gedisc" and summary["seeds"] == 2
+    assert len(summary["per_seed"]) == 2
+    assert summary["per_seed"][0]["final_eval_return"] >= 0
+    with open(run_dir / "eval.csv") as f:
+        rows = list(csv.DictReader(f))
+    num_evals = 16384 // 2048
+    assert len(rows) == 2 * (num_evals + 1)
+    assert {int(r["env_steps"]) for r in rows} == {2048 * i for i in range(num_evals + 1)}
+    # the summary's final return is the last eval of that seed
+    last = [float(r["return"]) for r in rows if r["seed"] == "1" and int(r["env_steps"]) == 16384]
+    assert last == [pytest.approx(summary["per_seed"][1]["final_eval_return"])]
+    with open(run_dir / "metrics.csv") as f:
+        metrics = list(csv.DictReader(f))
+    assert len(metrics) == 2 * (16384 // 512)
+    assert {"n_act", "mean_rho_prime", "alpha_is", "j_is", "inner_clip_frac", "outer_clip_frac"} <= set(metrics[0])
+    assert list((run_dir / "tb").glob("seed_*/events.out.tfevents.*"))
+    assert (run_dir / "curve.png").stat().st_size > 1000
+    assert "final eval return" in stdout  # the closing table
+    assert "steps 16,384/16,384" in stdout  # progress lines (not a terminal)
+    assert "eps1: 0.4" in (run_dir / "config.yaml").read_text()
+
+
+def test_run_directories_are_never_reused(tmp_path):
+    a = new_run_dir(tmp_path, "x")
+    (a / "eval.csv").write_text("keep")
+    b = new_run_dir(tmp_path, "x")
+    assert a != b and (a / "eval.csv").read_text() == "keep"
+
+
+def test_unwritable_out_is_a_clean_error(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    res = _cli([f"out={blocker}/sub", "total_steps=4096"], cwd=tmp_path, timeout=120)
+    assert res.returncode == 2
+    assert "cannot create a run directory" in res.stderr

@@ -1,0 +1,70 @@
+"""End-to-end training on inverted_pendulum (MJX): learning, seed independence, determinism."""
+import numpy as np
+import pytest
+
+from gedisc_jax.runner import run
+from helpers import GEDISC_SMALL, PPO_SMALL, config_from_overrides
+
+
+def _run(overrides, seeds):
+    cfg, hp, opts = config_from_overrides(overrides)
+    return run(cfg, hp, seeds=seeds, seed=opts["seed"], chunks=opts["chunks"])
+
+
+@pytest.fixture(scope="module")
+def gedisc_two_seeds():
+    return _run(GEDISC_SMALL + ["seeds=2"], seeds=2)
+
+
+def test_gedisc_learns_inverted_pendulum(gedisc_two_seeds):
+    r = gedisc_two_seeds
+    assert r.eval_returns.shape == (2, r.cfg.num_evals + 1)
+    assert r.eval_returns[:, 0].max() < 200  # an untrained policy falls quickly
+    assert r.eval_returns[:, -1].mean() >= 900, r.eval_returns
+
+
+def test_gedisc_diagnostics_are_sane(gedisc_two_seeds):
+    m = gedisc_two_seeds.metrics
+    iters = gedisc_two_seeds.cfg.num_iterations
+    expected = {"n_act", "mean_rho_prime", "inner_clip_frac", "outer_clip_frac", "max_is_weight",
+                "min_is_weight", "j_is", "alpha_is", "lr", "policy_loss", "value_loss", "approx_kl",
+                "explained_variance", "train_return"}
+    assert expected <= set(m)
+    for k in expected - {"train_return"}:
+        assert m[k].shape == (2, iters) and np.isfinite(m[k]).all(), k
+    # reuse grows from the newest batch alone up to several old batches, never past M
+    assert (m["n_act"][:, 0] == 1).all()
+    assert m["n_act"].max() > 1 and m["n_act"].max() <= gedisc_two_seeds.cfg.num_batches
+    assert (m["mean_rho_prime"] >= 1.0).all()
+    assert (m["alpha_is"] >= 2.0 ** -10).all() and (m["alpha_is"] <= 64).all()
+    np.testing.assert_allclose(m["lr"][0, 0], 3e-4, rtol=1e-6)
+    assert (m["min_is_weight"] <= 1.0).all() and (m["max_is_weight"] >= 1.0).all()
+
+
+def test_seed_i_equals_single_seed_run(gedisc_two_seeds):
+    """Seed i of a seeds=2 run is the same computation as a seeds=1 run with the same key.
+
+    The two are different XLA programs (batch of 2 sharded over 2 devices vs batch of 1), whose float
+    reductions may associate differently, so agreement is to float32 rounding (~1e-4 after 32
+    iterations), not bit for bit; a different key would differ at the first iteration by O(1)."""
+    one = _run(GEDISC_SMALL + ["seeds=1"], seeds=1)
+    np.testing.assert_allclose(one.eval_returns[0], gedisc_two_seeds.eval_returns[0], rtol=1e-3, atol=1e-2)
+    for k in ("value_loss", "policy_loss", "n_act", "mean_rho_prime", "alpha_is"):
+        np.testing.assert_allclose(one.metrics[k][0], gedisc_two_seeds.metrics[k][0], rtol=2e-3, atol=1e-5,
+                                   err_msg=k)
+    # and the two seeds of the pair differ from each other
+    assert not np.allclose(gedisc_two_seeds.metrics["value_loss"][0], gedisc_two_seeds.metrics["value_loss"][1])
+
+
+def test_same_seed_twice_is_identical(gedisc_two_seeds):
+    again = _run(GEDISC_SMALL + ["seeds=2"], seeds=2)
+    np.testing.assert_array_equal(again.eval_returns, gedisc_two_seeds.eval_returns)
+    for k, v in gedisc_two_seeds.metrics.items():
+        np.testing.assert_array_equal(again.metrics[k], v, err_msg=k)
+
+
+def test_ppo_learns_inverted_pendulum():
+    r = _run(PPO_SMALL + ["seeds=2"], seeds=2)
+    assert r.eval_returns[:, -1].mean() >= 900, r.eval_returns
+    assert (r.metrics["n_act"] == 1).all()  # PPO never reuses
+    assert (r.metrics["outer_clip_frac"] == 0).all()  # eps2 = inf: no second clip
