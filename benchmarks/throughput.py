@@ -59,10 +59,11 @@ def trainer_sps(env_name: str, algo: str, num_envs: int, total_steps: int, seeds
 
 def main():
     p = argparse.ArgumentParser()
-    p.add_argument("--envs", default="humanoid,ant")
+    p.add_argument("--raw", default="humanoid:64,humanoid:320,ant:64,ant:320", help="env:num_envs,...")
+    p.add_argument("--trainers", default="humanoid:gedisc:1,humanoid:ppo:1,ant:gedisc:1,ant:ppo:1,humanoid:gedisc:5",
+                   help="env:algo:seeds,... (paper preset, --num-envs envs)")
     p.add_argument("--num-envs", type=int, default=64)
-    p.add_argument("--steps", type=int, default=131072, help="env steps per trainer measurement")
-    p.add_argument("--seeds-env", default="humanoid", help="env of the 5-seeds-vs-1 measurement ('' to skip)")
+    p.add_argument("--steps", type=int, default=131072, help="env steps per seed per trainer measurement")
     p.add_argument("--out", default="bench.json")
     a = p.parse_args()
     import brax
@@ -82,13 +83,12 @@ def main():
         print(json.dumps(row), flush=True)
         Path(a.out).write_text(json.dumps(info, indent=2))
 
-    for env_name in [e for e in a.envs.split(",") if e]:
-        for n in (a.num_envs, 5 * a.num_envs):
-            emit({"kind": "raw", "env": env_name, **raw_physics_sps(env_name, n)})
-        for algo in ("ppo", "gedisc"):
-            emit({"kind": "trainer", "env": env_name, **trainer_sps(env_name, algo, a.num_envs, a.steps, 1)})
-    if a.seeds_env:
-        emit({"kind": "trainer", "env": a.seeds_env, **trainer_sps(a.seeds_env, "gedisc", a.num_envs, a.steps, 5)})
+    for item in filter(None, a.raw.split(",")):
+        env_name, n = item.split(":")
+        emit({"kind": "raw", "env": env_name, **raw_physics_sps(env_name, int(n))})
+    for item in filter(None, a.trainers.split(",")):
+        env_name, algo, seeds = item.split(":")
+        emit({"kind": "trainer", "env": env_name, **trainer_sps(env_name, algo, a.num_envs, a.steps, int(seeds))})
 
 
 if __name__ == "__main__":

@@ -109,7 +109,8 @@ def print_table(summary: dict) -> None:
     console = Console(width=100)
     console.print(table)
     console.print(f"wall {summary['wall_s']:.1f} s (compile {summary['compile_s']:.1f} s) | "
-                  f"{summary['env_steps_per_s']:,.0f} env steps/s over all seeds | {summary['run_dir']}")
+                  f"{summary['env_steps_per_s']:,.0f} env steps/s over all seeds")
+    print(f"run directory: {summary['run_dir']}")
 
 
 def main(argv: list[str] | None = None) -> dict:
