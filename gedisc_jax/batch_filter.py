@@ -27,9 +27,18 @@ def joint_batch_filter(log_rho: jax.Array, slot_valid: jax.Array, eps_b) -> tupl
     return _keep_newest(slot_valid & (m <= 1.0 + eps_b)), m
 
 
+def per_dim_batch_filter(log_rho_per_dim: jax.Array, slot_valid: jax.Array, eps_b) -> tuple[jax.Array, jax.Array]:
+    """DISC: keep slot b if the mean over samples *and action dimensions* of |ρ_{t,d} − 1| + 1 is
+    ≤ 1 + ε_b, with per-dimension ratios ρ_{t,d} = π_k,d/μ_d. ``log_rho_per_dim``: [M, ..., D]."""
+    m = mean_rho_prime(log_rho_per_dim)
+    return _keep_newest(slot_valid & (m <= 1.0 + eps_b)), m
+
+
 def no_batch_filter(log_rho: jax.Array, slot_valid: jax.Array, eps_b) -> tuple[jax.Array, jax.Array]:
     """PPO / GePPO: every stored batch is used."""
     return _keep_newest(slot_valid), mean_rho_prime(log_rho)
 
 
-BATCH_FILTERS = {"joint": joint_batch_filter, "none": no_batch_filter}
+BATCH_FILTERS = {"joint": joint_batch_filter, "per_dim": per_dim_batch_filter, "none": no_batch_filter}
+# which log-ratio each filter reads: joint [M, T, E] or per-dimension [M, T, E, D]
+FILTER_INPUT = {"joint": "joint", "per_dim": "per_dim", "none": "joint"}

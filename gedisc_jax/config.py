@@ -15,12 +15,17 @@ from flax import struct
 
 from .envs import BRAX_ENVS
 
-ALGOS = ("gedisc", "ppo")
+ALGOS = ("gedisc", "ppo", "disc", "geppo")
 TRUNCATION_MODES = ("bootstrap", "terminal")
 ALPHA_RULES = ("code", "paper")
 CENTERS = ("behaviour", "one")
 SAMPLERS = ("replacement", "shuffle")
-FILTERS = ("joint", "none")
+FILTERS = ("joint", "per_dim", "none")
+OBJECTIVES = ("clip", "disc")
+ADV_NORMS = ("truncated", "untruncated", "weighted")
+OPTIMIZERS = ("joint", "split")
+LR_RULES = ("anneal", "tv")
+SAMPLE_WEIGHTS = ("uniform", "age")
 
 
 class ConfigError(ValueError):
@@ -44,6 +49,7 @@ class Hyperparams:
     ent_coef: Any = 0.0
     value_clip: Any = None  # None: follow eps1, as the GeDISC code does (vf clip = ε1)
     max_grad_norm: Any = math.inf
+    lr_critic: Any = 3e-4  # critic learning rate when optimizer='split' (GePPO)
 
     def as_arrays(self) -> "Hyperparams":
         return Hyperparams(**{f.name: jnp.asarray(getattr(self, f.name), jnp.float32)
@@ -73,7 +79,14 @@ class TrainConfig:
     center: str = "behaviour"  # inner-clip centre ρ_k = π_k/μ ('behaviour') or 1 ('one', PPO)
     is_penalty: bool = True  # add α_IS·J_IS and adapt α_IS
     sampler: str = "replacement"  # 'replacement' (GeDISC code) or 'shuffle' (PPO: without replacement)
-    batch_filter: str = "joint"
+    batch_filter: str = "joint"  # 'joint' (GeDISC eq. 4), 'per_dim' (DISC), 'none'
+    objective: str = "clip"  # 'clip' (double clip; PPO/GePPO special cases) or 'disc'
+    adv_norm: str = "truncated"  # advantage-normalisation weight: min(1, ρ_k), ρ_k, or ρ_k·w
+    optimizer: str = "joint"  # 'joint': one lr, global clip; 'split': actor lr + clip, critic lr_critic
+    lr_rule: str = "anneal"  # 'anneal': max(lr_floor, lr_init·frac); 'tv': GePPO's adaptive actor lr
+    sample_weights: str = "uniform"  # 'age': GePPO policy weights by batch age
+    policy_weights: tuple = (0.1, 0.2, 0.3, 0.4)  # oldest → newest, for sample_weights='age'
+    adam_eps: float = 1e-5
     hidden: tuple = (64, 64)
 
     @property
@@ -141,6 +154,16 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
     _choice("center", cfg.center, CENTERS)
     _choice("sampler", cfg.sampler, SAMPLERS)
     _choice("batch_filter", cfg.batch_filter, FILTERS)
+    _choice("objective", cfg.objective, OBJECTIVES)
+    _choice("adv_norm", cfg.adv_norm, ADV_NORMS)
+    _choice("optimizer", cfg.optimizer, OPTIMIZERS)
+    _choice("lr_rule", cfg.lr_rule, LR_RULES)
+    _choice("sample_weights", cfg.sample_weights, SAMPLE_WEIGHTS)
+    if cfg.sample_weights == "age" and (len(cfg.policy_weights) != cfg.num_batches
+                                        or any(not isinstance(w, (int, float)) or w <= 0 for w in cfg.policy_weights)):
+        raise ConfigError(f"policy_weights={list(cfg.policy_weights)!r} must be {cfg.num_batches} positive numbers "
+                          f"(one per stored batch, num_batches={cfg.num_batches})")
+    _number("adam_eps", cfg.adam_eps, 0.0, math.inf, low_open=True, high_open=True)
     if not isinstance(cfg.is_penalty, bool):
         raise ConfigError(f"is_penalty={cfg.is_penalty!r} must be true or false")
     if not cfg.hidden or any(not isinstance(h, int) or h <= 0 for h in cfg.hidden):
@@ -158,6 +181,7 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
     _number("ent_coef", hp.ent_coef, 0.0, math.inf, high_open=True)
     _number("value_clip", hp.value_clip, 0.0, math.inf, low_open=True)
     _number("max_grad_norm", hp.max_grad_norm, 0.0, math.inf, low_open=True)
+    _number("lr_critic", hp.lr_critic, 0.0, math.inf, low_open=True, high_open=True)
 
 
 def split_config(flat: Mapping[str, Any]) -> tuple[TrainConfig, Hyperparams]:
@@ -168,8 +192,9 @@ def split_config(flat: Mapping[str, Any]) -> tuple[TrainConfig, Hyperparams]:
         valid = ", ".join(sorted(static_keys | set(HYPERPARAM_KEYS)))
         raise ConfigError(f"unknown config key(s) {', '.join(sorted(unknown))}; valid: {valid}")
     static = {k: v for k, v in flat.items() if k in static_keys}
-    if "hidden" in static:
-        static["hidden"] = tuple(static["hidden"])
+    for k in ("hidden", "policy_weights"):
+        if k in static:
+            static[k] = tuple(static[k])
     hp = Hyperparams(**{k: _to_float(v) for k, v in flat.items() if k in HYPERPARAM_KEYS})
     if hp.value_clip is None:
         hp = hp.replace(value_clip=hp.eps1)

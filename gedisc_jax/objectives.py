@@ -30,16 +30,36 @@ def normalize_advantages(advantages, trace_weight, mask, eps=1e-8):
     return (advantages - centre) / (scale + eps)
 
 
-def clipped_policy_loss(ratio, center, norm_adv, eps1, eps2, mask):
-    """L_π = −mean(min(ρ_θ Â, dclip(ρ_θ) Â)), eq. (6). The outer clip acts only inside the clipped branch.
+def clipped_policy_loss(ratio, center, norm_adv, eps1, eps2, mask, weight=1.0):
+    """L_π = −mean(w · min(ρ_θ Â, dclip(ρ_θ) Â)), eq. (6). The outer clip acts only inside the clipped
+    branch. With ε₂ = ∞ this is GePPO's generalized clip around ρ_k (centre = ρ_k), and with centre 1
+    PPO's clip. ``weight`` w: per-sample policy weights (GePPO), 1 otherwise.
 
     Returns (loss, inner clip fraction, outer clip fraction)."""
     inner = jnp.clip(ratio, center - eps1, center + eps1)
     clipped = jnp.clip(inner, 1.0 - eps2, 1.0 + eps2)
-    loss = -masked_mean(jnp.minimum(ratio * norm_adv, clipped * norm_adv), mask)
+    loss = -masked_mean(weight * jnp.minimum(ratio * norm_adv, clipped * norm_adv), mask)
     inner_frac = masked_mean((inner != ratio).astype(ratio.dtype), mask)
     outer_frac = masked_mean((clipped != inner).astype(ratio.dtype), mask)
     return loss, inner_frac, outer_frac
+
+
+def disc_policy_loss(ratio_per_dim, norm_adv, eps, mask):
+    """DISC (spec §2.1): dimension-wise clipping with the sign-product rule and self-normalisation.
+
+        r = Π_d sgn(Â)·min(sgn(Â)·ρ_d, sgn(Â)·clip(ρ_d, 1 − ε, 1 + ε))
+          (Â > 0: Π_d min(ρ_d, clip ρ_d);  Â < 0: Π_d max(ρ_d, clip ρ_d);  Â = 0: 0)
+        L = mean(−r·Â / stop_gradient(mean r))
+
+    ``ratio_per_dim``: [B, D] per-dimension ratios π_θ,d/μ_d. Returns (loss, clip fraction over
+    samples and dims, 0)."""
+    sgn = jnp.sign(norm_adv)[..., None]
+    clipped = jnp.clip(ratio_per_dim, 1.0 - eps, 1.0 + eps)
+    r = jnp.prod(sgn * jnp.minimum(sgn * ratio_per_dim, sgn * clipped), axis=-1)
+    r_mean = jax.lax.stop_gradient(masked_mean(r, mask))
+    loss = masked_mean(-r * norm_adv, mask) / r_mean
+    clip_frac = masked_mean(jnp.mean((clipped != ratio_per_dim).astype(r.dtype), axis=-1), mask)
+    return loss, clip_frac, jnp.zeros_like(clip_frac)
 
 
 def is_penalty(log_prob, behaviour_log_prob, on_policy_mask):
@@ -47,7 +67,8 @@ def is_penalty(log_prob, behaviour_log_prob, on_policy_mask):
     return 0.5 * masked_mean((log_prob - behaviour_log_prob) ** 2, on_policy_mask)
 
 
-def clipped_value_loss(values, old_values, targets, value_clip, mask):
-    """½ mean(max((V − tgt)², (V_old + clip(V − V_old, ±clip) − tgt)²)); clip = ∞ gives plain MSE."""
+def clipped_value_loss(values, old_values, targets, value_clip, mask, weight=1.0):
+    """½ mean(w · max((V − tgt)², (V_old + clip(V − V_old, ±clip) − tgt)²)); clip = ∞ gives the
+    (weighted) MSE of GePPO."""
     clipped = old_values + jnp.clip(values - old_values, -value_clip, value_clip)
-    return 0.5 * masked_mean(jnp.maximum((values - targets) ** 2, (clipped - targets) ** 2), mask)
+    return 0.5 * masked_mean(weight * jnp.maximum((values - targets) ** 2, (clipped - targets) ** 2), mask)

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from .advantage import vtrace_gae
-from .batch_filter import BATCH_FILTERS
+from .batch_filter import BATCH_FILTERS, FILTER_INPUT
 from .buffer import ReplayBuffer, add_batch, init_buffer, time_ordered
 from .config import Hyperparams, TrainConfig
 from .envs import BraxEnv, EnvState, make_env
@@ -22,7 +22,8 @@ from .evaluation import evaluate
 from .networks import Networks, log_prob, make_networks
 from .normalization import Normalizer, normalize_obs, scale_reward
 from .rollout import collect_rollout
-from .update import Samples, adapt_alpha, learning_rate, make_optimizer, run_epochs
+from .update import (Samples, adapt_actor_lr, adapt_alpha, age_weights, learning_rate, make_optimizer, run_epochs,
+                     total_variation)
 
 
 class TrainState(struct.PyTreeNode):
@@ -32,6 +33,7 @@ class TrainState(struct.PyTreeNode):
     env_state: EnvState
     buffer: ReplayBuffer
     alpha: jax.Array  # α_IS
+    actor_lr: jax.Array  # the actor's learning rate when lr_rule='tv' (GePPO); unused otherwise
     iteration: jax.Array  # k, number of updates done
     key: jax.Array
     train_return: jax.Array  # mean raw return of the latest finished training episodes
@@ -74,11 +76,12 @@ class Trainer:
             self.env, self.networks, params, env_state, normalizer, k_warm, cfg.num_steps, hp.gamma)
         return TrainState(
             params=params,
-            opt_state=make_optimizer().init(params),
+            opt_state=make_optimizer(cfg.adam_eps).init(params),
             normalizer=normalizer,
             env_state=env_state,
             buffer=init_buffer(warm_batch, cfg.num_batches),
             alpha=jnp.asarray(hp.alpha_init, jnp.float32),
+            actor_lr=jnp.asarray(hp.lr_init, jnp.float32),
             iteration=jnp.zeros((), jnp.int32),
             key=key,
             train_return=jnp.asarray(jnp.nan, jnp.float32),
@@ -98,11 +101,13 @@ class Trainer:
         values = self.networks.value(params, obs)
         next_values = self.networks.value(params, next_obs)
         mean, log_std = self.networks.policy(params, obs)
-        logp_k, _ = log_prob(mean, log_std, data.action)
+        logp_k, logp_k_per_dim = log_prob(mean, log_std, data.action)
         if cfg.center == "behaviour":
             log_rho = jnp.where(row_valid, logp_k - data.behaviour_log_prob, 0.0)
+            log_rho_per_dim = jnp.where(row_valid[..., None], logp_k_per_dim - data.behaviour_log_prob_per_dim, 0.0)
         else:  # PPO: ratios are taken against the behaviour policy with centre 1, c = 1
             log_rho = jnp.zeros_like(logp_k)
+            log_rho_per_dim = jnp.zeros_like(logp_k_per_dim)
         if cfg.truncation == "bootstrap":
             terminations = data.termination
         else:  # the authors' code: a time limit ends the return like a termination
@@ -111,13 +116,17 @@ class Trainer:
         advantages, targets = vtrace_gae(rewards, values, next_values, terminations, dones, log_rho,
                                          hp.gamma, hp.lam)
         per_slot = lambda x: x.reshape((cfg.num_batches, -1) + x.shape[2:])
-        included, rho_prime = BATCH_FILTERS[cfg.batch_filter](per_slot(log_rho), slot_valid, hp.eps_b)
+        filter_input = log_rho_per_dim if FILTER_INPUT[cfg.batch_filter] == "per_dim" else log_rho
+        included, rho_prime = BATCH_FILTERS[cfg.batch_filter](per_slot(filter_input), slot_valid, hp.eps_b)
         flat = lambda x: x.reshape((rows * cfg.num_envs,) + x.shape[2:])
         on_policy = jnp.zeros((cfg.num_batches, cfg.num_steps * cfg.num_envs)).at[-1].set(1.0)
         samples = Samples(
             obs=flat(obs), action=flat(data.action), behaviour_log_prob=flat(data.behaviour_log_prob),
             log_rho=flat(log_rho), advantage=flat(advantages), target=flat(targets),
-            old_value=flat(values), on_policy=on_policy.reshape(-1))
+            old_value=flat(values), on_policy=on_policy.reshape(-1),
+            behaviour_log_prob_per_dim=flat(data.behaviour_log_prob_per_dim) if cfg.objective == "disc" else None,
+            weight=(jnp.repeat(age_weights(slot_valid, cfg.policy_weights), cfg.num_steps * cfg.num_envs)
+                    if cfg.sample_weights == "age" else None))
         ev = explained_variance(values, targets, jnp.broadcast_to(row_valid, values.shape).astype(jnp.float32))
         return PreUpdate(samples, included, rho_prime, slot_valid, ev)
 
@@ -130,13 +139,22 @@ class Trainer:
         buffer = add_batch(state.buffer, batch)
         pre = self.pre_update(state.params, normalizer, buffer, hp)
         k = state.iteration + 1
-        lr = learning_rate(hp, k.astype(jnp.float32), cfg.num_iterations)
+        if cfg.lr_rule == "tv":
+            lr = state.actor_lr
+        else:
+            lr = learning_rate(hp, k.astype(jnp.float32), cfg.num_iterations)
+        critic_lr = hp.lr_critic if cfg.optimizer == "split" else lr
         params, opt_state, step_metrics = run_epochs(
             k_upd, state.params, state.opt_state, pre.samples, pre.included, self.networks, hp,
-            state.alpha, lr, batch_size=cfg.batch_size, epochs=cfg.epochs, minibatches=cfg.minibatches,
-            sampler=cfg.sampler, use_is_penalty=cfg.is_penalty)
+            state.alpha, lr, critic_lr, cfg)
         alpha = adapt_alpha(state.alpha, step_metrics["j_is"], hp.j_target, cfg.alpha_rule) \
             if cfg.is_penalty else state.alpha
+        actor_lr = state.actor_lr
+        if cfg.lr_rule == "tv":
+            sample_mask = jnp.repeat(pre.included, cfg.batch_size).astype(jnp.float32)
+            tv = total_variation(params, self.networks, pre.samples, sample_mask)
+            actor_lr = adapt_actor_lr(state.actor_lr, tv, hp.eps1)
+            step_metrics = dict(step_metrics, total_variation=tv)
         train_return = jnp.where(stats.finished_episodes > 0,
                                  stats.finished_return_sum / jnp.maximum(stats.finished_episodes, 1),
                                  state.train_return)
@@ -150,7 +168,8 @@ class Trainer:
             explained_variance=pre.explained_variance,
             train_return=train_return,
         )
-        new_state = TrainState(params, opt_state, normalizer, env_state, buffer, alpha, k, key, train_return)
+        new_state = TrainState(params, opt_state, normalizer, env_state, buffer, alpha, actor_lr, k, key,
+                               train_return)
         return new_state, metrics
 
     # -- evaluation, blocks, chunks, whole run ------------------------------------------------

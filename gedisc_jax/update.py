@@ -8,7 +8,7 @@ import optax
 from flax import struct
 
 from .networks import Networks, log_prob, policy_distribution
-from .objectives import (clipped_policy_loss, clipped_value_loss, is_penalty, masked_mean,
+from .objectives import (clipped_policy_loss, clipped_value_loss, disc_policy_loss, is_penalty, masked_mean,
                          normalize_advantages)
 
 ALPHA_MIN, ALPHA_MAX = 2.0 ** -10, 64.0
@@ -25,12 +25,30 @@ class Samples(struct.PyTreeNode):
     target: jax.Array
     old_value: jax.Array
     on_policy: jax.Array  # 1.0 for the newest batch
+    behaviour_log_prob_per_dim: jax.Array | None = None  # [.., D], for DISC
+    weight: jax.Array | None = None  # per-sample policy weight (GePPO's ν by batch age); None = 1
 
 
 def learning_rate(hp, iteration, num_iterations: int):
     """max(lr_floor, lr_init·(1 − (k−1)/K)) for k = 1..K."""
     frac = 1.0 - (iteration - 1.0) / num_iterations
     return jnp.maximum(hp.lr_floor, hp.lr_init * frac)
+
+
+TV_STEP = 0.03  # GePPO: lr ← lr/(1 + 0.03) above ε/2, lr·(1 + 0.03) below ε/4
+
+
+def adapt_actor_lr(lr, total_variation, eps):
+    """GePPO's adaptive actor learning rate from the total-variation distance after the epochs."""
+    return jnp.where(total_variation > eps / 2.0, lr / (1.0 + TV_STEP),
+                     jnp.where(total_variation < eps / 4.0, lr * (1.0 + TV_STEP), lr))
+
+
+def age_weights(slot_valid, pol_weights):
+    """GePPO's per-batch policy weights (spec §3.2): ``pol_weights`` oldest → newest aligned with the
+    time-ordered slots, renormalised over the valid ones to average 1 (w·M_act/Σw)."""
+    w = jnp.where(slot_valid, jnp.asarray(pol_weights, jnp.float32), 0.0)
+    return w / jnp.sum(w) * jnp.sum(slot_valid)
 
 
 def adapt_alpha(alpha, mean_j_is, j_target, rule: str):
@@ -92,20 +110,35 @@ SAMPLERS = {"replacement": sample_with_replacement, "shuffle": sample_shuffled}
 
 
 # ---------------------------------------------------------------------------------------------
-def minibatch_loss(params, networks: Networks, mb: Samples, mask, hp, alpha, use_is_penalty: bool):
-    """Loss of one gradient step (spec §1.6): L_π + α·J_IS + vf_coef·L_V − ent_coef·H."""
+ADV_NORM_WEIGHTS = ("truncated", "untruncated", "weighted")
+
+
+def minibatch_loss(params, networks: Networks, mb: Samples, mask, hp, alpha, use_is_penalty: bool,
+                   objective: str = "clip", adv_norm: str = "truncated"):
+    """Loss of one gradient step (spec §1.6): L_π + α·J_IS + vf_coef·L_V − ent_coef·H.
+
+    ``objective``: 'clip' (double clip, eq. 6; PPO and GePPO are its special cases) or 'disc'.
+    ``adv_norm``: the weight of the advantage normalisation: 'truncated' c = min(1, ρ_k) (GeDISC,
+    DISC), 'untruncated' ρ_k (GePPO in the GeDISC code), 'weighted' ρ_k·w (original GePPO)."""
     mean, log_std = networks.policy(params, mb.obs)
-    logp, _ = log_prob(mean, log_std, mb.action)
+    logp, logp_per_dim = log_prob(mean, log_std, mb.action)
     log_ratio = logp - mb.behaviour_log_prob  # log ρ_θ = log π_θ/μ
     ratio = jnp.exp(log_ratio)
     center = jnp.exp(mb.log_rho)
-    trace_weight = jnp.minimum(1.0, center)
-    norm_adv = normalize_advantages(mb.advantage, trace_weight, mask)
-    policy_loss, inner_frac, outer_frac = clipped_policy_loss(ratio, center, norm_adv, hp.eps1, hp.eps2, mask)
+    weight = jnp.ones_like(ratio) if mb.weight is None else mb.weight
+    norm_weight = {"truncated": jnp.minimum(1.0, center), "untruncated": center,
+                   "weighted": center * weight}[adv_norm]
+    norm_adv = normalize_advantages(mb.advantage, norm_weight, mask)
+    if objective == "disc":
+        ratio_per_dim = jnp.exp(logp_per_dim - mb.behaviour_log_prob_per_dim)
+        policy_loss, inner_frac, outer_frac = disc_policy_loss(ratio_per_dim, norm_adv, hp.eps1, mask)
+    else:
+        policy_loss, inner_frac, outer_frac = clipped_policy_loss(ratio, center, norm_adv, hp.eps1, hp.eps2,
+                                                                  mask, weight)
     on_mask = mask * mb.on_policy
     j_is = is_penalty(logp, mb.behaviour_log_prob, on_mask)
     values = networks.value(params, mb.obs)
-    value_loss = clipped_value_loss(values, mb.old_value, mb.target, hp.value_clip, mask)
+    value_loss = clipped_value_loss(values, mb.old_value, mb.target, hp.value_clip, mask, weight)
     entropy = policy_distribution(mean, log_std).entropy().sum(-1)
     entropy = masked_mean(entropy, mask)
     loss = policy_loss + hp.vf_coef * value_loss - hp.ent_coef * entropy
@@ -127,32 +160,49 @@ def clip_by_global_norm(grads, max_norm):
     return jax.tree_util.tree_map(lambda g: g * scale, grads), norm
 
 
-def make_optimizer():
-    # Adam with eps 1e-5; the learning rate is applied by hand so that it stays a traced value.
-    return optax.scale_by_adam(eps=1e-5)
+def make_optimizer(eps: float = 1e-5):
+    # Adam; the learning rate is applied by hand so that it stays a traced value (and may differ
+    # between actor and critic: Adam is elementwise, so one Adam with per-group learning rates is
+    # the same as separate actor and critic Adams).
+    return optax.scale_by_adam(eps=eps)
 
 
-def run_epochs(key, params, opt_state, samples: Samples, included, networks: Networks, hp, alpha, lr,
-               *, batch_size: int, epochs: int, minibatches: int, sampler: str, use_is_penalty: bool):
-    """Epochs × minibatches gradient steps as nested ``lax.scan``s. Returns
+def run_epochs(key, params, opt_state, samples: Samples, included, networks: Networks, hp, alpha,
+               actor_lr, critic_lr, cfg):
+    """Epochs × minibatches gradient steps as nested ``lax.scan``s. ``cfg`` (a TrainConfig, static)
+    selects the sampler, objective, advantage normalisation and optimiser split. Returns
     (params, opt_state, step metrics averaged over all steps)."""
-    optimizer = make_optimizer()
-    sample_fn = SAMPLERS[sampler]
+    optimizer = make_optimizer(cfg.adam_eps)
+    sample_fn = SAMPLERS[cfg.sampler]
     grad_fn = jax.grad(minibatch_loss, has_aux=True)
 
     def gradient_step(carry, step_in):
         params, opt_state = carry
         idx, mask = step_in
         mb = jax.tree_util.tree_map(lambda x: jnp.take(x, idx, axis=0), samples)
-        grads, aux = grad_fn(params, networks, mb, mask, hp, alpha, use_is_penalty)
-        grads, grad_norm = clip_by_global_norm(grads, hp.max_grad_norm)
+        grads, aux = grad_fn(params, networks, mb, mask, hp, alpha, cfg.is_penalty, cfg.objective, cfg.adv_norm)
+        if cfg.optimizer == "split":  # GePPO: only the actor's gradient is clipped
+            actor_grads, grad_norm = clip_by_global_norm(grads["actor"], hp.max_grad_norm)
+            grads = {**grads, "actor": actor_grads}
+        else:
+            grads, grad_norm = clip_by_global_norm(grads, hp.max_grad_norm)
         updates, opt_state = optimizer.update(grads, opt_state, params)
-        params = jax.tree_util.tree_map(lambda p, u: p - lr * u, params, updates)
+        lrs = {"actor": actor_lr, "critic": critic_lr}
+        params = {g: jax.tree_util.tree_map(lambda p, u: p - lrs[g] * u, params[g], updates[g]) for g in params}
         return (params, opt_state), dict(aux, grad_norm=grad_norm)
 
     def epoch(carry, epoch_key):
-        idx, mask = sample_fn(epoch_key, included, batch_size, minibatches)
+        idx, mask = sample_fn(epoch_key, included, cfg.batch_size, cfg.minibatches)
         return jax.lax.scan(gradient_step, carry, (idx, mask))
 
-    (params, opt_state), metrics = jax.lax.scan(epoch, (params, opt_state), jax.random.split(key, epochs))
+    (params, opt_state), metrics = jax.lax.scan(epoch, (params, opt_state), jax.random.split(key, cfg.epochs))
     return params, opt_state, jax.tree_util.tree_map(jnp.mean, metrics)
+
+
+def total_variation(params, networks: Networks, samples: Samples, sample_mask):
+    """½ mean(w·|ρ_θ − ρ_k|) over the used buffer samples, after the epochs (GePPO's lr rule)."""
+    mean, log_std = networks.policy(params, samples.obs)
+    logp, _ = log_prob(mean, log_std, samples.action)
+    ratio = jnp.exp(logp - samples.behaviour_log_prob)
+    weight = 1.0 if samples.weight is None else samples.weight
+    return 0.5 * masked_mean(weight * jnp.abs(ratio - jnp.exp(samples.log_rho)), sample_mask)

@@ -34,3 +34,14 @@ j_target: 1.0e-3
 alpha_init: 1.0
 vf_coef: 0.5
 ent_coef: 0.0
+lr_critic: 3.0e-4   # critic lr when optimizer=split (GePPO)
+
+# --- pluggable parts (each algo preset sets its own) --------------------------------------------------
+batch_filter: joint       # joint (GeDISC eq. 4) | per_dim (DISC) | none
+objective: clip           # clip (double clip; PPO and GePPO are special cases) | disc
+adv_norm: truncated       # advantage-normalisation weight: truncated min(1,ρ_k) | untruncated ρ_k | weighted ρ_k·w
+optimizer: joint          # joint (one lr, global-norm clip) | split (actor lr + clip; critic lr_critic)
+lr_rule: anneal           # anneal max(lr_floor, lr_init·frac) | tv (GePPO's adaptive actor lr)
+sample_weights: uniform   # uniform | age (GePPO policy weights by batch age)
+policy_weights: [0.1, 0.2, 0.3, 0.4]
+adam_eps: 1.0e-5
