@@ -17,3 +17,5 @@ def config_from_overrides(overrides):
     run_opts = {k: flat.pop(k) for k in RUN_KEYS}
     cfg, hp = split_config(flat)
     return cfg, hp, run_opts
+DISC_SMALL = SMALL + ["algo=disc", "total_steps=16384"]
+GEPPO_SMALL = SMALL + ["algo=geppo", "total_steps=16384"]

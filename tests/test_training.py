@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from gedisc_jax.runner import run
-from helpers import GEDISC_SMALL, PPO_SMALL, config_from_overrides
+from helpers import DISC_SMALL, GEDISC_SMALL, GEPPO_SMALL, PPO_SMALL, config_from_overrides
 
 
 def _run(overrides, seeds):
@@ -68,3 +68,21 @@ def test_ppo_learns_inverted_pendulum():
     assert r.eval_returns[:, -1].mean() >= 900, r.eval_returns
     assert (r.metrics["n_act"] == 1).all()  # PPO never reuses
     assert (r.metrics["outer_clip_frac"] == 0).all()  # eps2 = inf: no second clip
+
+
+def test_disc_learns_inverted_pendulum():
+    r = _run(DISC_SMALL + ["seeds=2"], seeds=2)
+    assert r.eval_returns[:, -1].mean() >= 900, r.eval_returns
+    assert r.metrics["n_act"].max() > 1  # the per-dimension filter lets old batches in
+    assert (r.metrics["outer_clip_frac"] == 0).all()
+
+
+def test_geppo_learns_inverted_pendulum():
+    r = _run(GEPPO_SMALL + ["seeds=2"], seeds=2)
+    assert r.eval_returns[:, -1].mean() >= 900, r.eval_returns
+    assert r.metrics["n_act"].max() == 4 and (r.metrics["n_act"][:, 3:] == 4).all()  # no filter: all M = 4 batches
+    tv = r.metrics["total_variation"]
+    lr = r.metrics["lr"]
+    # the adaptive rule: the next lr is this lr ÷1.03 above ε/2, ×1.03 below ε/4
+    expected = np.where(tv[:, :-1] > 0.05, lr[:, :-1] / 1.03, np.where(tv[:, :-1] < 0.025, lr[:, :-1] * 1.03, lr[:, :-1]))
+    np.testing.assert_allclose(lr[:, 1:], expected, rtol=1e-5)
