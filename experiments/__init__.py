@@ -1,4 +1,5 @@
-"""Command-line experiments (python -m experiments.run ...)."""
+"""Command-line experiments: python -m experiments.run (one env and algorithm), experiments.compare
+(envs × algorithms or ablation variants, figures, tables), experiments.plot (figures and tables again)."""
 import os as _os
 
 # XLA:CPU can hang with vmapped seeds under the default scheduler (shared/NOTES-PLATFORM.md); the flag

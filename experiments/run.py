@@ -98,7 +98,7 @@ def print_table(summary: dict) -> None:
     from rich.console import Console
     from rich.table import Table
 
-    table = Table(title=f"{summary['algo']} on {summary['env']}: {summary['seeds']} seeds × "
+    table = Table(title=f"{summary.get('label', summary['algo'])} on {summary['env']}: {summary['seeds']} seeds × "
                         f"{summary['env_steps_trained']:,} steps")
     for col in ("seed", "final eval return", "mean eval return"):
         table.add_column(col, justify="right")
@@ -113,12 +113,10 @@ def print_table(summary: dict) -> None:
     print(f"run directory: {summary['run_dir']}")
 
 
-def main(argv: list[str] | None = None) -> dict:
-    argv = sys.argv[1:] if argv is None else argv
-    if any(a in ("-h", "--help") for a in argv):
-        print(__doc__ + "\n" + USAGE)
-        raise SystemExit(0)
-    flat = compose(argv)
+def resolve(overrides: list[str]) -> tuple:
+    """Compose and validate one run's config: (cfg, hp, run_opts, flat_config), or a one-line error
+    and exit code 2. Nothing heavy is imported and nothing is written."""
+    flat = compose(overrides)
     check_run_keys(flat)
     run_opts = {k: flat.pop(k) for k in RUN_KEYS}
     try:
@@ -126,7 +124,17 @@ def main(argv: list[str] | None = None) -> dict:
         validate(cfg, hp)
     except ConfigError as e:
         fail(str(e))
+    return cfg, hp, run_opts, flat
 
+
+def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | None = None,
+                    label: str | None = None) -> dict:
+    """Train a validated config on ``run_opts['seeds']`` seeds as one compiled program and write a run
+    directory under ``run_opts['out']`` (config.yaml, eval.csv, metrics.csv, tb/, summary.json,
+    curve.png); print progress and the closing table. Returns the summary (summary.json's content).
+
+    ``name`` is the run directory's prefix (default ``<env>_<algo>``); ``label`` names the run in
+    plots and tables (default the algorithm; stored in summary.json when given)."""
     # Heavy imports only once the input is known to be good.
     from omegaconf import OmegaConf
 
@@ -134,10 +142,10 @@ def main(argv: list[str] | None = None) -> dict:
     from gedisc_jax.runner import run
 
     try:
-        run_dir = new_run_dir(run_opts["out"], f"{cfg.env}_{cfg.algo}")
+        run_dir = new_run_dir(run_opts["out"], name or f"{cfg.env}_{cfg.algo}")
     except OSError as e:
         fail(f"cannot create a run directory under out={run_opts['out']!r}: {e.strerror or e}")
-    OmegaConf.save(OmegaConf.create({**flat, **run_opts}), run_dir / "config.yaml")
+    OmegaConf.save(OmegaConf.create({**flat_config, **run_opts}), run_dir / "config.yaml")
     seeds = run_opts["seeds"]
     print(f"{cfg.algo} on {cfg.env}: {seeds} seeds × {cfg.env_steps:,} env steps "
           f"(N = {cfg.num_envs} envs × {cfg.num_steps} steps, M = {cfg.num_batches}) → {run_dir}", flush=True)
@@ -159,12 +167,24 @@ def main(argv: list[str] | None = None) -> dict:
             progress.close()
         writer.close()
     summary = summarize(result, cfg.env, cfg.algo)
+    if label is not None:
+        summary["label"] = label
     summary["run_dir"] = str(run_dir)
     write_summary(run_dir / "summary.json", summary)
-    plot_curve(run_dir / "curve.png", result.eval_steps, result.eval_returns, cfg.algo,
-               f"{cfg.env}: {cfg.algo}, {seeds} seeds (mean ± std)")
+    shown = cfg.algo if label is None else label
+    plot_curve(run_dir / "curve.png", result.eval_steps, result.eval_returns, shown,
+               f"{cfg.env}: {shown}, {seeds} seeds (mean ± std)")
     print_table(summary)
     return summary
+
+
+def main(argv: list[str] | None = None) -> dict:
+    argv = sys.argv[1:] if argv is None else argv
+    if any(a in ("-h", "--help") for a in argv):
+        print(__doc__ + "\n" + USAGE)
+        raise SystemExit(0)
+    cfg, hp, run_opts, flat = resolve(argv)
+    return train_and_write(cfg, hp, run_opts, flat)
 
 
 if __name__ == "__main__":

@@ -1,0 +1,205 @@
+"""Compare algorithms (or ablation variants) over envs and seeds, then plot and tabulate them.
+
+    python -m experiments.compare envs=[humanoid,ant] algos=[gedisc,ppo] seeds=5
+    python -m experiments.compare ablation=first_clip env=humanoid seeds=5
+    python -m experiments.compare envs=[inverted_pendulum] total_steps=16384 num_envs=16 batch_size=512
+
+Every (env, algorithm) pair, or (env, variant) of an ablation, is one program over all seeds, trained by
+experiments.run's code into a sub-directory of one new directory <out>/compare_<timestamp>/ (out=runs by
+default). Then curves.png, reuse.png, results.csv and results.md are written there (gedisc_jax.report;
+`python -m experiments.plot DIR` regenerates them). Any other key=value of experiments.run applies to
+every program. Every program's config is checked before anything compiles.
+
+Ablation presets (Fig 6), GeDISC variants (algo=NAME picks another algorithm to vary):
+  first_clip   only the inner clip: eps2=inf, eps1 in {0.2, 0.4, 0.8, inf}
+  second_clip  only the outer clip: eps1=inf, eps2 in {0.2, 0.4, 0.8, inf}
+  eps_b        batch-filter threshold eps_b in {0, 0.2, 0.4, 0.45, 0.5}
+  alpha        alpha_IS = 0 (is_penalty=false) vs the adaptive alpha_IS
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+import sys
+from pathlib import Path
+
+from experiments.run import fail, resolve, train_and_write
+from gedisc_jax.config import ALGOS, CONF_DIR
+from gedisc_jax.envs import BRAX_ENVS
+
+USAGE = ("usage: python -m experiments.compare [envs=[a,b]] [algos=[gedisc,ppo] | ablation=NAME] "
+         "[key=value ...]")
+
+_CLIPS = ("0.2", "0.4", "0.8", "inf")
+# preset -> [(label, overrides)]: each variant is one program; labels name the curves and table rows.
+ABLATIONS: dict[str, list[tuple[str, list[str]]]] = {
+    "first_clip": [(f"eps1={e}", ["eps2=inf", f"eps1={e}"]) for e in _CLIPS],
+    "second_clip": [(f"eps2={e}", ["eps1=inf", f"eps2={e}"]) for e in _CLIPS],
+    "eps_b": [(f"eps_b={e}", [f"eps_b={e}"]) for e in ("0", "0.2", "0.4", "0.45", "0.5")],
+    "alpha": [("alpha_IS=0", ["is_penalty=false"]), ("alpha_IS adaptive", ["is_penalty=true"])],
+}
+OWN_KEYS = ("envs", "algos", "ablation", "env", "algo")  # read here; every other key goes to experiments.run
+
+
+@dataclasses.dataclass
+class Program:
+    env: str
+    label: str
+    algo: str
+    overrides: list[str]
+    cfg: object
+    hp: object
+    run_opts: dict
+    flat: dict
+
+    @property
+    def name(self) -> str:  # its run directory's prefix
+        base = f"{self.env}_{self.algo}"
+        return base if self.label == self.algo else f"{base}_{re.sub(r'[^A-Za-z0-9._-]+', '-', self.label)}"
+
+
+@dataclasses.dataclass
+class Plan:
+    programs: list[Program]
+    envs: list[str]
+    labels: list[str]
+    ablation: str | None
+    reference: str | None  # the t-tests compare it against every other label
+    title: str
+
+
+def _names(key: str, value, valid) -> list[str]:
+    values = value if isinstance(value, list) else [value]
+    if not values:
+        fail(f"{key}=[] is empty; choose from: {', '.join(valid)}")
+    for v in values:
+        if not isinstance(v, str) or v not in valid:
+            where = f"{key}={v!r}" if not isinstance(value, list) else f"{key} contains {v!r}, which"
+            fail(f"{where} is not valid; choose one of: {', '.join(valid)}")
+    return list(dict.fromkeys(values))
+
+
+def _one_of(own: dict, single: str, plural: str, valid) -> list[str] | None:
+    """The names given as ``single=x`` or ``plural=[x,y]`` (None if neither), checked against ``valid``."""
+    if single in own and plural in own:
+        fail(f"give {single}= or {plural}=, not both")
+    key = plural if plural in own else single
+    return _names(key, own[key], valid) if key in own else None
+
+
+def plan(argv: list[str]) -> Plan:
+    """Parse the command line and resolve every program's config (one-line error, exit 2, on the first
+    bad one). Compiles nothing and writes nothing."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+    from omegaconf import OmegaConf
+
+    try:
+        parsed = OverridesParser.create().parse_overrides(argv)
+    except Exception as e:  # Hydra's grammar errors are multi-line
+        fail(f"cannot parse overrides {' '.join(argv)!r}: {str(e).splitlines()[0]}")
+    own, rest = {}, []
+    for o in parsed:
+        key = o.key_or_group
+        if key in OWN_KEYS and not (o.package or o.is_add() or o.is_delete()):
+            if key in own:
+                fail(f"{key}= is given twice")
+            if o.is_sweep_override():
+                fail(f"{o.input_line!r} is a sweep; give a list instead, e.g. {key}=[a,b]")
+            own[key] = o.value()
+        else:
+            rest.append(o)
+    envs = _one_of(own, "env", "envs", sorted(BRAX_ENVS)) or [OmegaConf.load(CONF_DIR / "config.yaml").env]
+
+    ablation = own.get("ablation")
+    if ablation is None:
+        algos = _one_of(own, "algo", "algos", ALGOS) or list(ALGOS)
+        variants = [(a, a, []) for a in algos]  # (label, algo, overrides)
+        reference = "gedisc" if "gedisc" in algos else None
+        title = f"{' vs '.join(algos)} on {', '.join(envs)}"
+    else:
+        if not isinstance(ablation, str) or ablation not in ABLATIONS:
+            fail(f"ablation={ablation!r} is not valid; choose one of: {', '.join(ABLATIONS)}")
+        if "algos" in own:
+            fail(f"ablation={ablation} varies one algorithm; give algo=NAME, not algos=")
+        if isinstance(own.get("algo"), list):
+            fail(f"ablation={ablation} varies one algorithm; give algo=NAME, not a list")
+        (algo,) = _names("algo", own.get("algo", "gedisc"), ALGOS)
+        varied = {item.split("=", 1)[0] for _, overrides in ABLATIONS[ablation] for item in overrides}
+        for o in rest:
+            if o.key_or_group in varied:
+                fail(f"ablation={ablation} sets {o.key_or_group}; drop {o.input_line}")
+        variants = [(label, algo, list(overrides)) for label, overrides in ABLATIONS[ablation]]
+        reference = None
+        title = f"ablation {ablation} ({algo}) on {', '.join(envs)}"
+
+    common = [o.input_line for o in rest]
+    programs = []
+    for env in envs:
+        for label, algo, extra in variants:
+            overrides = common + [f"env={env}", f"algo={algo}"] + extra
+            cfg, hp, run_opts, flat = resolve(overrides)
+            programs.append(Program(env, label, algo, overrides, cfg, hp, run_opts, flat))
+    if ablation is not None:  # the variant that is the algorithm's default config, if one is, is the reference
+        _, _, _, base = resolve(common + [f"env={envs[0]}", f"algo={variants[0][1]}"])
+        reference = next((p.label for p in programs if p.env == envs[0] and p.flat == base), None)
+    return Plan(programs, envs, [v[0] for v in variants], ablation, reference, title)
+
+
+def main(argv: list[str] | None = None) -> dict:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if any(a in ("-h", "--help") for a in argv):
+        print(__doc__ + "\n" + USAGE)
+        raise SystemExit(0)
+    p = plan(argv)
+
+    from gedisc_jax.report import MANIFEST, load_runs, write_report
+    from gedisc_jax.results import new_run_dir
+
+    out = p.programs[0].run_opts["out"]
+    try:
+        cmp_dir = new_run_dir(out, "compare")
+    except OSError as e:
+        fail(f"cannot create a comparison directory under out={out!r}: {e.strerror or e}")
+    manifest = {
+        "command": ["python", "-m", "experiments.compare", *argv],
+        "title": p.title, "envs": p.envs, "labels": p.labels, "ablation": p.ablation,
+        "row_name": "algorithm" if p.ablation is None else "variant", "reference": p.reference,
+        "seeds": p.programs[0].run_opts["seeds"],
+        "programs": [{"env": q.env, "label": q.label, "algo": q.algo, "overrides": q.overrides} for q in p.programs],
+        "runs": [],  # appended as each program finishes: what experiments.plot reads
+    }
+
+    def save_manifest():
+        (cmp_dir / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+
+    save_manifest()
+    n = len(p.programs)
+    print(f"{p.title}: {n} programs × {manifest['seeds']} seeds → {cmp_dir}", flush=True)
+    summaries = []
+    for i, q in enumerate(p.programs, 1):
+        print(f"\n[{i}/{n}] {q.label} on {q.env}", flush=True)
+        summary = train_and_write(q.cfg, q.hp, {**q.run_opts, "out": str(cmp_dir)}, q.flat, name=q.name,
+                                  label=q.label)
+        summaries.append(summary)
+        manifest["runs"].append({"env": q.env, "label": q.label, "algo": q.algo,
+                                 "dir": Path(summary["run_dir"]).name,
+                                 "wall_s": summary["wall_s"], "compile_s": summary["compile_s"]})
+        save_manifest()
+        print(f"[{i}/{n}] {q.label} on {q.env}: wall {summary['wall_s']:.1f} s "
+              f"(compile {summary['compile_s']:.1f} s)", flush=True)
+
+    runs, info = load_runs([cmp_dir])
+    markdown = write_report(cmp_dir, runs, **info)
+    print()
+    print(markdown)
+    print("wall time per program (compile included):")
+    for r in manifest["runs"]:
+        print(f"  {r['env']:<24} {r['label']:<20} {r['wall_s']:8.1f} s (compile {r['compile_s']:.1f} s)")
+    print(f"  {'total':<45} {sum(r['wall_s'] for r in manifest['runs']):8.1f} s")
+    print(f"comparison directory: {cmp_dir}")
+    return {"dir": str(cmp_dir), "summaries": summaries, "markdown": markdown}
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,55 @@
+"""Regenerate a comparison's figures and tables from saved run directories, without training.
+
+    python -m experiments.plot runs/compare_20250101-120000
+    python -m experiments.plot runs/humanoid_gedisc_20250101-120000 runs/humanoid_ppo_20250101-130000
+    python -m experiments.plot RUN_DIR [RUN_DIR ...] --out report/
+
+Each RUN_DIR is a comparison directory (experiments.compare) or a run directory (experiments.run); the
+files read are config.yaml, eval.csv, metrics.csv and summary.json. curves.png, reuse.png, results.csv and
+results.md (the same functions as experiments.compare: gedisc_jax.report) go into the comparison
+directory when there is exactly one, else into --out, else into a new report_<timestamp>/ beside the first run directory (inside it if it is a folder of runs).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from experiments.run import fail
+
+
+def main(argv: list[str] | None = None) -> str:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = argparse.ArgumentParser(prog="python -m experiments.plot", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
+    parser.add_argument("--out", default=None, help="folder for the figures and tables")
+    args = parser.parse_args(argv)
+
+    from gedisc_jax.report import MANIFEST, ReportError, load_runs, write_report
+    from gedisc_jax.results import new_run_dir
+
+    try:
+        runs, info = load_runs(args.run_dirs)
+    except (ReportError, OSError, ValueError) as e:
+        fail(str(e).splitlines()[0] if str(e) else repr(e))
+    first = Path(args.run_dirs[0])
+    try:
+        if args.out is not None:
+            out = Path(args.out)
+            out.mkdir(parents=True, exist_ok=True)
+        elif len(args.run_dirs) == 1 and (first / MANIFEST).is_file():
+            out = first
+        else:  # next to the run directories given, or inside the one folder of runs given
+            base = first if len(args.run_dirs) == 1 and not (first / "config.yaml").is_file() else first.parent
+            out = new_run_dir(base.resolve(), "report")
+    except OSError as e:
+        fail(f"cannot write the report: {e.strerror or e}")
+    markdown = write_report(out, runs, **info)
+    print(markdown)
+    print(f"report directory: {out}")
+    return markdown
+
+
+if __name__ == "__main__":
+    main()

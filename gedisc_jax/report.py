@@ -1,0 +1,331 @@
+"""Comparison figures and tables from saved run directories (no training, no JAX).
+
+One implementation for ``experiments.compare`` (right after training) and ``experiments.plot`` (later,
+from the same files): both call ``load_runs`` on directories and ``write_report`` on what it returns.
+
+    runs, info = load_runs(["runs/compare_20250101-120000"])
+    markdown = write_report("runs/compare_20250101-120000", runs, **info)
+
+writes ``curves.png`` (eval return, mean ± std over seeds, one panel per env, as the paper's Fig 4),
+``reuse.png`` (reused batches n_act per iteration, mean over seeds, for runs that filter batches for
+reuse: GeDISC, DISC; as Fig 2), ``results.csv`` and ``results.md``.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import json
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .stats import bootstrap_ci, final_return, mean_return, welch_t_test
+
+MANIFEST = "comparison.json"  # written by experiments.compare into the comparison directory
+FINAL_LAST = 5  # final return = mean of this many last evaluations per seed
+N_BOOT, CI = 10_000, 0.95
+
+RESULT_COLUMNS = [
+    "env", "label", "algo", "seeds", "evals", "env_steps",
+    "final_mean", "final_std", "final_ci_low", "final_ci_high",
+    "mean_mean", "mean_std", "mean_ci_low", "mean_ci_high",
+    "vs", "final_t", "final_dof", "final_p", "mean_t", "mean_dof", "mean_p",
+    "wall_s", "compile_s", "run_dir",
+]
+
+
+class ReportError(ValueError):
+    """A path that is not a run or comparison directory (one-line message)."""
+
+
+@dataclasses.dataclass
+class RunData:
+    """What a run directory holds, as arrays."""
+
+    dir: Path
+    env: str
+    algo: str
+    label: str
+    config: dict
+    eval_steps: np.ndarray  # [n]
+    eval_returns: np.ndarray  # [seeds, n]
+    metric_steps: np.ndarray | None  # [iterations]
+    n_act: np.ndarray | None  # [seeds, iterations]
+    summary: dict | None
+
+    @property
+    def seeds(self) -> int:
+        return self.eval_returns.shape[0]
+
+    @property
+    def reuses_data(self) -> bool:
+        """Decides per iteration how many old batches to reuse (GeDISC, DISC: M > 1 and a batch filter),
+        so n_act is worth a figure; PPO (M = 1) and GePPO (always its M batches) are left out."""
+        return (self.n_act is not None and int(self.config.get("num_batches", 1)) > 1
+                and str(self.config.get("batch_filter", "none")) != "none")
+
+
+# --- loading -------------------------------------------------------------------------------------
+
+def _read_csv(path: Path) -> tuple[list[str], list[list[str]]]:
+    with open(path, newline="") as f:
+        rows = list(csv.reader(f))
+    if not rows:
+        return [], []
+    return rows[0], rows[1:]
+
+
+def _pivot(seed_col, step_col, value_col) -> tuple[np.ndarray, np.ndarray]:
+    """(steps [n], values [seeds, n]) from long-format columns; keeps steps every seed has."""
+    seeds = sorted(set(seed_col))
+    by_seed = {s: {} for s in seeds}
+    for s, t, v in zip(seed_col, step_col, value_col):
+        by_seed[s][t] = v
+    steps = sorted(set.intersection(*(set(d) for d in by_seed.values()))) if seeds else []
+    values = np.array([[by_seed[s][t] for t in steps] for s in seeds], dtype=np.float64)
+    return np.array(steps, dtype=np.int64), values.reshape(len(seeds), len(steps))
+
+
+def load_run(run_dir: str | os.PathLike, label: str | None = None) -> RunData:
+    """Read config.yaml, eval.csv, metrics.csv (n_act only) and summary.json of a run directory."""
+    from omegaconf import OmegaConf
+
+    d = Path(run_dir)
+    if not (d / "config.yaml").is_file() or not (d / "eval.csv").is_file():
+        raise ReportError(f"{d} is not a run directory (no config.yaml and eval.csv in it)")
+    config = OmegaConf.to_container(OmegaConf.load(d / "config.yaml"), resolve=True)
+    header, rows = _read_csv(d / "eval.csv")
+    if header[:3] != ["seed", "env_steps", "return"]:
+        raise ReportError(f"{d / 'eval.csv'} does not start with the columns seed, env_steps, return")
+    if not rows:
+        raise ReportError(f"{d / 'eval.csv'} has no evaluations yet")
+    eval_steps, eval_returns = _pivot([int(r[0]) for r in rows], [int(r[1]) for r in rows],
+                                      [float(r[2]) for r in rows])
+    metric_steps = n_act = None
+    if (d / "metrics.csv").is_file():
+        header, rows = _read_csv(d / "metrics.csv")
+        if "n_act" in header and rows:
+            i_seed, i_step, i_n = header.index("seed"), header.index("env_steps"), header.index("n_act")
+            metric_steps, n_act = _pivot([int(r[i_seed]) for r in rows], [int(r[i_step]) for r in rows],
+                                         [float(r[i_n]) for r in rows])
+    summary = json.loads((d / "summary.json").read_text()) if (d / "summary.json").is_file() else None
+    algo = str(config.get("algo", "?"))
+    label = label or (summary or {}).get("label") or algo
+    return RunData(dir=d, env=str(config.get("env", "?")), algo=algo, label=str(label), config=config,
+                   eval_steps=eval_steps, eval_returns=eval_returns, metric_steps=metric_steps, n_act=n_act,
+                   summary=summary)
+
+
+def _is_run_dir(d: Path) -> bool:
+    return (d / "config.yaml").is_file() and (d / "eval.csv").is_file()
+
+
+def load_runs(paths) -> tuple[list[RunData], dict]:
+    """Runs of comparison directories (in their manifest's order) and of individual run directories.
+
+    Returns (runs, info) where info = {reference, row_name, title} for ``write_report``: the reference
+    of the t-tests is the comparison's (gedisc, or the ablation's default variant); for individual run
+    directories it is gedisc when one of them is."""
+    paths = [Path(p) for p in paths]
+    runs: list[RunData] = []
+    manifests = []
+    for p in paths:
+        if not p.is_dir():
+            raise ReportError(f"{p} is not a directory")
+        if _is_run_dir(p):
+            runs.append(load_run(p))
+        elif (p / MANIFEST).is_file():
+            m = json.loads((p / MANIFEST).read_text())
+            manifests.append(m)
+            done = [r for r in m.get("runs", []) if r.get("dir") and _is_run_dir(p / r["dir"])]
+            if not done:
+                raise ReportError(f"{p} is a comparison directory with no finished run in it yet")
+            runs.extend(load_run(p / r["dir"], label=r.get("label")) for r in done)
+        else:
+            subs = sorted(s for s in p.iterdir() if s.is_dir() and _is_run_dir(s))
+            if not subs:
+                raise ReportError(f"{p} is neither a run directory nor a directory of runs "
+                                  f"(no config.yaml + eval.csv in it or in its sub-directories)")
+            runs.extend(load_run(s) for s in subs)
+    # Two runs of one env with the same label (e.g. two gedisc run directories): tell them apart.
+    seen: dict = {}
+    for r in runs:
+        seen.setdefault((r.env, r.label), []).append(r)
+    for group in seen.values():
+        if len(group) > 1:
+            for r in group:
+                r.label = f"{r.label} ({r.dir.name})"
+    labels = {r.label for r in runs}
+    if len(paths) == 1 and len(manifests) == 1:  # one comparison directory: its own reference and names
+        m = manifests[0]
+        reference = m.get("reference") if m.get("reference") in labels else None
+        info = {"reference": reference, "row_name": m.get("row_name", "algorithm"), "title": m.get("title")}
+    else:
+        info = {"reference": "gedisc" if "gedisc" in labels else None, "row_name": "algorithm", "title": None}
+    return runs, info
+
+
+# --- tables --------------------------------------------------------------------------------------
+
+def _ordered(values):
+    return list(dict.fromkeys(values))
+
+
+def result_rows(runs: list[RunData], reference: str | None = "gedisc") -> list[dict]:
+    """One row per (env, label): final and whole-training mean eval return over seeds (mean, std,
+    95% bootstrap CI of the mean) and Welch t-tests of ``reference`` against the row, on both."""
+    rows = []
+    for env in _ordered(r.env for r in runs):
+        in_env = [r for r in runs if r.env == env]
+        ref = next((r for r in in_env if r.label == reference), None)
+        for r in in_env:
+            per_seed = {"final": final_return(r.eval_returns, FINAL_LAST), "mean": mean_return(r.eval_returns)}
+            row = {"env": env, "label": r.label, "algo": r.algo, "seeds": r.seeds,
+                   "evals": r.eval_returns.shape[1], "env_steps": int(r.eval_steps[-1])}
+            for name, v in per_seed.items():
+                low, high = bootstrap_ci(v, n_boot=N_BOOT, ci=CI, seed=0)
+                row.update({f"{name}_mean": float(v.mean()), f"{name}_std": float(v.std()),
+                            f"{name}_ci_low": low, f"{name}_ci_high": high})
+            if ref is not None and r is not ref:
+                row["vs"] = ref.label
+                for name, fn in (("final", final_return), ("mean", mean_return)):
+                    args = (FINAL_LAST,) if fn is final_return else ()
+                    t, dof, p = welch_t_test(fn(ref.eval_returns, *args), fn(r.eval_returns, *args))
+                    row.update({f"{name}_t": t, f"{name}_dof": dof, f"{name}_p": p})
+            s = r.summary or {}
+            row.update({"wall_s": s.get("wall_s"), "compile_s": s.get("compile_s"), "run_dir": str(r.dir)})
+            rows.append({k: row.get(k) for k in RESULT_COLUMNS})
+    return rows
+
+
+def write_results_csv(path: str | os.PathLike, rows: list[dict]) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=RESULT_COLUMNS)
+        w.writeheader()
+        for row in rows:
+            w.writerow({k: ("" if v is None else (f"{v:.6g}" if isinstance(v, float) else v))
+                        for k, v in row.items()})
+
+
+def _num(x, fmt=".1f") -> str:
+    return "n/a" if x is None or (isinstance(x, float) and math.isnan(x)) else format(x, fmt)
+
+
+def results_markdown(rows: list[dict], reference: str | None = "gedisc", row_name: str = "algorithm",
+                     title: str | None = None) -> str:
+    """results.md: the table of ``result_rows`` with a line saying what every number is."""
+    envs = _ordered(r["env"] for r in rows)
+    seeds = sorted({r["seeds"] for r in rows})
+    title = title or f"Comparison on {', '.join(envs)}"
+    lines = [f"# {title}", "",
+             f"Eval return over {'/'.join(map(str, seeds))} seeds: **final** = mean of the last {FINAL_LAST} "
+             f"evaluations of each seed, **mean** = mean of all evaluations of each seed (whole training); "
+             f"mean ± std (ddof 0) over seeds, and the {CI:.0%} percentile-bootstrap CI of the mean "
+             f"({N_BOOT:,} resamples of the seeds)."]
+    has_t = reference is not None and any(r["vs"] for r in rows)
+    if has_t:
+        lines[-1] += (f" Welch t-test of {reference} against each row: t (two-sided p), "
+                      f"t > 0 when {reference} is higher.")
+    lines.append("")
+    header = ["env", row_name, "seeds", "env steps", "final return", f"final {CI:.0%} CI", "mean return",
+              f"mean {CI:.0%} CI"]
+    if has_t:
+        header += [f"final: t (p) vs {reference}", f"mean: t (p) vs {reference}"]
+    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for r in rows:
+        cells = [r["env"], r["label"], str(r["seeds"]), f"{r['env_steps']:,}"]
+        for name in ("final", "mean"):
+            cells += [f"{_num(r[f'{name}_mean'])} ± {_num(r[f'{name}_std'])}",
+                      f"[{_num(r[f'{name}_ci_low'])}, {_num(r[f'{name}_ci_high'])}]"]
+        if has_t:
+            for name in ("final", "mean"):
+                cells.append("—" if not r["vs"] else f"{_num(r[f'{name}_t'], '.2f')} ({_num(r[f'{name}_p'], '.3g')})")
+        lines.append("| " + " | ".join(c.replace("|", "\\|") for c in cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+# --- figures -------------------------------------------------------------------------------------
+
+def _grid(n: int):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ncols = min(3, n)
+    nrows = -(-n // ncols)
+    fig, axes = plt.subplots(nrows, ncols, figsize=(5.2 * ncols, 3.8 * nrows), squeeze=False)
+    for ax in axes.flat[n:]:
+        ax.set_visible(False)
+    return plt, fig, list(axes.flat[:n])
+
+
+def _colors(runs: list[RunData]) -> dict:
+    import matplotlib
+
+    cmap = matplotlib.colormaps["tab10"]
+    return {label: cmap(i % 10) for i, label in enumerate(_ordered(r.label for r in runs))}
+
+
+def plot_curves(path: str | os.PathLike, runs: list[RunData]) -> None:
+    """Fig 4 style: one panel per env, one line per algorithm (or variant), mean ± std over seeds."""
+    envs = _ordered(r.env for r in runs)
+    colors = _colors(runs)
+    plt, fig, axes = _grid(len(envs))
+    for ax, env in zip(axes, envs):
+        for r in (r for r in runs if r.env == env):
+            mean, std = r.eval_returns.mean(axis=0), r.eval_returns.std(axis=0)
+            ax.plot(r.eval_steps, mean, color=colors[r.label], label=f"{r.label} ({r.seeds} seeds)")
+            ax.fill_between(r.eval_steps, mean - std, mean + std, color=colors[r.label], alpha=0.2, linewidth=0)
+        ax.set_title(env)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("eval return (5 episodes, deterministic)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small")
+    fig.suptitle("eval return, mean ± std over seeds")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_reuse(path: str | os.PathLike, runs: list[RunData]) -> bool:
+    """Fig 2 style: reused batches n_act per iteration, mean over seeds, for every run that reuses data
+    (``RunData.reuses_data``); one panel per env. Returns False (and writes nothing) if there is none."""
+    reuse = [r for r in runs if r.reuses_data]
+    if not reuse:
+        return False
+    envs = _ordered(r.env for r in reuse)
+    colors = _colors(runs)
+    plt, fig, axes = _grid(len(envs))
+    for ax, env in zip(axes, envs):
+        for r in (r for r in reuse if r.env == env):
+            ax.plot(r.metric_steps, r.n_act.mean(axis=0), color=colors[r.label],
+                    label=f"{r.label} (M = {r.config.get('num_batches')})")
+        ax.set_title(env)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel("reused batches n_act")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small")
+    fig.suptitle("batches reused per iteration, mean over seeds")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
+def write_report(out_dir: str | os.PathLike, runs: list[RunData], reference: str | None = "gedisc",
+                 row_name: str = "algorithm", title: str | None = None) -> str:
+    """Write curves.png, reuse.png (if any run reuses data), results.csv and results.md into
+    ``out_dir``; return results.md's text."""
+    out = Path(out_dir)
+    if not runs:
+        raise ReportError("no runs to report on")
+    plot_curves(out / "curves.png", runs)
+    plot_reuse(out / "reuse.png", runs)
+    rows = result_rows(runs, reference)
+    write_results_csv(out / "results.csv", rows)
+    markdown = results_markdown(rows, reference, row_name, title)
+    (out / "results.md").write_text(markdown)
+    return markdown
