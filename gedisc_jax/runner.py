@@ -2,6 +2,7 @@
 reporting progress and streaming logs between chunks (the only host round-trips)."""
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import time
 from typing import Callable
@@ -78,14 +79,16 @@ class CompiledRun:
         t0 = time.perf_counter()
         init = jax.jit(jax.vmap(trainer.init, in_axes=(0, None)), in_shardings=(sharding, replicated),
                        out_shardings=sharding)
-        self.init = init.lower(self.keys, hp_shape).compile()
         state_shape = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding),
                                              jax.eval_shape(init, self.keys, hp_shape))
         evaluate = jax.jit(jax.vmap(trainer.evaluate), in_shardings=sharding, out_shardings=sharding)
-        self.evaluate = evaluate.lower(state_shape).compile()
         chunk = jax.jit(jax.vmap(lambda s, h: trainer.run_chunk(s, h, self.blocks), in_axes=(0, None)),
                         in_shardings=(sharding, replicated), out_shardings=sharding, donate_argnums=0)
-        self.chunk = chunk.lower(state_shape, hp_shape).compile()
+        lowered = [init.lower(self.keys, hp_shape), evaluate.lower(state_shape), chunk.lower(state_shape, hp_shape)]
+        # XLA compiles outside the GIL: the three programs (each with its own copy of the physics
+        # step) compile in parallel, so compile time is the longest of them, not their sum.
+        with concurrent.futures.ThreadPoolExecutor(len(lowered)) as pool:
+            self.init, self.evaluate, self.chunk = pool.map(lambda lo: lo.compile(), lowered)
         self.compile_s = time.perf_counter() - t0
 
     def put_hyperparams(self, hp: Hyperparams) -> Hyperparams:
