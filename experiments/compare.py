@@ -26,7 +26,7 @@ from pathlib import Path
 
 from experiments.run import fail, resolve, train_and_write
 from gedisc_jax.config import ALGOS, CONF_DIR
-from gedisc_jax.envs import BRAX_ENVS
+from gedisc_jax.envs import ENV_NAMES
 
 USAGE = ("usage: python -m experiments.compare [envs=[a,b]] [algos=[gedisc,ppo] | ablation=NAME] "
          "[key=value ...]")
@@ -109,7 +109,7 @@ def plan(argv: list[str]) -> Plan:
             own[key] = o.value()
         else:
             rest.append(o)
-    envs = _one_of(own, "env", "envs", sorted(BRAX_ENVS)) or [OmegaConf.load(CONF_DIR / "config.yaml").env]
+    envs = _one_of(own, "env", "envs", list(ENV_NAMES)) or [OmegaConf.load(CONF_DIR / "config.yaml").env]
 
     ablation = own.get("ablation")
     if ablation is None:

@@ -13,7 +13,7 @@ from typing import Any, Mapping
 import jax.numpy as jnp
 from flax import struct
 
-from .envs import BRAX_ENVS
+from .envs import ENV_NAMES, GYMNAX_ENVS
 
 ALGOS = ("gedisc", "ppo", "disc", "geppo")
 TRUNCATION_MODES = ("bootstrap", "terminal")
@@ -73,7 +73,7 @@ class TrainConfig:
     total_steps: int = 1_000_000
     eval_every: int = 4096
     eval_episodes: int = 5
-    episode_length: int = 1000
+    episode_length: int | None = None  # None: the env's own limit (MuJoCo 1000, CartPole 500, ...)
     truncation: str = "bootstrap"  # 'bootstrap': V(true final obs) at a time limit; 'terminal': the authors' code
     alpha_rule: str = "code"  # 'code': ×2/÷2 at 1.5·J_targ, clip [2^-10, 64]; 'paper': eq. (7)
     center: str = "behaviour"  # inner-clip centre ρ_k = π_k/μ ('behaviour') or 1 ('one', PPO)
@@ -135,11 +135,16 @@ def _number(name, value, low, high, low_open=False, high_open=False):
 
 def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
     """Raise ConfigError (one line) on the first bad value. Runs before anything compiles."""
-    _choice("env", cfg.env, sorted(BRAX_ENVS))
+    _choice("env", cfg.env, ENV_NAMES)
     _choice("algo", cfg.algo, ALGOS)
     for name in ("num_envs", "batch_size", "num_batches", "epochs", "minibatches", "total_steps",
-                 "eval_every", "eval_episodes", "episode_length"):
+                 "eval_every", "eval_episodes"):
         _positive_int(name, getattr(cfg, name))
+    if cfg.episode_length is not None:
+        _positive_int("episode_length", cfg.episode_length)
+    if cfg.algo == "disc" and cfg.env in GYMNAX_ENVS:
+        raise ConfigError(f"algo=disc needs a factorised (per-dimension) policy and cannot run on the discrete "
+                          f"env={cfg.env!r}; choose gedisc, ppo or geppo, or a continuous env")
     if cfg.batch_size % cfg.num_envs:
         raise ConfigError(f"batch_size={cfg.batch_size} is not divisible by num_envs={cfg.num_envs}; "
                           f"choose num_envs among the divisors of {cfg.batch_size}")

@@ -7,6 +7,7 @@ termination/truncation flags, so this adapter does the auto-reset itself.
 from __future__ import annotations
 
 import functools
+import math
 from typing import Any
 
 import jax
@@ -83,13 +84,15 @@ class BraxEnv:
 
     def __init__(self, name: str, episode_length: int = 1000):
         if name not in BRAX_ENVS:
-            raise ValueError(f"unknown env {name!r}; valid: {', '.join(sorted(BRAX_ENVS))}")
+            raise ValueError(f"unknown env {name!r}; valid: {', '.join(sorted(BRAX_ENVS) + sorted(GYMNAX_ENVS))}")
         self.name = name
         self.episode_length = episode_length
         self.backend = BRAX_ENVS[name]
         self._env = _load_brax(name)
         self.obs_size = int(self._env.observation_size)
+        self.obs_shape = (self.obs_size,)
         self.action_size = int(self._env.action_size)
+        self.discrete = False
 
     def _reset_many(self, key: jax.Array, num_envs: int):
         return jax.vmap(self._env.reset)(jax.random.split(key, num_envs))
@@ -132,5 +135,81 @@ class BraxEnv:
         return new_state, result
 
 
-def make_env(name: str, episode_length: int = 1000) -> BraxEnv:
-    return BraxEnv(name, episode_length)
+# env name -> (gymnax id, default episode limit). JAX-native discrete tasks.
+GYMNAX_ENVS = {
+    "cartpole": ("CartPole-v1", 500),
+    "acrobot": ("Acrobot-v1", 500),
+    "breakout_minatar": ("Breakout-MinAtar", 1000),
+    "spaceinvaders_minatar": ("SpaceInvaders-MinAtar", 1000),
+    "asterix_minatar": ("Asterix-MinAtar", 1000),
+    "freeway_minatar": ("Freeway-MinAtar", 2500),
+}
+ENV_NAMES = tuple(sorted(BRAX_ENVS)) + tuple(sorted(GYMNAX_ENVS))
+
+
+class GymnaxPhysics(struct.PyTreeNode):
+    state: Any  # the gymnax env state
+    obs: jax.Array  # float32 observation
+    key: jax.Array  # per-env key for stochastic transitions
+
+
+class GymnaxEnv:
+    """A gymnax task with the same pure interface as ``BraxEnv`` (discrete actions).
+
+    gymnax's own ``step`` resets at every step and folds its time limit in; here ``step_env`` is
+    called directly, the episode limit is this adapter's, and resets come from the per-rollout pool."""
+
+    def __init__(self, name: str, episode_length: int | None = None):
+        if name not in GYMNAX_ENVS:
+            raise ValueError(f"unknown env {name!r}; valid: {', '.join(ENV_NAMES)}")
+        import gymnax
+
+        gym_id, default_len = GYMNAX_ENVS[name]
+        self.name = name
+        self.episode_length = episode_length or default_len
+        self._env, params = gymnax.make(gym_id)
+        # the adapter enforces the time limit; gymnax's own limit must never fire first
+        self._params = params.replace(max_steps_in_episode=self.episode_length + 1)
+        obs_shape = self._env.observation_space(self._params).shape
+        self.obs_shape = tuple(int(d) for d in obs_shape)
+        self.obs_size = int(math.prod(self.obs_shape))
+        self.action_size = int(self._env.action_space(self._params).n)
+        self.discrete = True
+
+    def _reset_many(self, key, num_envs):
+        k_reset, k_next = jax.random.split(key)
+        obs, st = jax.vmap(self._env.reset_env, in_axes=(0, None))(jax.random.split(k_reset, num_envs), self._params)
+        return GymnaxPhysics(st, obs.astype(jnp.float32), jax.random.split(k_next, num_envs))
+
+    def reset(self, key: jax.Array, num_envs: int) -> EnvState:
+        k1, k2 = jax.random.split(key)
+        return EnvState(self._reset_many(k1, num_envs), self._reset_many(k2, num_envs),
+                        jnp.zeros((num_envs,), jnp.int32), jnp.zeros((num_envs,), jnp.float32))
+
+    def refresh_reset_pool(self, state: EnvState, key: jax.Array) -> EnvState:
+        return state.replace(reset_pool=self._reset_many(key, state.step_count.shape[0]))
+
+    def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult]:
+        phys = state.physics
+        keys = jax.vmap(jax.random.split)(phys.key)
+        obs, st, reward, terminated, _ = jax.vmap(self._env.step_env, in_axes=(0, 0, 0, None))(
+            keys[:, 0], phys.state, action.astype(jnp.int32), self._params)
+        obs = obs.astype(jnp.float32)
+        reward = reward.astype(jnp.float32)
+        step_count = state.step_count + 1
+        episode_return = state.episode_return + reward
+        termination = terminated.astype(bool)
+        truncation = (step_count >= self.episode_length) & ~termination
+        done = termination | truncation
+        physics = _select(done, state.reset_pool, GymnaxPhysics(st, obs, keys[:, 1]))
+        result = StepResult(obs=physics.obs, final_obs=obs, reward=reward, termination=termination,
+                            truncation=truncation, finished_return=jnp.where(done, episode_return, 0.0))
+        return state.replace(physics=physics, step_count=jnp.where(done, 0, step_count),
+                             episode_return=jnp.where(done, 0.0, episode_return)), result
+
+
+def make_env(name: str, episode_length: int | None = None):
+    """The adapter for ``name``: Brax/MJX (continuous) or gymnax (discrete)."""
+    if name in GYMNAX_ENVS:
+        return GymnaxEnv(name, episode_length)
+    return BraxEnv(name, episode_length or 1000)

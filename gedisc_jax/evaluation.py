@@ -21,8 +21,8 @@ def evaluate(env: BraxEnv, networks: Networks, params, obs_rms: RunningMeanStd, 
 
     def body(carry):
         t, state, returns, alive = carry
-        mean, _ = networks.policy(params, normalize_obs(obs_rms, state.obs))
-        state, res = env.step(state, mean)
+        action = networks.mode(networks.policy(params, normalize_obs(obs_rms, state.obs)))
+        state, res = env.step(state, action)
         returns = returns + jnp.where(alive, res.reward, 0.0)
         alive = alive & ~(res.termination | res.truncation)
         return t + 1, state, returns, alive

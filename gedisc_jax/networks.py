@@ -40,6 +40,17 @@ class GaussianActor(nn.Module):
         return mean, jnp.broadcast_to(log_std, mean.shape)
 
 
+class CategoricalActor(nn.Module):
+    """Logits of a categorical policy (discrete actions); output gain 0.01 as for the Gaussian mean."""
+
+    num_actions: int
+    hidden: Sequence[int] = (64, 64)
+
+    @nn.compact
+    def __call__(self, obs):
+        return MLP(self.hidden, self.num_actions, 0.01)(obs)
+
+
 class Critic(nn.Module):
     hidden: Sequence[int] = (64, 64)
 
@@ -60,20 +71,56 @@ def log_prob(mean, log_std, action) -> tuple[jax.Array, jax.Array]:
 
 
 class Networks(struct.PyTreeNode):
-    actor: GaussianActor = struct.field(pytree_node=False)
-    critic: Critic = struct.field(pytree_node=False)
+    """Actor + critic and the policy distribution they define.
 
-    def init(self, key: jax.Array, obs_size: int) -> dict:
+    ``policy(params, obs)`` returns the distribution parameters: ``(mean, log_std)`` for the Gaussian
+    policy, ``logits`` for the categorical one. The rest of the pipeline only uses the methods below,
+    so it never depends on which it is (the buffer stores the parameters as the behaviour distribution)."""
+
+    actor: nn.Module = struct.field(pytree_node=False)
+    critic: Critic = struct.field(pytree_node=False)
+    discrete: bool = struct.field(pytree_node=False, default=False)
+    obs_ndim: int = struct.field(pytree_node=False, default=1)  # >1: image-like obs, flattened for the MLPs
+
+    def _flat(self, obs):
+        return obs if self.obs_ndim == 1 else obs.reshape(obs.shape[:obs.ndim - self.obs_ndim] + (-1,))
+
+    def init(self, key: jax.Array, obs_shape) -> dict:
         ka, kc = jax.random.split(key)
-        dummy = jnp.zeros((1, obs_size), jnp.float32)
+        shape = (obs_shape,) if isinstance(obs_shape, int) else tuple(obs_shape)
+        dummy = self._flat(jnp.zeros((1,) + shape, jnp.float32))
         return {"actor": self.actor.init(ka, dummy), "critic": self.critic.init(kc, dummy)}
 
     def policy(self, params: dict, obs: jax.Array):
-        return self.actor.apply(params["actor"], obs)
+        return self.actor.apply(params["actor"], self._flat(obs))
 
     def value(self, params: dict, obs: jax.Array) -> jax.Array:
-        return self.critic.apply(params["critic"], obs)
+        return self.critic.apply(params["critic"], self._flat(obs))
+
+    def log_prob(self, dist_params, action) -> tuple[jax.Array, jax.Array]:
+        """(joint log-prob, per-dimension log-prob [..., D]); D = 1 for a categorical policy."""
+        if self.discrete:
+            joint = distrax.Categorical(logits=dist_params).log_prob(action)
+            return joint, joint[..., None]
+        return log_prob(*dist_params, action)
+
+    def sample(self, dist_params, key):
+        if self.discrete:
+            return distrax.Categorical(logits=dist_params).sample(seed=key)
+        mean, log_std = dist_params
+        return mean + jnp.exp(log_std) * jax.random.normal(key, mean.shape)
+
+    def mode(self, dist_params):
+        """The deterministic action used in evaluation (mean or most likely action)."""
+        return jnp.argmax(dist_params, axis=-1) if self.discrete else dist_params[0]
+
+    def entropy(self, dist_params):
+        if self.discrete:
+            return distrax.Categorical(logits=dist_params).entropy()
+        return policy_distribution(*dist_params).entropy().sum(-1)
 
 
-def make_networks(action_size: int, hidden: Sequence[int] = (64, 64)) -> Networks:
-    return Networks(GaussianActor(action_size, tuple(hidden)), Critic(tuple(hidden)))
+def make_networks(action_size: int, hidden: Sequence[int] = (64, 64), discrete: bool = False,
+                  obs_ndim: int = 1) -> Networks:
+    actor = CategoricalActor(action_size, tuple(hidden)) if discrete else GaussianActor(action_size, tuple(hidden))
+    return Networks(actor, Critic(tuple(hidden)), discrete, obs_ndim)

@@ -48,8 +48,9 @@ class Normalizer(struct.PyTreeNode):
     running_return: jax.Array  # [E]
 
     @classmethod
-    def create(cls, obs_size: int, num_envs: int) -> "Normalizer":
-        return cls(RunningMeanStd.create((obs_size,)), RunningMeanStd.create(()), jnp.zeros((num_envs,), jnp.float32))
+    def create(cls, obs_shape, num_envs: int) -> "Normalizer":
+        shape = (obs_shape,) if isinstance(obs_shape, int) else tuple(obs_shape)
+        return cls(RunningMeanStd.create(shape), RunningMeanStd.create(()), jnp.zeros((num_envs,), jnp.float32))
 
     def observe(self, next_obs: jax.Array, reward: jax.Array, done: jax.Array, gamma) -> "Normalizer":
         """One env step: update obs stats with the obs the agent sees next, and the return stats."""

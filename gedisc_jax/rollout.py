@@ -6,7 +6,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from .envs import BraxEnv, EnvState
-from .networks import Networks, log_prob
+from .networks import Networks
 from .normalization import Normalizer, normalize_obs
 
 
@@ -21,8 +21,7 @@ class Transition(struct.PyTreeNode):
     truncation: jax.Array
     behaviour_log_prob: jax.Array  # joint log mu(a|s) at collection time
     behaviour_log_prob_per_dim: jax.Array  # [.., D], for DISC's per-dimension ratios
-    behaviour_mean: jax.Array  # behaviour distribution parameters [.., D]
-    behaviour_log_std: jax.Array
+    behaviour_params: object  # the behaviour distribution's parameters: (mean, log_std) or logits
 
 
 class RolloutStats(struct.PyTreeNode):
@@ -43,13 +42,13 @@ def collect_rollout(env: BraxEnv, networks: Networks, params, env_state: EnvStat
     def step(carry, step_key):
         env_state, normalizer = carry
         raw_obs = env_state.obs
-        mean, log_std = networks.policy(params, normalize_obs(normalizer.obs_rms, raw_obs))
-        action = mean + jnp.exp(log_std) * jax.random.normal(step_key, mean.shape)
-        joint, per_dim = log_prob(mean, log_std, action)
+        dist_params = networks.policy(params, normalize_obs(normalizer.obs_rms, raw_obs))
+        action = networks.sample(dist_params, step_key)
+        joint, per_dim = networks.log_prob(dist_params, action)
         env_state, res = env.step(env_state, action)
         normalizer = normalizer.observe(res.obs, res.reward, res.termination | res.truncation, gamma)
         transition = Transition(raw_obs, res.final_obs, action, res.reward, res.termination, res.truncation,
-                                joint, per_dim, mean, log_std)
+                                joint, per_dim, dist_params)
         done = res.termination | res.truncation
         return (env_state, normalizer), (transition, res.finished_return.sum(), done.sum())
 

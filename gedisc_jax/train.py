@@ -19,7 +19,7 @@ from .buffer import ReplayBuffer, add_batch, init_buffer, time_ordered
 from .config import Hyperparams, TrainConfig
 from .envs import BraxEnv, EnvState, make_env
 from .evaluation import evaluate
-from .networks import Networks, log_prob, make_networks
+from .networks import Networks, make_networks
 from .normalization import Normalizer, normalize_obs, scale_reward
 from .rollout import collect_rollout
 from .update import (Samples, adapt_actor_lr, adapt_alpha, age_weights, learning_rate, make_optimizer, run_epochs,
@@ -61,7 +61,8 @@ class Trainer:
     def __init__(self, cfg: TrainConfig, env: BraxEnv | None = None):
         self.cfg = cfg
         self.env = env or make_env(cfg.env, cfg.episode_length)
-        self.networks: Networks = make_networks(self.env.action_size, cfg.hidden)
+        self.networks: Networks = make_networks(self.env.action_size, cfg.hidden, self.env.discrete,
+                                                len(self.env.obs_shape))
 
     # -- initialisation ------------------------------------------------------------------------
     def init(self, key: jax.Array, hp: Hyperparams) -> TrainState:
@@ -69,9 +70,9 @@ class Trainer:
         to initialise the normalisation statistics, then discarded and not counted."""
         cfg = self.cfg
         k_net, k_env, k_warm, key = jax.random.split(key, 4)
-        params = self.networks.init(k_net, self.env.obs_size)
+        params = self.networks.init(k_net, self.env.obs_shape)
         env_state = self.env.reset(k_env, cfg.num_envs)
-        normalizer = Normalizer.create(self.env.obs_size, cfg.num_envs)
+        normalizer = Normalizer.create(self.env.obs_shape, cfg.num_envs)
         env_state, normalizer, warm_batch, _ = collect_rollout(
             self.env, self.networks, params, env_state, normalizer, k_warm, cfg.num_steps, hp.gamma)
         return TrainState(
@@ -100,8 +101,7 @@ class Trainer:
         rewards = scale_reward(normalizer.ret_rms, data.reward)
         values = self.networks.value(params, obs)
         next_values = self.networks.value(params, next_obs)
-        mean, log_std = self.networks.policy(params, obs)
-        logp_k, logp_k_per_dim = log_prob(mean, log_std, data.action)
+        logp_k, logp_k_per_dim = self.networks.log_prob(self.networks.policy(params, obs), data.action)
         if cfg.center == "behaviour":
             log_rho = jnp.where(row_valid, logp_k - data.behaviour_log_prob, 0.0)
             log_rho_per_dim = jnp.where(row_valid[..., None], logp_k_per_dim - data.behaviour_log_prob_per_dim, 0.0)

@@ -7,7 +7,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from .networks import Networks, log_prob, policy_distribution
+from .networks import Networks
 from .objectives import (clipped_policy_loss, clipped_value_loss, disc_policy_loss, is_penalty, masked_mean,
                          normalize_advantages)
 
@@ -120,8 +120,8 @@ def minibatch_loss(params, networks: Networks, mb: Samples, mask, hp, alpha, use
     ``objective``: 'clip' (double clip, eq. 6; PPO and GePPO are its special cases) or 'disc'.
     ``adv_norm``: the weight of the advantage normalisation: 'truncated' c = min(1, ρ_k) (GeDISC,
     DISC), 'untruncated' ρ_k (GePPO in the GeDISC code), 'weighted' ρ_k·w (original GePPO)."""
-    mean, log_std = networks.policy(params, mb.obs)
-    logp, logp_per_dim = log_prob(mean, log_std, mb.action)
+    dist_params = networks.policy(params, mb.obs)
+    logp, logp_per_dim = networks.log_prob(dist_params, mb.action)
     log_ratio = logp - mb.behaviour_log_prob  # log ρ_θ = log π_θ/μ
     ratio = jnp.exp(log_ratio)
     center = jnp.exp(mb.log_rho)
@@ -139,8 +139,7 @@ def minibatch_loss(params, networks: Networks, mb: Samples, mask, hp, alpha, use
     j_is = is_penalty(logp, mb.behaviour_log_prob, on_mask)
     values = networks.value(params, mb.obs)
     value_loss = clipped_value_loss(values, mb.old_value, mb.target, hp.value_clip, mask, weight)
-    entropy = policy_distribution(mean, log_std).entropy().sum(-1)
-    entropy = masked_mean(entropy, mask)
+    entropy = masked_mean(networks.entropy(dist_params), mask)
     loss = policy_loss + hp.vf_coef * value_loss - hp.ent_coef * entropy
     if use_is_penalty:
         loss = loss + alpha * j_is
@@ -201,8 +200,7 @@ def run_epochs(key, params, opt_state, samples: Samples, included, networks: Net
 
 def total_variation(params, networks: Networks, samples: Samples, sample_mask):
     """½ mean(w·|ρ_θ − ρ_k|) over the used buffer samples, after the epochs (GePPO's lr rule)."""
-    mean, log_std = networks.policy(params, samples.obs)
-    logp, _ = log_prob(mean, log_std, samples.action)
+    logp, _ = networks.log_prob(networks.policy(params, samples.obs), samples.action)
     ratio = jnp.exp(logp - samples.behaviour_log_prob)
     weight = 1.0 if samples.weight is None else samples.weight
     return 0.5 * masked_mean(weight * jnp.abs(ratio - jnp.exp(samples.log_rho)), sample_mask)

@@ -462,8 +462,7 @@ def _fake_batch(b):
         truncation=jnp.asarray(np.full((T_BUF, E_BUF), b % 2 == 1)),
         behaviour_log_prob=jnp.asarray(-tag),
         behaviour_log_prob_per_dim=jnp.asarray(-tag[..., None]),
-        behaviour_mean=jnp.asarray(tag[..., None] * 2),
-        behaviour_log_std=jnp.asarray(tag[..., None] * 3),
+        behaviour_params=jnp.asarray(tag[..., None] * 2),  # e.g. logits; any pytree is stored
     )
 
 

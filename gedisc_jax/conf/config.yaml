@@ -20,7 +20,7 @@ minibatches: 32
 total_steps: 1000000
 eval_every: 4096
 eval_episodes: 5
-episode_length: 1000
+episode_length: null   # null: the env's own limit (MuJoCo 1000, CartPole 500)
 truncation: bootstrap   # bootstrap | terminal (the authors' code treats time limits as terminal)
 alpha_rule: code        # code (×2/÷2, clip [2^-10, 64]) | paper (eq. 7)
 hidden: [64, 64]
