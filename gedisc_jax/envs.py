@@ -67,6 +67,21 @@ def _select(mask, on_true, on_false):
     return jax.tree_util.tree_map(pick, on_true, on_false)
 
 
+def _auto_reset(state: EnvState, next_physics, final_obs, reward, termination, episode_length: int):
+    """Shared by every adapter: count the step, flag truncation at the episode limit, restart ended envs
+    from the reset pool, and report the true final observation."""
+    step_count = state.step_count + 1
+    episode_return = state.episode_return + reward
+    truncation = (step_count >= episode_length) & ~termination
+    done = termination | truncation
+    physics = _select(done, state.reset_pool, next_physics)
+    result = StepResult(obs=physics.obs, final_obs=final_obs, reward=reward, termination=termination,
+                        truncation=truncation, finished_return=jnp.where(done, episode_return, 0.0))
+    new_state = state.replace(physics=physics, step_count=jnp.where(done, 0, step_count),
+                              episode_return=jnp.where(done, 0.0, episode_return))
+    return new_state, result
+
+
 @functools.lru_cache(maxsize=None)
 def _load_brax(name: str):
     from brax import envs as brax_envs  # imported lazily: brax's import is slow
@@ -113,26 +128,7 @@ class BraxEnv:
         """Step every env with ``action`` clipped to the action bounds, then auto-reset ended ones."""
         action = jnp.clip(action, ACTION_LOW, ACTION_HIGH)
         nxt = jax.vmap(self._env.step)(state.physics, action)
-        step_count = state.step_count + 1
-        episode_return = state.episode_return + nxt.reward
-        termination = nxt.done > 0.5
-        truncation = (step_count >= self.episode_length) & ~termination
-        done = termination | truncation
-        physics = _select(done, state.reset_pool, nxt)
-        result = StepResult(
-            obs=physics.obs,
-            final_obs=nxt.obs,
-            reward=nxt.reward,
-            termination=termination,
-            truncation=truncation,
-            finished_return=jnp.where(done, episode_return, 0.0),
-        )
-        new_state = state.replace(
-            physics=physics,
-            step_count=jnp.where(done, 0, step_count),
-            episode_return=jnp.where(done, 0.0, episode_return),
-        )
-        return new_state, result
+        return _auto_reset(state, nxt, nxt.obs, nxt.reward, nxt.done > 0.5, self.episode_length)
 
 
 # env name -> (gymnax id, default episode limit). JAX-native discrete tasks.
@@ -195,17 +191,8 @@ class GymnaxEnv:
         obs, st, reward, terminated, _ = jax.vmap(self._env.step_env, in_axes=(0, 0, 0, None))(
             keys[:, 0], phys.state, action.astype(jnp.int32), self._params)
         obs = obs.astype(jnp.float32)
-        reward = reward.astype(jnp.float32)
-        step_count = state.step_count + 1
-        episode_return = state.episode_return + reward
-        termination = terminated.astype(bool)
-        truncation = (step_count >= self.episode_length) & ~termination
-        done = termination | truncation
-        physics = _select(done, state.reset_pool, GymnaxPhysics(st, obs, keys[:, 1]))
-        result = StepResult(obs=physics.obs, final_obs=obs, reward=reward, termination=termination,
-                            truncation=truncation, finished_return=jnp.where(done, episode_return, 0.0))
-        return state.replace(physics=physics, step_count=jnp.where(done, 0, step_count),
-                             episode_return=jnp.where(done, 0.0, episode_return)), result
+        return _auto_reset(state, GymnaxPhysics(st, obs, keys[:, 1]), obs, reward.astype(jnp.float32),
+                           terminated.astype(bool), self.episode_length)
 
 
 def make_env(name: str, episode_length: int | None = None):
