@@ -19,22 +19,27 @@ def _keep_newest(included: jax.Array) -> jax.Array:
     return included.at[-1].set(True)
 
 
-def joint_batch_filter(log_rho: jax.Array, slot_valid: jax.Array, eps_b) -> tuple[jax.Array, jax.Array]:
-    """GeDISC: keep slot b if mean_t(|ρ_t − 1| + 1) ≤ 1 + ε_b (the code's ``<=``; the paper writes ``<``).
+def _passes(m, eps_b, inclusive: bool):
+    return m <= 1.0 + eps_b if inclusive else m < 1.0 + eps_b
+
+
+def joint_batch_filter(log_rho: jax.Array, slot_valid: jax.Array, eps_b, inclusive: bool = True):
+    """GeDISC: keep slot b if mean_t(|ρ_t − 1| + 1) ≤ 1 + ε_b (``inclusive``, the code's ``<=``;
+    ``inclusive=False`` is the paper's ``<``).
 
     ``log_rho``: [M, ...] joint log-ratios. Returns (included [M] bool, mean ρ' [M])."""
     m = mean_rho_prime(log_rho)
-    return _keep_newest(slot_valid & (m <= 1.0 + eps_b)), m
+    return _keep_newest(slot_valid & _passes(m, eps_b, inclusive)), m
 
 
-def per_dim_batch_filter(log_rho_per_dim: jax.Array, slot_valid: jax.Array, eps_b) -> tuple[jax.Array, jax.Array]:
+def per_dim_batch_filter(log_rho_per_dim: jax.Array, slot_valid: jax.Array, eps_b, inclusive: bool = True):
     """DISC: keep slot b if the mean over samples *and action dimensions* of |ρ_{t,d} − 1| + 1 is
     ≤ 1 + ε_b, with per-dimension ratios ρ_{t,d} = π_k,d/μ_d. ``log_rho_per_dim``: [M, ..., D]."""
     m = mean_rho_prime(log_rho_per_dim)
-    return _keep_newest(slot_valid & (m <= 1.0 + eps_b)), m
+    return _keep_newest(slot_valid & _passes(m, eps_b, inclusive)), m
 
 
-def no_batch_filter(log_rho: jax.Array, slot_valid: jax.Array, eps_b) -> tuple[jax.Array, jax.Array]:
+def no_batch_filter(log_rho: jax.Array, slot_valid: jax.Array, eps_b, inclusive: bool = True):
     """PPO / GePPO: every stored batch is used."""
     return _keep_newest(slot_valid), mean_rho_prime(log_rho)
 

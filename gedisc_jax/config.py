@@ -80,6 +80,7 @@ class TrainConfig:
     is_penalty: bool = True  # add α_IS·J_IS and adapt α_IS
     sampler: str = "replacement"  # 'replacement' (GeDISC code) or 'shuffle' (PPO: without replacement)
     batch_filter: str = "joint"  # 'joint' (GeDISC eq. 4), 'per_dim' (DISC), 'none'
+    filter_inclusive: bool = True  # keep a batch at mean ρ' <= 1 + ε_b (the code); False: < (the paper)
     objective: str = "clip"  # 'clip' (double clip; PPO/GePPO special cases) or 'disc'
     adv_norm: str = "truncated"  # advantage-normalisation weight: min(1, ρ_k), ρ_k, or ρ_k·w
     optimizer: str = "joint"  # 'joint': one lr, global clip; 'split': actor lr + clip, critic lr_critic
@@ -169,6 +170,8 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
         raise ConfigError(f"policy_weights={list(cfg.policy_weights)!r} must be {cfg.num_batches} positive numbers "
                           f"(one per stored batch, num_batches={cfg.num_batches})")
     _number("adam_eps", cfg.adam_eps, 0.0, math.inf, low_open=True, high_open=True)
+    if not isinstance(cfg.filter_inclusive, bool):
+        raise ConfigError(f"filter_inclusive={cfg.filter_inclusive!r} must be true or false")
     if not isinstance(cfg.is_penalty, bool):
         raise ConfigError(f"is_penalty={cfg.is_penalty!r} must be true or false")
     if not cfg.hidden or any(not isinstance(h, int) or h <= 0 for h in cfg.hidden):

@@ -117,7 +117,8 @@ class Trainer:
                                          hp.gamma, hp.lam)
         per_slot = lambda x: x.reshape((cfg.num_batches, -1) + x.shape[2:])
         filter_input = log_rho_per_dim if FILTER_INPUT[cfg.batch_filter] == "per_dim" else log_rho
-        included, rho_prime = BATCH_FILTERS[cfg.batch_filter](per_slot(filter_input), slot_valid, hp.eps_b)
+        included, rho_prime = BATCH_FILTERS[cfg.batch_filter](per_slot(filter_input), slot_valid, hp.eps_b,
+                                                              cfg.filter_inclusive)
         flat = lambda x: x.reshape((rows * cfg.num_envs,) + x.shape[2:])
         on_policy = jnp.zeros((cfg.num_batches, cfg.num_steps * cfg.num_envs)).at[-1].set(1.0)
         samples = Samples(

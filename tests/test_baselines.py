@@ -158,3 +158,16 @@ def test_presets_follow_table_ii():
     assert (hp.eps1, hp.eps2, hp.max_grad_norm, cfg.optimizer, cfg.lr_rule) == (0.1, np.inf, 0.5, "split", "tv")
     cfg, hp = preset("disc")
     assert (cfg.num_batches, cfg.batch_filter, cfg.objective, hp.eps1, hp.eps_b, hp.value_clip) == (64, "per_dim", "disc", 0.4, 0.1, 0.4)
+
+
+def test_filter_comparison_flag_at_the_boundary():
+    """mean ρ' exactly 1 + ε_b: kept with the code's <=, dropped with the paper's <."""
+    from gedisc_jax.batch_filter import joint_batch_filter
+
+    log_rho = jnp.zeros((3, 4))  # ρ = 1 everywhere: mean ρ' = 1 = 1 + ε_b for ε_b = 0
+    valid = jnp.array([True, True, True])
+    inc_le, _ = joint_batch_filter(log_rho, valid, 0.0)
+    inc_lt, _ = joint_batch_filter(log_rho, valid, 0.0, inclusive=False)
+    np.testing.assert_array_equal(inc_le, [True, True, True])
+    np.testing.assert_array_equal(inc_lt, [False, False, True])  # the newest is always kept
+    _, hp = preset("gedisc", filter_inclusive=False)

@@ -38,6 +38,7 @@ lr_critic: 3.0e-4   # critic lr when optimizer=split (GePPO)
 
 # --- pluggable parts (each algo preset sets its own) --------------------------------------------------
 batch_filter: joint       # joint (GeDISC eq. 4) | per_dim (DISC) | none
+filter_inclusive: true    # keep at mean ρ' <= 1 + eps_b (the code); false: < (the paper)
 objective: clip           # clip (double clip; PPO and GePPO are special cases) | disc
 adv_norm: truncated       # advantage-normalisation weight: truncated min(1,ρ_k) | untruncated ρ_k | weighted ρ_k·w
 optimizer: joint          # joint (one lr, global-norm clip) | split (actor lr + clip; critic lr_critic)
