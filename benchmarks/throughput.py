@@ -18,7 +18,6 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import experiments  # noqa: F401,E402  (sets the XLA:CPU flag before jax is imported)
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 
 from gedisc_jax import preset  # noqa: E402
 from gedisc_jax.envs import make_env  # noqa: E402

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import sys
 import time
+from typing import NoReturn
 
 from gedisc_jax.config import ALGOS, CONF_DIR, ConfigError, RUN_KEYS, split_config, validate
 
 USAGE = "usage: python -m experiments.run [key=value ...]   (e.g. env=humanoid seeds=5 algo=ppo)"
 
 
-def fail(message: str) -> "NoReturn":
+def fail(message: str) -> NoReturn:
     print(f"error: {message}", file=sys.stderr)
     raise SystemExit(2)
 

@@ -9,7 +9,6 @@ import math
 import os
 from pathlib import Path
 
-import numpy as np
 
 
 def new_run_dir(base: str | os.PathLike, name: str) -> Path:

@@ -110,9 +110,6 @@ SAMPLERS = {"replacement": sample_with_replacement, "shuffle": sample_shuffled}
 
 
 # ---------------------------------------------------------------------------------------------
-ADV_NORM_WEIGHTS = ("truncated", "untruncated", "weighted")
-
-
 def minibatch_loss(params, networks: Networks, mb: Samples, mask, hp, alpha, use_is_penalty: bool,
                    objective: str = "clip", adv_norm: str = "truncated"):
     """Loss of one gradient step (spec §1.6): L_π + α·J_IS + vf_coef·L_V − ent_coef·H.

@@ -170,4 +170,5 @@ def test_filter_comparison_flag_at_the_boundary():
     inc_lt, _ = joint_batch_filter(log_rho, valid, 0.0, inclusive=False)
     np.testing.assert_array_equal(inc_le, [True, True, True])
     np.testing.assert_array_equal(inc_lt, [False, False, True])  # the newest is always kept
-    _, hp = preset("gedisc", filter_inclusive=False)
+    cfg, _ = preset("gedisc", filter_inclusive=False)
+    assert cfg.filter_inclusive is False
