@@ -269,6 +269,20 @@ def _colors(runs: list[RunData]) -> dict:
     return {label: cmap(i % 10) for i, label in enumerate(_ordered(r.label for r in runs))}
 
 
+def _finish(plt, fig, axes, envs, ylabel: str, title: str, path) -> None:
+    """Label every env panel the same way, then save and close the figure."""
+    for ax, env in zip(axes, envs):
+        ax.set_title(env)
+        ax.set_xlabel("env steps")
+        ax.set_ylabel(ylabel)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize="small")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
 def plot_curves(path: str | os.PathLike, runs: list[RunData]) -> None:
     """Fig 4 style: one panel per env, one line per algorithm (or variant), mean ± std over seeds."""
     envs = _ordered(r.env for r in runs)
@@ -279,15 +293,7 @@ def plot_curves(path: str | os.PathLike, runs: list[RunData]) -> None:
             mean, std = r.eval_returns.mean(axis=0), r.eval_returns.std(axis=0)
             ax.plot(r.eval_steps, mean, color=colors[r.label], label=f"{r.label} ({r.seeds} seeds)")
             ax.fill_between(r.eval_steps, mean - std, mean + std, color=colors[r.label], alpha=0.2, linewidth=0)
-        ax.set_title(env)
-        ax.set_xlabel("env steps")
-        ax.set_ylabel("eval return (5 episodes, deterministic)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize="small")
-    fig.suptitle("eval return, mean ± std over seeds")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _finish(plt, fig, axes, envs, "eval return (5 episodes, deterministic)", "eval return, mean ± std over seeds", path)
 
 
 def plot_reuse(path: str | os.PathLike, runs: list[RunData]) -> bool:
@@ -303,15 +309,7 @@ def plot_reuse(path: str | os.PathLike, runs: list[RunData]) -> bool:
         for r in (r for r in reuse if r.env == env):
             ax.plot(r.metric_steps, r.n_act.mean(axis=0), color=colors[r.label],
                     label=f"{r.label} (M = {r.config.get('num_batches')})")
-        ax.set_title(env)
-        ax.set_xlabel("env steps")
-        ax.set_ylabel("reused batches n_act")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize="small")
-    fig.suptitle("batches reused per iteration, mean over seeds")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    _finish(plt, fig, axes, envs, "reused batches n_act", "batches reused per iteration, mean over seeds", path)
     return True
 
 
