@@ -111,17 +111,14 @@ def compiled_run(cfg: TrainConfig, seeds: int, seed: int, chunks: int) -> tuple[
 
 
 def run(cfg: TrainConfig, hp: Hyperparams, seeds: int = 1, seed: int = 0, chunks: int = 20,
-        on_chunk: Callable | None = None, trainer: Trainer | None = None) -> RunResult:
+        on_chunk: Callable | None = None) -> RunResult:
     """Train ``seeds`` seeds of ``cfg`` as one compiled program.
 
     ``on_chunk(done_evals, eval_steps, eval_returns [seeds, n], metrics {name: [seeds, iters]})``
     is called on the host after each chunk with the new rows only (for progress bars and logs)."""
     validate(cfg, hp)
     t_start = time.perf_counter()
-    if trainer is None:
-        compiled, cached = compiled_run(cfg, seeds, seed, chunks)
-    else:
-        compiled, cached = CompiledRun(trainer, seeds, seed, chunks), False
+    compiled, cached = compiled_run(cfg, seeds, seed, chunks)
     compile_s = 0.0 if cached else compiled.compile_s
     hp_dev = compiled.put_hyperparams(hp)
     t_run = time.perf_counter()
