@@ -1,0 +1,87 @@
+#!/usr/bin/env bash
+# The GPU runs behind docs/RESULTS.md, as concurrent processes on one GPU (each program compiles on the
+# CPU while others train; the GPU is shared by time-slicing). Results go under runs/gpu/.
+#
+#   benchmarks/gpu_results.sh launch        # start every job in the background (setsid), then return
+#   benchmarks/gpu_results.sh wait SECONDS  # print progress until all jobs end or SECONDS pass
+#   benchmarks/gpu_results.sh collect DIR   # report + tarball of runs/gpu (without checkpoints) into DIR
+#
+# Budgets are environment variables: COMPARE_STEPS (MuJoCo comparison, per seed), MINATAR_STEPS,
+# ATARI_STEPS, SEEDS. One (env, algo) program per process: `experiments.plot` merges the comparison dirs.
+set -u
+ROOT=runs/gpu
+LOGS=$ROOT/logs
+COMPARE_STEPS=${COMPARE_STEPS:-300000}
+MINATAR_STEPS=${MINATAR_STEPS:-250000}
+ATARI_STEPS=${ATARI_STEPS:-500000}
+SEEDS=${SEEDS:-5}
+export XLA_PYTHON_CLIENT_PREALLOCATE=false  # many processes share the card
+
+job() {  # job NAME CMD...: one background process with its own log
+  local name=$1; shift
+  setsid nohup "$@" >"$LOGS/$name.log" 2>&1 </dev/null &
+  echo "$!" >"$LOGS/$name.pid"
+}
+
+launch() {
+  mkdir -p "$LOGS"
+  # Issue 2's main command at its defaults (1M steps per seed).
+  job humanoid_gedisc_1M python3 -m experiments.run env=humanoid seeds="$SEEDS" out=$ROOT/main
+  # Fig 4: every (env, algo) one program over seeds.
+  for env in humanoid ant hopper; do
+    for algo in gedisc ppo disc geppo; do
+      job "cmp_${env}_${algo}" python3 -m experiments.compare env=$env algo=$algo seeds="$SEEDS" \
+        total_steps="$COMPARE_STEPS" out=$ROOT/compare
+    done
+  done
+  # MinAtar: one process per algorithm, the four games in turn.
+  for algo in gedisc ppo; do
+    job "minatar_$algo" python3 -m experiments.compare \
+      envs=[breakout_minatar,spaceinvaders_minatar,asterix_minatar,freeway_minatar] algo=$algo \
+      seeds="$SEEDS" total_steps="$MINATAR_STEPS" ent_coef=0.01 out=$ROOT/minatar
+  done
+  # Atari at Table III settings (presets applied by env=atari/<Game>), one seed.
+  for game in Breakout Pong SpaceInvaders; do
+    for algo in gedisc ppo; do
+      job "atari_${game}_$algo" python3 -m experiments.compare env=atari/$game algo=$algo seeds=1 \
+        total_steps="$ATARI_STEPS" out=$ROOT/atari
+    done
+  done
+  job atari_xla python3 benchmarks/atari_xla.py --games Breakout,Pong --num-envs 8,64 --steps 2000 --out $LOGS/atari_xla.json
+  echo "launched $(ls $LOGS/*.pid | wc -l) jobs"
+}
+
+running() {
+  local n=0
+  for f in "$LOGS"/*.pid; do kill -0 "$(cat "$f")" 2>/dev/null && n=$((n + 1)); done
+  echo $n
+}
+
+wait_jobs() {
+  local until=$(( $(date +%s) + $1 ))
+  while [ "$(date +%s)" -lt "$until" ]; do
+    local n; n=$(running)
+    echo "== $(date +%T) running: $n"
+    for f in "$LOGS"/*.log; do printf '%-28s %s\n' "$(basename "$f" .log)" "$(tail -c 300 "$f" | tr '\r' '\n' | tail -n 1 | cut -c1-110)"; done
+    [ "$n" -eq 0 ] && break
+    sleep 45
+  done
+  nvidia-smi --query-gpu=utilization.gpu,memory.used --format=csv,noheader 2>/dev/null
+  free -g | head -2
+}
+
+collect() {
+  local dest=$1
+  for d in $ROOT/compare $ROOT/minatar $ROOT/atari; do
+    ls -d $d/compare_* >/dev/null 2>&1 && python3 -m experiments.plot $d/compare_* --out $d/report >$LOGS/plot_$(basename $d).log 2>&1
+  done
+  tar --exclude='checkpoints' -czf "$dest/gpu_runs.tgz" $ROOT
+  ls -la "$dest"
+}
+
+case "${1:-}" in
+  launch) launch ;;
+  wait) wait_jobs "${2:-540}" ;;
+  collect) collect "${2:?collect DIR}" ;;
+  *) echo "usage: $0 launch | wait SECONDS | collect DIR" >&2; exit 2 ;;
+esac
