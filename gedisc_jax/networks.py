@@ -13,8 +13,38 @@ import numpy as np
 from flax import struct
 
 
+def _orthonormal_columns(a: jax.Array) -> jax.Array:
+    """Q of the QR factorisation of a tall ``a`` [m, n] (m ≥ n) with diag(R) > 0, by Gram–Schmidt with
+    one re-orthogonalisation per column (CGS2, orthogonal to float rounding).
+
+    The same Q as ``jnp.linalg.qr`` with the sign fix of ``jax.nn.initializers.orthogonal``, but no
+    LAPACK call: under the runner's vmap over seeds that is a batched ``geqrf``, whose CPU kernel waits
+    on XLA:CPU's intra-op pool from inside it, and two at once (e.g. 4 seeds on a 2-core machine,
+    or 2 per device on 2 host devices) deadlock the pool."""
+    def column(j, q):  # q's columns j, j+1, … are still zero
+        v = a[:, j]
+        for _ in range(2):
+            v = v - q @ (q.T @ v)
+        return q.at[:, j].set(v / jnp.linalg.norm(v))
+
+    return jax.lax.fori_loop(0, a.shape[1], column, jnp.zeros_like(a))
+
+
+def orthogonal(gain: float):
+    """Orthogonal initializer (Saxe et al. 2014) as ``flax.linen.initializers.orthogonal(gain)``: the
+    kernel reshaped to [fan_in·…, features] has orthonormal columns (tall) or rows (wide), times gain."""
+    def init(key, shape, dtype=jnp.float32):
+        rows, cols = int(np.prod(shape[:-1])), shape[-1]
+        tall = rows >= cols
+        a = jax.random.normal(key, (rows, cols) if tall else (cols, rows), dtype)
+        q = _orthonormal_columns(a)
+        return gain * (q if tall else q.T).reshape(shape)
+
+    return init
+
+
 def _dense(features: int, gain: float) -> nn.Dense:
-    return nn.Dense(features, kernel_init=nn.initializers.orthogonal(gain), bias_init=nn.initializers.zeros)
+    return nn.Dense(features, kernel_init=orthogonal(gain), bias_init=nn.initializers.zeros)
 
 
 class MLP(nn.Module):
@@ -63,7 +93,7 @@ class Critic(nn.Module):
 
 def _conv(features: int, kernel: int, stride: int) -> nn.Conv:
     return nn.Conv(features, (kernel, kernel), (stride, stride), padding="VALID",
-                   kernel_init=nn.initializers.orthogonal(np.sqrt(2.0)), bias_init=nn.initializers.zeros)
+                   kernel_init=orthogonal(np.sqrt(2.0)), bias_init=nn.initializers.zeros)
 
 
 class NatureCNN(nn.Module):
