@@ -45,8 +45,7 @@ def test_memory_plan_uses_equal_groups_that_fit():
     assert one > rows * 100 * 4 * 5  # stored obs + next obs + three float32 copies
 
 
-# 2 points × 1 seed: one run per host device. (XLA:CPU deadlocks in the evaluation's while_loop with some
-# layouts of two or more runs per device, e.g. 2 points × 2 seeds; see README, "Known issues".)
+# 2 points × 1 seed: one run per host device (the smallest sweep that is sharded).
 SEEDS = 1
 
 

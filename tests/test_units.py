@@ -18,7 +18,7 @@ from gedisc_jax.advantage import vtrace_gae  # noqa: E402
 from gedisc_jax.batch_filter import joint_batch_filter, no_batch_filter  # noqa: E402
 from gedisc_jax.buffer import add_batch, init_buffer, slot_order, time_ordered  # noqa: E402
 from gedisc_jax.config import Hyperparams  # noqa: E402
-from gedisc_jax.networks import log_prob, make_networks  # noqa: E402
+from gedisc_jax.networks import log_prob, make_networks, orthogonal  # noqa: E402
 from gedisc_jax.normalization import (Normalizer, RunningMeanStd, normalize_obs,  # noqa: E402
                                       scale_reward)
 from gedisc_jax.objectives import (clipped_policy_loss, clipped_value_loss, double_clip,  # noqa: E402
@@ -730,6 +730,24 @@ def test_log_prob_gaussian_formula():
             ref[i, d] = -0.5 * z * z - 0.5 * math.log(2 * math.pi) - float(log_std[i, d])
     close(per_dim, ref, atol=1e-5)
     close(joint, ref.sum(1), atol=1e-5)
+
+
+@pytest.mark.parametrize("shape", [(5, 64), (64, 64), (64, 3), (8, 8, 4, 32)])
+def test_orthogonal_init_matches_numpy_qr(shape):
+    """Q of a NumPy QR (Householder, LAPACK) of the same Gaussian draw, signs fixed so diag(R) > 0."""
+    key = jax.random.PRNGKey(7)
+    rows, cols = math.prod(shape[:-1]), shape[-1]
+    tall = rows >= cols
+    a = np.asarray(jax.random.normal(key, (rows, cols) if tall else (cols, rows)), np.float64)
+    q, r = np.linalg.qr(a)
+    q = q * np.sign(np.diag(r))
+    expected = 1.5 * (q if tall else q.T).reshape(shape)
+    got = np.asarray(orthogonal(1.5)(key, shape))
+    close(got, expected, atol=2e-6)
+    # and vmapped over keys (the runner's seed axis) it is the same per key
+    keys = jax.random.split(key, 3)
+    batched = np.asarray(jax.vmap(lambda k: orthogonal(1.5)(k, shape))(keys))
+    close(batched[1], np.asarray(orthogonal(1.5)(keys[1], shape)), atol=1e-6)
 
 
 def test_make_networks_init_structure_and_forward():

@@ -1,0 +1,57 @@
+"""The seed axis sharded over the two host devices gives the same run as on one device.
+
+The one-device run is a subprocess (the device count is fixed when jax starts). Four seeds: two per
+device, the layout that deadlocked XLA:CPU while the orthogonal initializer was a batched LAPACK QR."""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from gedisc_jax import preset
+from gedisc_jax.runner import run, seed_sharding
+
+ROOT = Path(__file__).resolve().parents[1]
+CONFIG = dict(env="cartpole", num_envs=8, batch_size=256, num_batches=4, epochs=2, minibatches=4,
+              total_steps=2048, eval_every=1024, eval_episodes=2)
+SEEDS = 4
+METRICS = ("value_loss", "policy_loss", "n_act", "mean_rho_prime", "alpha_is")
+
+ONE_DEVICE = textwrap.dedent("""
+    import json, sys
+    import jax, numpy as np
+    from gedisc_jax import preset
+    from gedisc_jax.runner import run
+    assert jax.device_count() == 1, jax.devices()
+    cfg, hp = preset("gedisc", **json.loads(sys.argv[1]))
+    r = run(cfg, hp, seeds=int(sys.argv[2]), chunks=2)
+    np.savez(sys.argv[3], eval_returns=r.eval_returns, **{k: r.metrics[k] for k in json.loads(sys.argv[4])})
+""")
+
+
+def test_four_seeds_on_two_devices_equal_one_device(tmp_path):
+    assert jax.device_count() == 2
+    assert len(seed_sharding(SEEDS).mesh.devices.flat) == 2  # the run really is split over both devices
+    cfg, hp = preset("gedisc", **CONFIG)
+    two = run(cfg, hp, seeds=SEEDS, chunks=2)
+
+    out = tmp_path / "one_device.npz"
+    env = {**os.environ, "PYTHONPATH": str(ROOT),
+           "XLA_FLAGS": "--xla_force_host_platform_device_count=1 "
+                        "--xla_cpu_enable_concurrency_optimized_scheduler=false"}
+    subprocess.run([sys.executable, "-c", ONE_DEVICE, json.dumps(CONFIG), str(SEEDS), str(out), json.dumps(METRICS)],
+                   env=env, check=True, timeout=600)
+    one = np.load(out)
+
+    # The per-device program is the same computation on half the batch; agreement to float32 rounding.
+    np.testing.assert_allclose(two.eval_returns, one["eval_returns"], rtol=1e-5, atol=1e-4)
+    for k in METRICS:
+        np.testing.assert_allclose(two.metrics[k], one[k], rtol=1e-4, atol=1e-6, err_msg=k)
+    # the four seeds are four different runs
+    assert len({tuple(np.round(row, 3)) for row in two.metrics["value_loss"]}) == SEEDS
