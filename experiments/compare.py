@@ -142,6 +142,8 @@ def plan(argv: list[str]) -> Plan:
         for label, algo, extra in variants:
             overrides = common + [f"env={env}", f"algo={algo}"] + extra
             cfg, hp, run_opts, flat = resolve(overrides)
+            if run_opts["distributed"]:
+                fail("distributed=true is supported by experiments.run only (not by experiments.compare yet)")
             programs.append(Program(env, label, algo, overrides, cfg, hp, run_opts, flat))
     if ablation is not None:  # the variant that is the algorithm's default config, if one is, is the reference
         _, _, _, base = resolve(common + [f"env={envs[0]}", f"algo={variants[0][1]}"])

@@ -63,8 +63,11 @@ def check_run_keys(flat: dict) -> None:
             fail(f"{k}={v!r} must be a positive integer")
     if isinstance(flat["seed"], bool) or not isinstance(flat["seed"], int) or flat["seed"] < 0:
         fail(f"seed={flat['seed']!r} must be a non-negative integer")
-    if not isinstance(flat["progress"], bool):
-        fail(f"progress={flat['progress']!r} must be true or false")
+    for k in ("progress", "distributed"):
+        if not isinstance(flat[k], bool):
+            fail(f"{k}={flat[k]!r} must be true or false")
+    if flat["distributed"] and flat["checkpoint_every"]:
+        fail("checkpoint_every > 0 is not supported with distributed=true yet; use checkpoint_every=0")
     v = flat["checkpoint_every"]
     if isinstance(v, bool) or not isinstance(v, int) or v < 0:
         fail(f"checkpoint_every={v!r} must be a non-negative integer (iterations; 0 = no checkpoints)")
@@ -173,6 +176,22 @@ def resolve(overrides: list[str]) -> tuple:
     return split_run(flat)
 
 
+def is_lead() -> bool:
+    """Process 0 of a distributed run (or the only process) writes results and prints progress."""
+    import jax
+
+    return jax.process_index() == 0
+
+
+def run_follower(cfg, hp, run_opts: dict) -> dict:
+    """A non-lead process of a distributed run: the same compiled program over its devices, no files."""
+    from gedisc_jax.results import summarize
+    from gedisc_jax.runner import run
+
+    result = run(cfg, hp, seeds=run_opts["seeds"], seed=run_opts["seed"], chunks=run_opts["chunks"])
+    return summarize(result, cfg.env, cfg.algo)
+
+
 def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | None = None,
                     label: str | None = None, resume_dir=None) -> dict:
     """Train a validated config on ``run_opts['seeds']`` seeds as one compiled program and write a run
@@ -187,8 +206,12 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
 
     from gedisc_jax.checkpoint import CheckpointError, Checkpoints
     from gedisc_jax.results import RunWriter, new_run_dir, plot_curve, summarize, write_summary
-    from gedisc_jax.runner import NonFiniteError, blocks_per_chunk, run
+    from gedisc_jax.runner import NonFiniteError, blocks_per_chunk, initialize_distributed, run
 
+    if run_opts.get("distributed"):
+        initialize_distributed()
+    if not is_lead():  # another host of a distributed run: it trains its share, process 0 writes
+        return run_follower(cfg, hp, run_opts)
     if resume_dir is None:
         try:
             run_dir = new_run_dir(run_opts["out"], name or f"{cfg.env}_{cfg.algo}".replace("/", "-"))

@@ -170,6 +170,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
         raise SystemExit(0)
     grid, rest, memory_gb = parse_grid(argv)
     cfg, hp, run_opts, flat = resolve(rest)
+    if run_opts["distributed"]:
+        fail("distributed=true is supported by experiments.run only (not by experiments.sweep yet)")
     follows = flat.get("value_clip") is None and "value_clip" not in grid
     from gedisc_jax.config import ConfigError, validate
     from gedisc_jax.sweep import grid_points

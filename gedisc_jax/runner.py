@@ -10,6 +10,7 @@ from typing import Callable, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from .config import HYPERPARAM_KEYS, Hyperparams, TrainConfig, validate
@@ -23,11 +24,46 @@ def seed_keys(seed: int, seeds: int) -> jax.Array:
 
 
 def seed_sharding(seeds: int):
-    """Shard the seed axis over all local devices when it divides evenly; else one device."""
-    devices = jax.local_devices()
+    """Shard the run axis over all devices (of every process, after ``jax.distributed.initialize``)
+    when their number divides it; else one device of this process (a single-process run only)."""
+    devices = jax.devices()
     if len(devices) > 1 and seeds % len(devices) == 0:
         return NamedSharding(Mesh(np.array(devices), ("seeds",)), PartitionSpec("seeds"))
+    if jax.process_count() > 1:
+        raise ValueError(f"{seeds} runs (seeds × grid points) do not split evenly over the {len(devices)} "
+                         f"devices of {jax.process_count()} processes; choose a multiple of {len(devices)}")
     return NamedSharding(Mesh(np.array(devices[:1]), ("seeds",)), PartitionSpec("seeds"))
+
+
+def initialize_distributed() -> None:
+    """Join a multi-process run (one process per host, each driving its local GPUs). Coordinator,
+    process count and id come from JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID when
+    set, else from the cluster (SLURM, Open MPI, …). Must run before anything touches a device."""
+    import os
+
+    if jax.distributed.is_initialized():
+        return
+    env = lambda name: int(os.environ[name]) if os.environ.get(name) else None
+    jax.distributed.initialize(coordinator_address=os.environ.get("JAX_COORDINATOR_ADDRESS"),
+                               num_processes=env("JAX_NUM_PROCESSES"), process_id=env("JAX_PROCESS_ID"))
+
+
+def put(tree, sharding):
+    """Host values (the same on every process) → arrays laid out by ``sharding``, which may span the
+    devices of several processes (``jax.device_put`` needs every device addressable)."""
+    def one(x):
+        x = np.asarray(x)
+        return jax.make_array_from_callback(x.shape, sharding, lambda index: x[index])
+    return jax.tree_util.tree_map(one, tree)
+
+
+def to_host(tree):
+    """Arrays → NumPy, gathered from every process when they span several (every process gets all)."""
+    def one(x):
+        if getattr(x, "is_fully_addressable", True):
+            return np.asarray(x)
+        return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+    return jax.tree_util.tree_map(one, tree)
 
 
 def blocks_per_chunk(num_evals: int, chunks: int) -> int:
@@ -83,7 +119,7 @@ class CompiledRun:
         self.sharding = sharding = seed_sharding(runs)  # every leaf of the vmapped state: run axis first
         self.replicated = replicated = NamedSharding(sharding.mesh, PartitionSpec())
         # the same seed keys at every grid point: points differ only in their hyperparameters
-        self.keys = jax.device_put(jnp.tile(seed_keys(seed, seeds), (max(points, 1), 1)), sharding)
+        self.keys = put(np.tile(np.asarray(seed_keys(seed, seeds)), (max(points, 1), 1)), sharding)
         hp_axis = 0 if points else None
         self.hp_sharding = sharding if points else replicated
         leaf = jax.ShapeDtypeStruct((runs,) if points else (), jnp.float32, sharding=self.hp_sharding)
@@ -125,12 +161,12 @@ class CompiledRun:
     def put_hyperparams(self, hp: Hyperparams | Sequence[Hyperparams]) -> Hyperparams:
         """One set (``points = 0``) or ``points`` sets, each repeated for its seeds along the run axis."""
         if not self.points:
-            return jax.device_put(hp.as_arrays(), self.replicated)
+            return put(hp.as_arrays(), self.replicated)
         if len(hp) != self.points:
             raise ValueError(f"{len(hp)} hyperparameter sets for a program compiled for {self.points}")
         stacked = jax.tree_util.tree_map(lambda *xs: jnp.repeat(jnp.stack(xs), self.seeds),
                                          *[h.as_arrays() for h in hp])
-        return jax.device_put(stacked, self.hp_sharding)
+        return put(stacked, self.hp_sharding)
 
 
 _COMPILED: dict = {}
@@ -187,8 +223,8 @@ def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None
     metrics: list[dict] = []
 
     def collect(c, m, ev):
-        ev = np.asarray(ev)  # [runs, blocks]: with the metrics, the chunk's one host round-trip
-        m = {k: np.asarray(v).reshape(runs, -1) for k, v in m.items()}
+        ev, m = to_host((ev, m))  # [runs, blocks] and the metrics: the chunk's one host round-trip
+        m = {k: v.reshape(runs, -1) for k, v in m.items()}
         bad = np.argwhere(m["nonfinite"] > 0)
         if len(bad):
             run_i, it = bad[np.argmin(bad[:, 1])]
@@ -216,7 +252,7 @@ def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None
     else:
         start = 0
         state, points0 = compiled.init(compiled.keys, hp_dev)
-        evals.append(np.asarray(compiled.evaluate(points0))[:, :1])
+        evals.append(to_host(compiled.evaluate(points0))[:, :1])
         if on_chunk:
             on_chunk(0, np.zeros(1, np.int64), evals[0], {})
 
@@ -237,8 +273,8 @@ def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None
     jax.block_until_ready(state)
     t_end = time.perf_counter()
     eval_returns = np.concatenate(evals, axis=1)
-    train_episodes = {k: np.asarray(v) for k, v in jax.vmap(lambda e: e.summary())(state.episodes).items()}
-    train_episodes["train_episodes"] = np.asarray(state.episodes.count)
+    train_episodes = to_host(jax.vmap(lambda e: e.summary())(state.episodes))
+    train_episodes["train_episodes"] = to_host(state.episodes.count)
     all_metrics = {k: np.concatenate([m[k] for m in metrics], axis=1) for k in metrics[0]}
     return RunResult(cfg=cfg, hp=hp, seeds=runs, seed=seed,
                      eval_steps=per_block * np.arange(cfg.num_evals + 1),

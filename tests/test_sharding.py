@@ -55,3 +55,38 @@ def test_four_seeds_on_two_devices_equal_one_device(tmp_path):
         np.testing.assert_allclose(two.metrics[k], one[k], rtol=1e-4, atol=1e-6, err_msg=k)
     # the four seeds are four different runs
     assert len({tuple(np.round(row, 3)) for row in two.metrics["value_loss"]}) == SEEDS
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_two_processes_equal_one_process_on_two_devices(tmp_path):
+    """``experiments.run distributed=true`` as two processes of one device each (gloo collectives on the
+    CPU, as two hosts would run): one run directory, written by process 0, with the same eval curve as
+    the two-device single-process run of the same config."""
+    cfg, hp = preset("gedisc", **CONFIG)
+    ref = run(cfg, hp, seeds=SEEDS, chunks=2)  # compiled by the test above: reused
+
+    port = _free_port()
+    args = [f"{k}={v}" for k, v in CONFIG.items()] + ["algo=gedisc", f"seeds={SEEDS}", "chunks=2", "progress=false",
+                                                       "distributed=true", f"out={tmp_path / 'runs'}"]
+    procs = []
+    for i in range(2):
+        env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_COORDINATOR_ADDRESS": f"127.0.0.1:{port}",
+               "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": str(i),
+               "XLA_FLAGS": "--xla_force_host_platform_device_count=1 "
+                            "--xla_cpu_enable_concurrency_optimized_scheduler=false"}
+        procs.append(subprocess.Popen([sys.executable, "-m", "experiments.run", *args], env=env, cwd=tmp_path,
+                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+    outs = [p.communicate(timeout=600)[0] for p in procs]
+    assert [p.returncode for p in procs] == [0, 0], outs
+    (run_dir,) = (tmp_path / "runs").iterdir()  # process 1 wrote nothing
+    rows = np.loadtxt(run_dir / "eval.csv", delimiter=",", skiprows=1)  # seed, env_steps, return
+    curves = np.stack([rows[rows[:, 0] == s, 2] for s in range(SEEDS)])
+    np.testing.assert_allclose(curves, ref.eval_returns, rtol=1e-5, atol=1e-4)
+    assert "steps 2,048/2,048" not in outs[1] and "run directory" in outs[0]

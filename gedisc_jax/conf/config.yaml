@@ -14,6 +14,7 @@ chunks: 20          # about this many host round-trips (progress, logs) per run
 checkpoint_every: 0 # >0: save the whole run state at the first chunk end past every multiple of this many iterations, and at the end (0: off)
 keep_checkpoints: 2 # the last K checkpoints are kept
 resume: null        # RUN_DIR: continue a killed run from its latest checkpoint (its own config is used)
+distributed: false  # true: one process per host; jax.distributed.initialize() from the JAX_* variables or the cluster (SLURM, …)
 
 # --- structure (static) ---------------------------------------------------------------------------
 num_envs: 64        # E parallel envs; N = E × T (64 × 32 on a GPU; num_envs=1 is the paper's single stream)
