@@ -13,6 +13,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+import pytest
 
 from gedisc_jax import preset
 from gedisc_jax.runner import run, seed_sharding
@@ -35,11 +36,28 @@ ONE_DEVICE = textwrap.dedent("""
 """)
 
 
-def test_four_seeds_on_two_devices_equal_one_device(tmp_path):
+@pytest.fixture(scope="module")
+def four_seeds():
     assert jax.device_count() == 2
     assert len(seed_sharding(SEEDS).mesh.devices.flat) == 2  # the run really is split over both devices
     cfg, hp = preset("gedisc", **CONFIG)
-    two = run(cfg, hp, seeds=SEEDS, chunks=2)
+    return run(cfg, hp, seeds=SEEDS, chunks=2)
+
+
+def test_seed_0_of_four_equals_a_single_seed_run(four_seeds):
+    """Seed i's key does not depend on the seed count, so seed 0 of the sharded 4-seed run is the same
+    computation as a 1-seed run (a different XLA program: agreement to float32 rounding, while another
+    key differs at the first iteration by O(1))."""
+    cfg, hp = preset("gedisc", **CONFIG)
+    one = run(cfg, hp, seeds=1, chunks=2)
+    np.testing.assert_allclose(one.eval_returns[0], four_seeds.eval_returns[0], rtol=1e-4, atol=1e-3)
+    for k in METRICS:
+        np.testing.assert_allclose(one.metrics[k][0], four_seeds.metrics[k][0], rtol=1e-3, atol=1e-5, err_msg=k)
+    assert not np.allclose(four_seeds.metrics["value_loss"][0], four_seeds.metrics["value_loss"][1])
+
+
+def test_four_seeds_on_two_devices_equal_one_device(four_seeds, tmp_path):
+    two = four_seeds
 
     out = tmp_path / "one_device.npz"
     env = {**os.environ, "PYTHONPATH": str(ROOT),
@@ -65,13 +83,11 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_two_processes_equal_one_process_on_two_devices(tmp_path):
+def test_two_processes_equal_one_process_on_two_devices(four_seeds, tmp_path):
     """``experiments.run distributed=true`` as two processes of one device each (gloo collectives on the
     CPU, as two hosts would run): one run directory, written by process 0, with the same eval curve as
     the two-device single-process run of the same config."""
-    cfg, hp = preset("gedisc", **CONFIG)
-    ref = run(cfg, hp, seeds=SEEDS, chunks=2)  # compiled by the test above: reused
-
+    ref = four_seeds
     port = _free_port()
     args = [f"{k}={v}" for k, v in CONFIG.items()] + ["algo=gedisc", f"seeds={SEEDS}", "chunks=2", "progress=false",
                                                        "distributed=true", f"out={tmp_path / 'runs'}"]

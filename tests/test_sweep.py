@@ -81,8 +81,9 @@ def test_sweep_cli_writes_one_directory_and_rejects_bad_grids(tmp_path):
     bad = subprocess.run([sys.executable, "-m", "experiments.sweep", "eps1=[0.2,-1]"], cwd=ROOT, env=env,
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "eps1=-1.0 is out of range" in bad.stderr
+    # chunks=2 as the fixture: the same program, loaded from the persistent compilation cache
     out = subprocess.run([sys.executable, "-m", "experiments.sweep", *GEDISC_SMALL, f"seeds={SEEDS}", "eps1=[0.2,0.4]",
-                          f"out={tmp_path}"], cwd=ROOT, env=env, capture_output=True, text=True)
+                          "chunks=2", f"out={tmp_path}"], cwd=ROOT, env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "memory estimate:" in out.stdout
     (sweep_dir,) = tmp_path.iterdir()

@@ -41,21 +41,6 @@ def test_gedisc_diagnostics_are_sane(gedisc_two_seeds):
     assert (m["min_is_weight"] <= 1.0).all() and (m["max_is_weight"] >= 1.0).all()
 
 
-def test_seed_i_equals_single_seed_run(gedisc_two_seeds):
-    """Seed i of a seeds=2 run is the same computation as a seeds=1 run with the same key.
-
-    The two are different XLA programs (batch of 2 sharded over 2 devices vs batch of 1), whose float
-    reductions may associate differently, so agreement is to float32 rounding (~1e-4 after 32
-    iterations), not bit for bit; a different key would differ at the first iteration by O(1)."""
-    one = _run(GEDISC_SMALL + ["seeds=1"], seeds=1)
-    np.testing.assert_allclose(one.eval_returns[0], gedisc_two_seeds.eval_returns[0], rtol=1e-3, atol=1e-2)
-    for k in ("value_loss", "policy_loss", "n_act", "mean_rho_prime", "alpha_is"):
-        np.testing.assert_allclose(one.metrics[k][0], gedisc_two_seeds.metrics[k][0], rtol=2e-3, atol=1e-5,
-                                   err_msg=k)
-    # and the two seeds of the pair differ from each other
-    assert not np.allclose(gedisc_two_seeds.metrics["value_loss"][0], gedisc_two_seeds.metrics["value_loss"][1])
-
-
 def test_same_seed_twice_is_identical(gedisc_two_seeds):
     again = _run(GEDISC_SMALL + ["seeds=2"], seeds=2)
     np.testing.assert_array_equal(again.eval_returns, gedisc_two_seeds.eval_returns)
