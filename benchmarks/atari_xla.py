@@ -59,53 +59,50 @@ def python_sps(game: str, n: int, steps: int) -> dict:
     return {"sps": n * steps / s}
 
 
+def scan_sps(step, state, n: int, n_actions: int, steps: int) -> dict:
+    """Agent steps/s of ``step(state, actions) -> (state, reward)`` in jit(lax.scan) with random actions."""
+    @jax.jit
+    def rollout(state, key):
+        def body(s, k):
+            return step(s, jax.random.randint(k, (n,), 0, n_actions, dtype=jnp.int32))
+        return jax.lax.scan(body, state, jax.random.split(key, steps))
+
+    box = {"state": state}
+
+    def once():
+        box["state"], rewards = rollout(box["state"], jax.random.PRNGKey(1))
+        return rewards
+
+    first_s, best = _best(once)
+    return {"sps": n * steps / best, "first_call_s": first_s, "state": box["state"]}
+
+
 def ffi_sps(game: str, n: int, steps: int) -> dict:
     from ale_py.vector_env import AtariVectorEnv
 
     env = AtariVectorEnv(rom_name(game), n, autoreset_mode="NextStep", **ENGINE)
     handle, xla_reset, xla_step = env.xla()
-    n_actions = int(env.single_action_space.n)
     handle, _ = jax.jit(lambda h: xla_reset(h, seed=0))(handle)
 
-    @jax.jit
-    def rollout(handle, key):
-        def body(h, k):
-            a = jax.random.randint(k, (n,), 0, n_actions, dtype=jnp.int32)
-            h, (obs, reward, term, trunc, _) = xla_step(h, a)
-            return h, reward.sum()
-        return jax.lax.scan(body, handle, jax.random.split(key, steps))
+    def step(h, a):
+        h, (_, reward, *_) = xla_step(h, a)
+        return h, reward.sum()
 
-    state = {"h": handle}
-
-    def once():
-        state["h"], rewards = rollout(state["h"], jax.random.PRNGKey(1))
-        return rewards
-
-    compile_s, best = _best(once)
-    platforms = sorted({d.platform for d in state["h"].devices()})
-    return {"sps": n * steps / best, "first_call_s": compile_s, "handle_on": platforms}
+    row = scan_sps(step, handle, n, int(env.single_action_space.n), steps)
+    row["handle_on"] = sorted({d.platform for d in row.pop("state").devices()})
+    return row
 
 
 def host_sps(game: str, n: int, steps: int) -> dict:
     env = AtariEnv(f"atari/{game}")
-    state = jax.jit(lambda k: env.reset(k, n))(jax.random.PRNGKey(0))
 
-    @jax.jit
-    def rollout(state, key):
-        def body(s, k):
-            a = jax.random.randint(k, (n,), 0, env.action_size, dtype=jnp.int32)
-            s, r = env.step(s, a)
-            return s, r.reward.sum()
-        return jax.lax.scan(body, state, jax.random.split(key, steps))
+    def step(s, a):
+        s, r = env.step(s, a)
+        return s, r.reward.sum()
 
-    box = {"s": state}
-
-    def once():
-        box["s"], rewards = rollout(box["s"], jax.random.PRNGKey(1))
-        return rewards
-
-    compile_s, best = _best(once)
-    return {"sps": n * steps / best, "first_call_s": compile_s}
+    row = scan_sps(step, jax.jit(lambda k: env.reset(k, n))(jax.random.PRNGKey(0)), n, env.action_size, steps)
+    row.pop("state")
+    return row
 
 
 def main():
