@@ -7,7 +7,8 @@
 #   benchmarks/gpu_results.sh collect DIR   # report + tarball of runs/gpu (without checkpoints) into DIR
 #
 # Budgets are environment variables: COMPARE_STEPS (MuJoCo comparison, per seed), MINATAR_STEPS,
-# ATARI_STEPS, SEEDS. One (env, algo) program per process: `experiments.plot` merges the comparison dirs.
+# ATARI_STEPS, SEEDS; JOBS picks the groups (default: main compare minatar atari xla). One (env, algo)
+# program per process: `experiments.plot` merges the comparison dirs.
 set -u
 ROOT=runs/gpu
 LOGS=$ROOT/logs
@@ -15,6 +16,7 @@ COMPARE_STEPS=${COMPARE_STEPS:-100000}
 MINATAR_STEPS=${MINATAR_STEPS:-100000}
 ATARI_STEPS=${ATARI_STEPS:-200000}
 SEEDS=${SEEDS:-5}
+JOBS=${JOBS:-main compare minatar atari xla}
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # many processes share the card
 
 job() {  # job NAME CMD...: one background process with its own log
@@ -23,31 +25,34 @@ job() {  # job NAME CMD...: one background process with its own log
   echo "$!" >"$LOGS/$name.pid"
 }
 
+wants() { [[ " $JOBS " == *" $1 "* ]]; }
+
 launch() {
   mkdir -p "$LOGS"
+  wants xla && job atari_xla python3 benchmarks/atari_xla.py --games Breakout,Pong --num-envs 8,64 --steps 2000 \
+    --out $LOGS/atari_xla.json
   # Issue 2's main command at its defaults (1M steps per seed).
-  job humanoid_gedisc_1M python3 -m experiments.run env=humanoid seeds="$SEEDS" out=$ROOT/main
+  wants main && job humanoid_gedisc_1M python3 -m experiments.run env=humanoid seeds="$SEEDS" out=$ROOT/main
   # Fig 4: every (env, algo) one program over seeds.
-  for env in humanoid ant hopper; do
+  wants compare && for env in humanoid ant hopper; do
     for algo in gedisc ppo disc geppo; do
       job "cmp_${env}_${algo}" python3 -m experiments.compare env=$env algo=$algo seeds="$SEEDS" \
         total_steps="$COMPARE_STEPS" out=$ROOT/compare
     done
   done
   # MinAtar: one process per algorithm, the four games in turn.
-  for algo in gedisc ppo; do
+  wants minatar && for algo in gedisc ppo; do
     job "minatar_$algo" python3 -m experiments.compare \
       envs=[breakout_minatar,spaceinvaders_minatar,asterix_minatar,freeway_minatar] algo=$algo \
       seeds="$SEEDS" total_steps="$MINATAR_STEPS" ent_coef=0.01 out=$ROOT/minatar
   done
   # Atari at Table III settings (presets applied by env=atari/<Game>), one seed.
-  for game in Breakout Pong SpaceInvaders; do
+  wants atari && for game in Breakout Pong SpaceInvaders; do
     for algo in gedisc ppo; do
       job "atari_${game}_$algo" python3 -m experiments.compare env=atari/$game algo=$algo seeds=1 \
         total_steps="$ATARI_STEPS" out=$ROOT/atari
     done
   done
-  job atari_xla python3 benchmarks/atari_xla.py --games Breakout,Pong --num-envs 8,64 --steps 2000 --out $LOGS/atari_xla.json
   echo "launched $(ls $LOGS/*.pid | wc -l) jobs"
 }
 
