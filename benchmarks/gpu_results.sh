@@ -7,7 +7,7 @@
 #   benchmarks/gpu_results.sh collect DIR   # report + tarball of runs/gpu (without checkpoints) into DIR
 #
 # Budgets are environment variables: COMPARE_STEPS (MuJoCo comparison, per seed), MINATAR_STEPS,
-# ATARI_STEPS, SEEDS; JOBS picks the groups (default: main compare minatar atari xla). One (env, algo)
+# ATARI_STEPS, SEEDS; COMPARE_ENVS and ATARI_GAMES the envs; JOBS picks the groups (default: main compare minatar atari xla). One (env, algo)
 # program per process: `experiments.plot` merges the comparison dirs.
 set -u
 ROOT=runs/gpu
@@ -17,6 +17,8 @@ MINATAR_STEPS=${MINATAR_STEPS:-100000}
 ATARI_STEPS=${ATARI_STEPS:-200000}
 SEEDS=${SEEDS:-5}
 JOBS=${JOBS:-main compare minatar atari xla}
+COMPARE_ENVS=${COMPARE_ENVS:-humanoid ant hopper}
+ATARI_GAMES=${ATARI_GAMES:-Breakout Pong SpaceInvaders}
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # many processes share the card
 
 job() {  # job NAME CMD...: one background process with its own log
@@ -34,7 +36,7 @@ launch() {
   # Issue 2's main command at its defaults (1M steps per seed).
   wants main && job humanoid_gedisc_1M python3 -m experiments.run env=humanoid seeds="$SEEDS" out=$ROOT/main
   # Fig 4: every (env, algo) one program over seeds.
-  wants compare && for env in humanoid ant hopper; do
+  wants compare && for env in $COMPARE_ENVS; do
     for algo in gedisc ppo disc geppo; do
       job "cmp_${env}_${algo}" python3 -m experiments.compare env=$env algo=$algo seeds="$SEEDS" \
         total_steps="$COMPARE_STEPS" out=$ROOT/compare
@@ -47,7 +49,7 @@ launch() {
       seeds="$SEEDS" total_steps="$MINATAR_STEPS" ent_coef=0.01 out=$ROOT/minatar
   done
   # Atari at Table III settings (presets applied by env=atari/<Game>), one seed.
-  wants atari && for game in Breakout Pong SpaceInvaders; do
+  wants atari && for game in $ATARI_GAMES; do
     for algo in gedisc ppo; do
       job "atari_${game}_$algo" python3 -m experiments.compare env=atari/$game algo=$algo seeds=1 \
         total_steps="$ATARI_STEPS" out=$ROOT/atari
