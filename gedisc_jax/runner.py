@@ -177,8 +177,9 @@ def compiled_run(cfg: TrainConfig, seeds: int, seed: int, chunks: int, points: i
     programs. Returns (programs, whether they came from this cache)."""
     key = (cfg, seeds, seed, chunks, points)
     if key in _COMPILED:
+        _COMPILED[key] = _COMPILED.pop(key)  # most recently used last
         return _COMPILED[key], True
-    if len(_COMPILED) >= 32:  # programs are small next to the device memory they run in
+    if len(_COMPILED) >= 32:  # the least recently used goes; programs are small next to the device memory
         _COMPILED.pop(next(iter(_COMPILED)))
     _COMPILED[key] = CompiledRun(make_train(cfg), seeds, seed, chunks, points)
     return _COMPILED[key], False

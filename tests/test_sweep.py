@@ -64,9 +64,12 @@ def test_sweep_point_equals_a_separate_run(small_sweep):
     assert result.eval_returns.shape == (2, SEEDS, cfg.num_evals + 1)
     assert result.plan.programs == 1
     for g, eps1 in enumerate(GRID["eps1"]):
-        alone = run(cfg, hp.replace(eps1=eps1, value_clip=eps1), seeds=SEEDS, chunks=2)
-        np.testing.assert_allclose(result.eval_returns[g], alone.eval_returns, rtol=1e-3, atol=1e-2)
-        np.testing.assert_allclose(result.metrics["value_loss"][g], alone.metrics["value_loss"], rtol=2e-3, atol=1e-5)
+        # a 2-seed run is the training tests' program (hyperparameters are traced); its seed 0 has the key
+        # of the sweep's seed 0
+        alone = run(cfg, hp.replace(eps1=eps1, value_clip=eps1), seeds=2, chunks=2)
+        np.testing.assert_allclose(result.eval_returns[g], alone.eval_returns[:SEEDS], rtol=1e-3, atol=1e-2)
+        np.testing.assert_allclose(result.metrics["value_loss"][g], alone.metrics["value_loss"][:SEEDS], rtol=2e-3,
+                                   atol=1e-5)
     assert not np.allclose(result.metrics["inner_clip_frac"][0], result.metrics["inner_clip_frac"][1])
 
 
