@@ -6,6 +6,9 @@ from __future__ import annotations
 SMALL = ["env=inverted_pendulum", "num_envs=16", "batch_size=512", "eval_every=2048", "chunks=2"]
 GEDISC_SMALL = SMALL + ["algo=gedisc", "total_steps=16384"]
 PPO_SMALL = SMALL + ["algo=ppo", "total_steps=16384"]
+# gymnax CartPole, N = 8 envs × 32 steps, M = 4: compiles in seconds (sharding and NaN tests).
+CARTPOLE_TINY = dict(env="cartpole", num_envs=8, batch_size=256, num_batches=4, epochs=2, minibatches=4,
+                     total_steps=2048, eval_every=1024, eval_episodes=2)
 
 
 def config_from_overrides(overrides):

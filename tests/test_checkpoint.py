@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers import GEDISC_SMALL, config_from_overrides
+from helpers import CARTPOLE_TINY, GEDISC_SMALL
 
 ROOT = Path(__file__).resolve().parents[1]
 # the learning test's program (same overrides: compiled once per session), a checkpoint after each chunk
@@ -82,7 +82,10 @@ def test_resume_refuses_finished_runs_and_other_overrides(tmp_path):
 def test_nan_stops_the_run_naming_iteration_and_seed():
     from gedisc_jax.runner import NonFiniteError, run
 
-    cfg, hp, _ = config_from_overrides(GEDISC_SMALL)
-    # a learning rate that overflows the params: the same compiled program (hyperparameters are traced)
+    from gedisc_jax import preset
+
+    # CartPole: after the overflow MJX's solver would run every remaining step at its iteration limit
+    cfg, hp = preset("gedisc", **CARTPOLE_TINY)
+    # a learning rate that overflows the params (hyperparameters are traced: no new program for it)
     with pytest.raises(NonFiniteError, match=r"NaN/Inf in params, loss or gradients at iteration \d+ of seed [01]"):
         run(cfg, hp.replace(lr_init=1e38, lr_floor=1e38), seeds=2, chunks=2)

@@ -17,10 +17,10 @@ import pytest
 
 from gedisc_jax import preset
 from gedisc_jax.runner import run, seed_sharding
+from helpers import CARTPOLE_TINY
 
 ROOT = Path(__file__).resolve().parents[1]
-CONFIG = dict(env="cartpole", num_envs=8, batch_size=256, num_batches=4, epochs=2, minibatches=4,
-              total_steps=2048, eval_every=1024, eval_episodes=2)
+CONFIG = CARTPOLE_TINY
 SEEDS = 4
 METRICS = ("value_loss", "policy_loss", "n_act", "mean_rho_prime", "alpha_is")
 
