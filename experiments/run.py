@@ -206,15 +206,12 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
 
     from gedisc_jax.checkpoint import CheckpointError, Checkpoints
     from gedisc_jax.results import RunWriter, new_run_dir, plot_curve, summarize, write_summary
-    from gedisc_jax.runner import NonFiniteError, blocks_per_chunk, initialize_distributed, run
+    from gedisc_jax.runner import NonFiniteError, blocks_per_chunk, initialize_distributed, run, uneven_runs_error
 
     if run_opts.get("distributed"):
-        import jax
-
         initialize_distributed()
-        if run_opts["seeds"] % jax.device_count():
-            fail(f"seeds={run_opts['seeds']} does not split over the {jax.device_count()} devices of "
-                 f"{jax.process_count()} processes; choose a multiple of {jax.device_count()}")
+        if (error := uneven_runs_error(run_opts["seeds"])) is not None:
+            fail(error)
     if not is_lead():  # another host of a distributed run: it trains its share, process 0 writes
         return run_follower(cfg, hp, run_opts)
     if resume_dir is None:

@@ -30,9 +30,18 @@ def seed_sharding(seeds: int):
     if len(devices) > 1 and seeds % len(devices) == 0:
         return NamedSharding(Mesh(np.array(devices), ("seeds",)), PartitionSpec("seeds"))
     if jax.process_count() > 1:
-        raise ValueError(f"{seeds} runs (seeds × grid points) do not split evenly over the {len(devices)} "
-                         f"devices of {jax.process_count()} processes; choose a multiple of {len(devices)}")
+        raise ValueError(uneven_runs_error(seeds))
     return NamedSharding(Mesh(np.array(devices[:1]), ("seeds",)), PartitionSpec("seeds"))
+
+
+def uneven_runs_error(runs: int) -> str | None:
+    """Why ``runs`` cannot run on the devices of several processes (every device needs the same share),
+    or None if it can (or there is one process, where an uneven count just stays on one device)."""
+    n = jax.device_count()
+    if jax.process_count() == 1 or runs % n == 0:
+        return None
+    return (f"seeds={runs} does not split over the {n} devices of {jax.process_count()} processes; "
+            f"choose a multiple of {n}")
 
 
 def initialize_distributed() -> None:

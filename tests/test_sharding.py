@@ -44,6 +44,13 @@ def four_seeds():
     return run(cfg, hp, seeds=SEEDS, chunks=2)
 
 
+def _one_device_process_env(**extra) -> dict:
+    """Environment of a subprocess whose jax sees one CPU device."""
+    return {**os.environ, "PYTHONPATH": str(ROOT), **extra,
+            "XLA_FLAGS": "--xla_force_host_platform_device_count=1 "
+                         "--xla_cpu_enable_concurrency_optimized_scheduler=false"}
+
+
 def test_seed_0_of_four_equals_a_single_seed_run(four_seeds):
     """Seed i's key does not depend on the seed count, so seed 0 of the sharded 4-seed run is the same
     computation as a 1-seed run (a different XLA program: agreement to float32 rounding, while another
@@ -60,11 +67,8 @@ def test_four_seeds_on_two_devices_equal_one_device(four_seeds, tmp_path):
     two = four_seeds
 
     out = tmp_path / "one_device.npz"
-    env = {**os.environ, "PYTHONPATH": str(ROOT),
-           "XLA_FLAGS": "--xla_force_host_platform_device_count=1 "
-                        "--xla_cpu_enable_concurrency_optimized_scheduler=false"}
     subprocess.run([sys.executable, "-c", ONE_DEVICE, json.dumps(CONFIG), str(SEEDS), str(out), json.dumps(METRICS)],
-                   env=env, check=True, timeout=600)
+                   env=_one_device_process_env(), check=True, timeout=600)
     one = np.load(out)
 
     # The per-device program is the same computation on half the batch; agreement to float32 rounding.
@@ -93,10 +97,8 @@ def test_two_processes_equal_one_process_on_two_devices(four_seeds, tmp_path):
                                                        "distributed=true", f"out={tmp_path / 'runs'}"]
     procs = []
     for i in range(2):
-        env = {**os.environ, "PYTHONPATH": str(ROOT), "JAX_COORDINATOR_ADDRESS": f"127.0.0.1:{port}",
-               "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": str(i),
-               "XLA_FLAGS": "--xla_force_host_platform_device_count=1 "
-                            "--xla_cpu_enable_concurrency_optimized_scheduler=false"}
+        env = _one_device_process_env(JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2",
+                                      JAX_PROCESS_ID=str(i))
         procs.append(subprocess.Popen([sys.executable, "-m", "experiments.run", *args], env=env, cwd=tmp_path,
                                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
     outs = [p.communicate(timeout=600)[0] for p in procs]
@@ -105,4 +107,4 @@ def test_two_processes_equal_one_process_on_two_devices(four_seeds, tmp_path):
     rows = np.loadtxt(run_dir / "eval.csv", delimiter=",", skiprows=1)  # seed, env_steps, return
     curves = np.stack([rows[rows[:, 0] == s, 2] for s in range(SEEDS)])
     np.testing.assert_allclose(curves, ref.eval_returns, rtol=1e-5, atol=1e-4)
-    assert "steps 2,048/2,048" not in outs[1] and "run directory" in outs[0]
+    assert "run directory" in outs[0] and "run directory" not in outs[1]  # only process 0 reports
