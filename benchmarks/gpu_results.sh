@@ -7,8 +7,11 @@
 #   benchmarks/gpu_results.sh collect DIR   # report + tarball of runs/gpu (without checkpoints) into DIR
 #
 # Budgets are environment variables: COMPARE_STEPS (MuJoCo comparison, per seed), MINATAR_STEPS,
-# ATARI_STEPS, SEEDS; COMPARE_ENVS and ATARI_GAMES the envs; JOBS picks the groups (default: main compare minatar atari xla). One (env, algo)
-# program per process: `experiments.plot` merges the comparison dirs.
+# ATARI_STEPS, SEEDS; COMPARE_ENVS and ATARI_GAMES the envs; JOBS picks the groups (default: main compare
+# minatar atari; also xla = the Atari engine benchmark, sweep = issue 6's sweep-vs-sequential timing, which
+# should run alone on the card). One (env, algo) program per process: `experiments.plot` merges the
+# comparison dirs. XLA's GPU autotuning is off by default (AUTOTUNE=0) to shorten twenty concurrent
+# compiles (the MLP and MJX matmuls are tiny); AUTOTUNE=4 restores XLA's default.
 set -u
 ROOT=runs/gpu
 LOGS=$ROOT/logs
@@ -16,10 +19,13 @@ COMPARE_STEPS=${COMPARE_STEPS:-100000}
 MINATAR_STEPS=${MINATAR_STEPS:-100000}
 ATARI_STEPS=${ATARI_STEPS:-200000}
 SEEDS=${SEEDS:-5}
-JOBS=${JOBS:-main compare minatar atari xla}
+JOBS=${JOBS:-main compare minatar atari}
+AUTOTUNE=${AUTOTUNE:-0}
+SWEEP_STEPS=${SWEEP_STEPS:-40960}
 COMPARE_ENVS=${COMPARE_ENVS:-humanoid ant hopper}
 ATARI_GAMES=${ATARI_GAMES:-Breakout Pong SpaceInvaders}
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # many processes share the card
+export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=$AUTOTUNE"
 
 job() {  # job NAME CMD...: one background process with its own log
   local name=$1; shift
@@ -55,7 +61,10 @@ launch() {
         total_steps="$ATARI_STEPS" out=$ROOT/atari
     done
   done
-  echo "launched $(ls $LOGS/*.pid | wc -l) jobs"
+  # Issue 6: 3 x 2 grid x 5 seeds on humanoid as one program vs the 6 points one after another.
+  wants sweep && job sweep_timing python3 benchmarks/sweep_timing.py --env humanoid --eps1 0.2,0.4,0.8 \
+    --eps2 0.4,0.8 --seeds "$SEEDS" --total-steps "$SWEEP_STEPS" --out $LOGS/sweep_timing.json
+  echo "launched $(ls $LOGS/*.pid | wc -l) jobs (XLA_FLAGS=$XLA_FLAGS)"
 }
 
 running() {

@@ -99,6 +99,7 @@ class SweepResult:
     plan: SweepPlan
     compile_s: float
     wall_s: float
+    train_s: float = 0.0  # compiled execution only, all program calls
 
     @property
     def final_return(self) -> np.ndarray:
@@ -152,7 +153,8 @@ def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float
         eval_returns=cat([r.eval_returns for r in parts]),
         metrics={name: cat([r.metrics[name] for r in parts]) for name in parts[0].metrics},
         train_episodes={name: cat([r.train_episodes[name] for r in parts]) for name in parts[0].train_episodes},
-        plan=plan, compile_s=compile_s, wall_s=time.perf_counter() - t0)
+        plan=plan, compile_s=compile_s, wall_s=time.perf_counter() - t0,
+        train_s=sum(r.train_s for r in parts))
 
 
 def point_label(point: Mapping[str, float]) -> str:
