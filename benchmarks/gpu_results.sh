@@ -62,8 +62,11 @@ launch() {
     done
   done
   # Issue 6: 3 x 2 grid x 5 seeds on humanoid as one program vs the 6 points one after another.
-  wants sweep && job sweep_timing python3 benchmarks/sweep_timing.py --env humanoid --eps1 0.2,0.4,0.8 \
-    --eps2 0.4,0.8 --seeds "$SEEDS" --total-steps "$SWEEP_STEPS" --out $LOGS/sweep_timing.json
+  # Then issue 7's one-GPU baseline: a 4 x 2 grid x 5 seeds sweep program alone (same script, --no-sequential).
+  wants sweep && job sweep_timing bash -c "python3 benchmarks/sweep_timing.py --env humanoid --eps1 0.2,0.4,0.8 \
+    --eps2 0.4,0.8 --seeds $SEEDS --total-steps $SWEEP_STEPS --out $LOGS/sweep_timing.json && \
+    python3 benchmarks/sweep_timing.py --env humanoid --eps1 0.1,0.2,0.4,0.8 --eps2 0.4,0.8 --seeds $SEEDS \
+    --total-steps $SWEEP_STEPS --no-sequential --returns-out $LOGS/scaling_1gpu.npz --out $LOGS/scaling_1gpu.json"
   echo "launched $(ls $LOGS/*.pid | wc -l) jobs (XLA_FLAGS=$XLA_FLAGS)"
 }
 

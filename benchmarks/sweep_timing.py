@@ -11,6 +11,14 @@ Three ways to train the same 6 points × 5 seeds at the paper preset:
               one point, i.e. what a plain shell loop costs (each process compiles again).
 Every point of the sweep uses the same seed keys as its sequential run, so the returns are compared too
 (max |difference| of the eval curves). Not part of the test suite.
+
+Scaling over devices (issue 7): the sweep shards its run axis over every local device, so the same
+command on 1, 2, 4, 8 devices (``--no-sequential --returns-out R.npz`` each) and then
+
+    python benchmarks/sweep_timing.py --scaling one.json two.json ...
+
+prints wall time, env steps/s, speed-up and efficiency (speed-up ÷ device count) against the first
+file, and whether each run's eval curve equals the first's bit for bit.
 """
 from __future__ import annotations
 
@@ -46,7 +54,12 @@ def main() -> None:
     p.add_argument("--eval-every", type=int, default=None, help="default: total steps (one evaluation at the end)")
     p.add_argument("--chunks", type=int, default=4)
     p.add_argument("--out", default=None)
+    p.add_argument("--no-sequential", action="store_true", help="time the sweep program only")
+    p.add_argument("--returns-out", default=None, help="save the sweep's eval returns [points, seeds, n] (.npz)")
+    p.add_argument("--scaling", nargs="+", metavar="JSON", help="compare earlier --out files; trains nothing")
     a = p.parse_args()
+    if a.scaling:
+        return scaling(a.scaling)
     eval_every = a.eval_every or a.total_steps
     cfg, hp = preset(a.algo, env=a.env, total_steps=a.total_steps, eval_every=eval_every)
     grid = {"eps1": a.eps1, "eps2": a.eps2}
@@ -58,7 +71,27 @@ def main() -> None:
     sw = sweep(cfg, hp, grid, seeds=a.seeds, chunks=a.chunks)
     sweep_wall = time.perf_counter() - t0
     print(f"sweep: wall {sweep_wall:.1f} s (compile {sw.compile_s:.1f} s, execution {sw.train_s:.1f} s)", flush=True)
+    runs_steps = len(points) * a.seeds * cfg.env_steps
+    result = {
+        "env": a.env, "algo": a.algo, "grid": grid, "seeds": a.seeds, "env_steps_per_run": cfg.env_steps,
+        "eval_every": eval_every, "devices": jax.device_count(),
+        "sweep": {"plan": sw.plan.describe(), "wall_s": sweep_wall, "compile_s": sw.compile_s,
+                  "execution_s": sw.train_s, "sps": runs_steps / max(sw.train_s, 1e-9)},
+        "device": jax.devices()[0].device_kind, "jax": jax.__version__, "python": platform.python_version(),
+        "date": time.strftime("%Y-%m-%d"),
+    }
+    if a.returns_out:
+        np.savez(a.returns_out, eval_returns=sw.eval_returns)
+        result["returns_file"] = str(Path(a.returns_out).resolve())
+    if not a.no_sequential:
+        result.update(sequential_points(cfg, hp, points, sw, sweep_wall, a))
+    print(json.dumps(result, indent=2), flush=True)
+    if a.out:
+        Path(a.out).write_text(json.dumps(result, indent=2))
 
+
+def sequential_points(cfg, hp, points, sw, sweep_wall: float, a) -> dict:
+    """The points one after another in this process (one compile, then cached programs)."""
     seq, t0 = [], time.perf_counter()
     for point in points:
         r = run(cfg, hp.replace(**point), seeds=a.seeds, chunks=a.chunks)
@@ -70,11 +103,7 @@ def main() -> None:
     processes_wall = len(points) * (first.compile_s + float(np.mean([r.train_s for r in seq])))
     diff = max(float(np.abs(sw.eval_returns[i] - r.eval_returns).max()) for i, r in enumerate(seq))
     runs_steps = len(points) * a.seeds * cfg.env_steps
-    result = {
-        "env": a.env, "algo": a.algo, "grid": grid, "seeds": a.seeds, "env_steps_per_run": cfg.env_steps,
-        "eval_every": eval_every, "sweep": {"plan": sw.plan.describe(), "wall_s": sweep_wall, "compile_s": sw.compile_s,
-                                            "execution_s": sw.train_s,
-                                            "sps": runs_steps / max(sw.train_s, 1e-9)},
+    return {
         "sequential": {"wall_s": seq_wall, "compile_s": first.compile_s, "execution_s": sum(r.train_s for r in seq),
                        "sps": runs_steps / max(sum(r.train_s for r in seq), 1e-9)},
         "processes_estimate": {"wall_s": processes_wall},
@@ -82,12 +111,26 @@ def main() -> None:
         "ratio_wall_processes_over_sweep": processes_wall / sweep_wall,
         "ratio_execution_sequential_over_sweep": sum(r.train_s for r in seq) / max(sw.train_s, 1e-9),
         "max_abs_eval_difference_sweep_vs_sequential": diff,
-        "device": jax.devices()[0].device_kind, "jax": jax.__version__, "python": platform.python_version(),
-        "date": time.strftime("%Y-%m-%d"),
     }
-    print(json.dumps(result, indent=2), flush=True)
-    if a.out:
-        Path(a.out).write_text(json.dumps(result, indent=2))
+
+
+def scaling(files: list[str]) -> None:
+    """Speed-up and efficiency of each sweep against the first, and bit-for-bit agreement of the curves."""
+    runs = [json.loads(Path(f).read_text()) for f in files]
+    base = runs[0]
+    base_returns = np.load(base["returns_file"])["eval_returns"] if "returns_file" in base else None
+    print("| devices | wall s | compile s | execution s | env steps/s | speed-up | efficiency | curves vs first |")
+    print("|---|---|---|---|---|---|---|---|")
+    for r in runs:
+        speedup = base["sweep"]["execution_s"] / r["sweep"]["execution_s"]
+        same = "n/a"
+        if base_returns is not None and "returns_file" in r:
+            other = np.load(r["returns_file"])["eval_returns"]
+            d = float(np.abs(other - base_returns).max())
+            same = "bit-identical" if np.array_equal(other, base_returns) else f"max abs diff {d:.3g}"
+        s = r["sweep"]
+        print(f"| {r['devices']} | {s['wall_s']:.1f} | {s['compile_s']:.1f} | {s['execution_s']:.1f} | "
+              f"{s['sps']:,.0f} | {speedup:.2f} | {speedup * base['devices'] / r['devices']:.2f} | {same} |")
 
 
 if __name__ == "__main__":
