@@ -216,7 +216,7 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
         return run_follower(cfg, hp, run_opts)
     if resume_dir is None:
         try:
-            run_dir = new_run_dir(run_opts["out"], name or f"{cfg.env}_{cfg.algo}".replace("/", "-"))
+            run_dir = new_run_dir(run_opts["out"], name or f"{cfg.env}_{cfg.algo}")
             OmegaConf.save(OmegaConf.create({**flat_config, **run_opts}), run_dir / "config.yaml")
         except OSError as e:
             fail(f"cannot create a run directory under out={run_opts['out']!r}: {e.strerror or e}")

@@ -187,7 +187,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
     from gedisc_jax.sweep import sweep
 
     try:
-        sweep_dir = new_run_dir(run_opts["out"], f"sweep_{cfg.env}_{cfg.algo}".replace("/", "-"))
+        sweep_dir = new_run_dir(run_opts["out"], f"sweep_{cfg.env}_{cfg.algo}")
     except OSError as e:
         fail(f"cannot create a sweep directory under out={run_opts['out']!r}: {e.strerror or e}")
     OmegaConf.save(OmegaConf.create({**flat, **run_opts, "grid": grid}), sweep_dir / "config.yaml")

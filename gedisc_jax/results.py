@@ -13,8 +13,10 @@ import numpy as np
 
 
 def new_run_dir(base: str | os.PathLike, name: str) -> Path:
-    """Create ``base/name_<timestamp>`` (``_1``, ``_2``… appended if taken) atomically."""
+    """Create ``base/name_<timestamp>`` (``_1``, ``_2``… appended if taken) atomically. A ``/`` in
+    ``name`` (env names such as ``atari/Breakout``, ``gym/Hopper-v5``) becomes ``-``: one directory level."""
     base = Path(base)
+    name = name.replace("/", "-").replace(os.sep, "-")
     base.mkdir(parents=True, exist_ok=True)
     stamp = _dt.datetime.now().strftime("%Y%m%d-%H%M%S")
     for i in range(10_000):

@@ -91,6 +91,12 @@ def test_run_directories_are_never_reused(tmp_path):
     assert a != b and (a / "eval.csv").read_text() == "keep"
 
 
+def test_run_dir_of_an_env_name_with_a_slash_is_one_level(tmp_path):
+    """experiments.compare names runs <env>_<algo>: env=atari/Breakout must not ask for a subfolder."""
+    d = new_run_dir(tmp_path / "cmp", "atari/Breakout_gedisc")
+    assert d.parent == tmp_path / "cmp" and d.name.startswith("atari-Breakout_gedisc_") and d.is_dir()
+
+
 def test_unwritable_out_is_a_clean_error(tmp_path):
     blocker = tmp_path / "file"
     blocker.write_text("")
