@@ -35,6 +35,7 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gedisc_jax import preset  # noqa: E402
+from gedisc_jax.config import load_defaults  # noqa: E402
 from gedisc_jax.runner import run  # noqa: E402
 from gedisc_jax.sweep import grid_points, sweep  # noqa: E402
 
@@ -67,8 +68,10 @@ def main() -> None:
     print(f"{a.env} {a.algo}: {len(points)} points x {a.seeds} seeds, {cfg.env_steps} env steps per run, "
           f"backend {jax.default_backend()} ({jax.devices()[0].device_kind})", flush=True)
 
+    # as experiments.sweep: where the preset's value clip follows ε₁ (GeDISC), each point's does
+    follows = load_defaults(a.algo, a.env).get("value_clip") is None
     t0 = time.perf_counter()
-    sw = sweep(cfg, hp, grid, seeds=a.seeds, chunks=a.chunks)
+    sw = sweep(cfg, hp, grid, seeds=a.seeds, chunks=a.chunks, value_clip_follows_eps1=follows)
     sweep_wall = time.perf_counter() - t0
     print(f"sweep: wall {sweep_wall:.1f} s (compile {sw.compile_s:.1f} s, execution {sw.train_s:.1f} s)", flush=True)
     runs_steps = len(points) * a.seeds * cfg.env_steps
@@ -76,7 +79,7 @@ def main() -> None:
         "env": a.env, "algo": a.algo, "grid": grid, "seeds": a.seeds, "env_steps_per_run": cfg.env_steps,
         "eval_every": eval_every, "devices": jax.device_count(),
         "sweep": {"plan": sw.plan.describe(), "wall_s": sweep_wall, "compile_s": sw.compile_s,
-                  "execution_s": sw.train_s, "sps": runs_steps / max(sw.train_s, 1e-9)},
+                  "execution_s": sw.train_s, "sps": runs_steps / sw.train_s},
         "device": jax.devices()[0].device_kind, "jax": jax.__version__, "python": platform.python_version(),
         "date": time.strftime("%Y-%m-%d"),
     }
@@ -84,32 +87,32 @@ def main() -> None:
         np.savez(a.returns_out, eval_returns=sw.eval_returns)
         result["returns_file"] = str(Path(a.returns_out).resolve())
     if not a.no_sequential:
-        result.update(sequential_points(cfg, hp, points, sw, sweep_wall, a))
+        result.update(sequential_points(cfg, sw, sweep_wall, a))
     print(json.dumps(result, indent=2), flush=True)
     if a.out:
         Path(a.out).write_text(json.dumps(result, indent=2))
 
 
-def sequential_points(cfg, hp, points, sw, sweep_wall: float, a) -> dict:
-    """The points one after another in this process (one compile, then cached programs)."""
+def sequential_points(cfg, sw, sweep_wall: float, a) -> dict:
+    """The sweep's points (its own hyperparameter sets) one after another in this process: one compile,
+    then cached programs."""
     seq, t0 = [], time.perf_counter()
-    for point in points:
-        r = run(cfg, hp.replace(**point), seeds=a.seeds, chunks=a.chunks)
+    for point, point_hp in zip(sw.points, sw.hps):
+        r = run(cfg, point_hp, seeds=a.seeds, chunks=a.chunks)
         seq.append(r)
         print(f"  {point}: wall {r.wall_s:.1f} s (compile {r.compile_s:.1f} s, execution {r.train_s:.1f} s)",
               flush=True)
     seq_wall = time.perf_counter() - t0
-    first = seq[0]
-    processes_wall = len(points) * (first.compile_s + float(np.mean([r.train_s for r in seq])))
+    seq_exec = sum(r.train_s for r in seq)
+    processes_wall = len(seq) * (seq[0].compile_s + seq_exec / len(seq))
     diff = max(float(np.abs(sw.eval_returns[i] - r.eval_returns).max()) for i, r in enumerate(seq))
-    runs_steps = len(points) * a.seeds * cfg.env_steps
     return {
-        "sequential": {"wall_s": seq_wall, "compile_s": first.compile_s, "execution_s": sum(r.train_s for r in seq),
-                       "sps": runs_steps / max(sum(r.train_s for r in seq), 1e-9)},
+        "sequential": {"wall_s": seq_wall, "compile_s": seq[0].compile_s, "execution_s": seq_exec,
+                       "sps": len(seq) * a.seeds * cfg.env_steps / seq_exec},
         "processes_estimate": {"wall_s": processes_wall},
         "ratio_wall_sequential_over_sweep": seq_wall / sweep_wall,
         "ratio_wall_processes_over_sweep": processes_wall / sweep_wall,
-        "ratio_execution_sequential_over_sweep": sum(r.train_s for r in seq) / max(sw.train_s, 1e-9),
+        "ratio_execution_sequential_over_sweep": seq_exec / sw.train_s,
         "max_abs_eval_difference_sweep_vs_sequential": diff,
     }
 
