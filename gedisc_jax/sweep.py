@@ -99,7 +99,7 @@ class SweepResult:
     plan: SweepPlan
     compile_s: float
     wall_s: float
-    train_s: float = 0.0  # compiled execution only, all program calls
+    train_s: float  # compiled execution only, all program calls
 
     @property
     def final_return(self) -> np.ndarray:
