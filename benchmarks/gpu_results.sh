@@ -5,10 +5,12 @@
 #   benchmarks/gpu_results.sh launch        # start every job in the background (setsid), then return
 #   benchmarks/gpu_results.sh wait SECONDS  # print progress until all jobs end or SECONDS pass
 #   benchmarks/gpu_results.sh collect DIR   # report + tarball of runs/gpu (without checkpoints) into DIR
+#   benchmarks/gpu_results.sh chain "G1" "G2 G3" ...  # launch JOBS=G1, wait for it to end, then JOBS="G2 G3"...
+#                                           # (timings alone on the card, then the learning runs together)
 #
 # Budgets are environment variables: COMPARE_STEPS (MuJoCo comparison, per seed), MINATAR_STEPS,
 # ATARI_STEPS, SEEDS; COMPARE_ENVS and ATARI_GAMES the envs; JOBS picks the groups (default: main compare
-# minatar atari; also xla = the Atari engine benchmark, sweep = issue 6's sweep-vs-sequential timing, which
+# minatar atari; also xla = the Atari engine benchmark, bench = issue 2's ant trainer rows, sweep = issue 6's sweep-vs-sequential timing, which
 # should run alone on the card). One (env, algo) program per process: `experiments.plot` merges the
 # comparison dirs. XLA's GPU autotuning is off by default (AUTOTUNE=0) to shorten twenty concurrent
 # compiles (the MLP and MJX matmuls are tiny); AUTOTUNE=4 restores XLA's default.
@@ -37,6 +39,8 @@ wants() { [[ " $JOBS " == *" $1 "* ]]; }
 
 launch() {
   mkdir -p "$LOGS"
+  wants bench && job bench_ant python3 benchmarks/throughput.py --raw ant:64 \
+    --trainers ant:gedisc:1:noeval,ant:ppo:1:noeval --steps 65536 --out $LOGS/bench_ant.json
   wants xla && job atari_xla python3 benchmarks/atari_xla.py --games Breakout,Pong --num-envs 8,64 --steps 2000 \
     --out $LOGS/atari_xla.json
   # Issue 2's main command at its defaults (1M steps per seed).
@@ -48,11 +52,12 @@ launch() {
         total_steps="$COMPARE_STEPS" out=$ROOT/compare
     done
   done
-  # MinAtar: one process per algorithm, the four games in turn.
-  wants minatar && for algo in gedisc ppo; do
-    job "minatar_$algo" python3 -m experiments.compare \
-      envs=[breakout_minatar,spaceinvaders_minatar,asterix_minatar,freeway_minatar] algo=$algo \
-      seeds="$SEEDS" total_steps="$MINATAR_STEPS" ent_coef=0.01 out=$ROOT/minatar
+  # MinAtar: one process per (game, algorithm); eval.csv streams, so a cut run still has its curve.
+  wants minatar && for game in breakout spaceinvaders asterix freeway; do
+    for algo in gedisc ppo; do
+      job "minatar_${game}_$algo" python3 -m experiments.compare env=${game}_minatar algo=$algo \
+        seeds="$SEEDS" total_steps="$MINATAR_STEPS" ent_coef=0.01 out=$ROOT/minatar
+    done
   done
   # Atari at Table III settings (presets applied by env=atari/<Game>), one seed.
   wants atari && for game in $ATARI_GAMES; do
@@ -98,9 +103,19 @@ collect() {
   ls -la "$dest"
 }
 
+chain() {
+  for group in "$@"; do
+    echo "== $(date +%T) group: $group"
+    JOBS="$group" launch
+    while [ "$(running)" -gt 0 ]; do sleep 5; done
+  done
+  echo "== $(date +%T) chain done"
+}
+
 case "${1:-}" in
   launch) launch ;;
   wait) wait_jobs "${2:-540}" ;;
   collect) collect "${2:?collect DIR}" ;;
-  *) echo "usage: $0 launch | wait SECONDS | collect DIR" >&2; exit 2 ;;
+  chain) shift; chain "$@" ;;
+  *) echo "usage: $0 launch | wait SECONDS | collect DIR | chain GROUPS..." >&2; exit 2 ;;
 esac
