@@ -206,12 +206,10 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
 
     from gedisc_jax.checkpoint import CheckpointError, Checkpoints
     from gedisc_jax.results import RunWriter, new_run_dir, plot_curve, summarize, write_summary
-    from gedisc_jax.runner import NonFiniteError, blocks_per_chunk, initialize_distributed, run, uneven_runs_error
+    from gedisc_jax.runner import NonFiniteError, blocks_per_chunk, initialize_distributed, run
 
     if run_opts.get("distributed"):
         initialize_distributed()
-        if (error := uneven_runs_error(run_opts["seeds"])) is not None:
-            fail(error)
     if not is_lead():  # another host of a distributed run: it trains its share, process 0 writes
         return run_follower(cfg, hp, run_opts)
     if resume_dir is None:

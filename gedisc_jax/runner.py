@@ -23,25 +23,26 @@ def seed_keys(seed: int, seeds: int) -> jax.Array:
     return jnp.stack([jax.random.fold_in(base, i) for i in range(seeds)])
 
 
-def seed_sharding(seeds: int):
-    """Shard the run axis over all devices (of every process, after ``jax.distributed.initialize``)
-    when their number divides it; else one device of this process (a single-process run only)."""
-    devices = jax.devices()
-    if len(devices) > 1 and seeds % len(devices) == 0:
-        return NamedSharding(Mesh(np.array(devices), ("seeds",)), PartitionSpec("seeds"))
-    if jax.process_count() > 1:
-        raise ValueError(uneven_runs_error(seeds))
-    return NamedSharding(Mesh(np.array(devices[:1]), ("seeds",)), PartitionSpec("seeds"))
-
-
-def uneven_runs_error(runs: int) -> str | None:
-    """Why ``runs`` cannot run on the devices of several processes (every device needs the same share),
-    or None if it can (or there is one process, where an uneven count just stays on one device)."""
+def run_devices(runs: int) -> int:
+    """How many devices the run axis spreads over: every device of every process in a distributed run
+    (each process must drive its own); in one process, all local devices but never more than ``runs``."""
     n = jax.device_count()
-    if jax.process_count() == 1 or runs % n == 0:
-        return None
-    return (f"seeds={runs} does not split over the {n} devices of {jax.process_count()} processes; "
-            f"choose a multiple of {n}")
+    return n if jax.process_count() > 1 else min(n, runs)
+
+
+def padded_runs(runs: int) -> int:
+    """The run axis rounded up to a multiple of ``run_devices(runs)``: the extra rows are copies of
+    real runs, computed and then dropped, so that any number of seeds × points splits evenly (runs are
+    independent, so a padded run's results equal the unpadded run's)."""
+    d = run_devices(runs)
+    return -(-runs // d) * d
+
+
+def seed_sharding(runs: int):
+    """Shard the (padded) run axis over ``run_devices(runs)`` devices (of every process, after
+    ``jax.distributed.initialize``)."""
+    devices = jax.devices()[:run_devices(runs)]
+    return NamedSharding(Mesh(np.array(devices), ("seeds",)), PartitionSpec("seeds"))
 
 
 def initialize_distributed() -> None:
@@ -91,7 +92,7 @@ class RunResult:
     eval_steps: np.ndarray  # [num_evals + 1] env steps of each evaluation (0 first)
     eval_returns: np.ndarray  # [seeds, num_evals + 1]
     metrics: dict  # name -> [seeds, num_iterations]
-    final_state: object
+    final_state: object  # run axis padded to a multiple of the device count: its first `seeds` rows are the runs
     compile_s: float
     wall_s: float  # whole run, compile included
     train_s: float  # compiled execution only
@@ -123,15 +124,18 @@ class CompiledRun:
         cfg = trainer.cfg
         self.trainer, self.seeds, self.seed, self.points = trainer, seeds, seed, points
         self.runs = runs = seeds * max(points, 1)
+        # the state's run axis is padded to a multiple of the device count (results keep the first `runs`)
+        self.padded_runs = padded = padded_runs(runs)
         self.blocks = blocks = blocks_per_chunk(cfg.num_evals, chunks)
         self.num_chunks = cfg.num_evals // blocks
         self.sharding = sharding = seed_sharding(runs)  # every leaf of the vmapped state: run axis first
         self.replicated = replicated = NamedSharding(sharding.mesh, PartitionSpec())
         # the same seed keys at every grid point: points differ only in their hyperparameters
-        self.keys = put(np.tile(np.asarray(seed_keys(seed, seeds)), (max(points, 1), 1)), sharding)
+        keys = np.tile(np.asarray(seed_keys(seed, seeds)), (max(points, 1), 1))
+        self.keys = put(self.pad(keys), sharding)
         hp_axis = 0 if points else None
         self.hp_sharding = sharding if points else replicated
-        leaf = jax.ShapeDtypeStruct((runs,) if points else (), jnp.float32, sharding=self.hp_sharding)
+        leaf = jax.ShapeDtypeStruct((padded,) if points else (), jnp.float32, sharding=self.hp_sharding)
         hp_shape = Hyperparams(**{k: leaf for k in HYPERPARAM_KEYS})
 
         def init_fn(key, hp):
@@ -173,9 +177,13 @@ class CompiledRun:
             return put(hp.as_arrays(), self.replicated)
         if len(hp) != self.points:
             raise ValueError(f"{len(hp)} hyperparameter sets for a program compiled for {self.points}")
-        stacked = jax.tree_util.tree_map(lambda *xs: jnp.repeat(jnp.stack(xs), self.seeds),
+        stacked = jax.tree_util.tree_map(lambda *xs: self.pad(np.repeat(np.stack(xs), self.seeds)),
                                          *[h.as_arrays() for h in hp])
         return put(stacked, self.hp_sharding)
+
+    def pad(self, x: np.ndarray) -> np.ndarray:
+        """[runs, ...] → [padded_runs, ...]: the padding rows repeat the first runs (cyclically)."""
+        return x[np.arange(self.padded_runs) % self.runs]
 
 
 _COMPILED: dict = {}
@@ -233,8 +241,9 @@ def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None
     metrics: list[dict] = []
 
     def collect(c, m, ev):
-        ev, m = to_host((ev, m))  # [runs, blocks] and the metrics: the chunk's one host round-trip
-        m = {k: v.reshape(runs, -1) for k, v in m.items()}
+        ev, m = to_host((ev, m))  # [padded runs, blocks] and the metrics: the chunk's one host round-trip
+        ev = ev[:runs]
+        m = {k: v[:runs].reshape(runs, -1) for k, v in m.items()}
         bad = np.argwhere(m["nonfinite"] > 0)
         if len(bad):
             run_i, it = bad[np.argmin(bad[:, 1])]
@@ -262,7 +271,7 @@ def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None
     else:
         start = 0
         state, points0 = compiled.init(compiled.keys, hp_dev)
-        evals.append(to_host(compiled.evaluate(points0))[:, :1])
+        evals.append(to_host(compiled.evaluate(points0))[:runs, :1])
         if on_chunk:
             on_chunk(0, np.zeros(1, np.int64), evals[0], {})
 
@@ -285,6 +294,7 @@ def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None
     eval_returns = np.concatenate(evals, axis=1)
     train_episodes = to_host(jax.vmap(lambda e: e.summary())(state.episodes))
     train_episodes["train_episodes"] = to_host(state.episodes.count)
+    train_episodes = {k: v[:runs] for k, v in train_episodes.items()}
     all_metrics = {k: np.concatenate([m[k] for m in metrics], axis=1) for k in metrics[0]}
     return RunResult(cfg=cfg, hp=hp, seeds=runs, seed=seed,
                      eval_steps=per_block * np.arange(cfg.num_evals + 1),

@@ -62,8 +62,9 @@ class SweepPlan:
     points: int
     seeds: int
     run_bytes: int
-    budget_bytes: int
+    budget_bytes: int  # per device
     points_per_program: int
+    devices: int = 1  # the run axis is sharded over them, so a program may use devices × budget_bytes
 
     @property
     def programs(self) -> int:
@@ -72,18 +73,20 @@ class SweepPlan:
     def describe(self) -> str:
         gb = 1024 ** 3
         need = self.run_bytes * self.points * self.seeds
+        over = f" × {self.devices} devices" if self.devices > 1 else ""
         return (f"memory estimate: {self.run_bytes / 2**20:,.0f} MiB per run × {self.points} points × {self.seeds} "
-                f"seeds = {need / gb:,.2f} GiB; budget {self.budget_bytes / gb:,.1f} GiB "
+                f"seeds = {need / gb:,.2f} GiB; budget {self.budget_bytes / gb:,.1f} GiB{over} "
                 f"({MEMORY_FRACTION:.0%} of device memory) → {self.programs} call(s) of {self.points_per_program} "
                 f"point(s) × {self.seeds} seeds, one compile")
 
 
-def plan_sweep(points: int, seeds: int, run_bytes: int, budget_bytes: int) -> SweepPlan:
-    """Points per program: as many as fit the budget, rounded down to a divisor of ``points`` so that
-    every group has the same shape and the program compiles once (at least one point per program)."""
-    fit = max(1, budget_bytes // max(run_bytes * seeds, 1))
+def plan_sweep(points: int, seeds: int, run_bytes: int, budget_bytes: int, devices: int = 1) -> SweepPlan:
+    """Points per program: as many as fit the budget (per device, ``devices`` sharing the run axis),
+    rounded down to a divisor of ``points`` so that every group has the same shape and the program
+    compiles once (at least one point per program)."""
+    fit = max(1, devices * budget_bytes // max(run_bytes * seeds, 1))
     per_program = max(d for d in range(1, min(points, fit) + 1) if points % d == 0)
-    return SweepPlan(points, seeds, run_bytes, budget_bytes, per_program)
+    return SweepPlan(points, seeds, run_bytes, budget_bytes, per_program, devices)
 
 
 @dataclasses.dataclass
@@ -135,7 +138,9 @@ def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float
     env = make_env(cfg.env, cfg.episode_length)
     run_bytes = estimate_run_bytes(cfg, env.obs_size, env.action_size, 1 if cfg.network == "nature_cnn" else 4)
     budget = int(MEMORY_FRACTION * (memory_bytes or device_memory_bytes()))
-    plan = plan_sweep(len(points), seeds, run_bytes, budget)
+    import jax
+
+    plan = plan_sweep(len(points), seeds, run_bytes, budget, jax.device_count())
     if on_plan:
         on_plan(plan.describe())
     t0 = time.perf_counter()

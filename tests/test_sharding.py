@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from gedisc_jax import preset
-from gedisc_jax.runner import run, seed_sharding
+from gedisc_jax.runner import padded_runs, run, seed_sharding
 from helpers import CARTPOLE_TINY
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -42,6 +42,22 @@ def four_seeds():
     assert len(seed_sharding(SEEDS).mesh.devices.flat) == 2  # the run really is split over both devices
     cfg, hp = preset("gedisc", **CONFIG)
     return run(cfg, hp, seeds=SEEDS, chunks=2)
+
+
+def test_an_odd_seed_count_is_padded_and_still_split_over_both_devices(four_seeds):
+    """3 seeds on 2 devices: the run axis is padded to 4 (the extra row repeats seed 0 and is dropped),
+    so both devices work, with the same two runs per device as the 4-seed run: seeds 0-2 equal its
+    first three to float32 rounding."""
+    assert [padded_runs(n) for n in (1, 2, 3, 4, 5)] == [1, 2, 4, 4, 6]
+    assert len(seed_sharding(3).mesh.devices.flat) == 2 and len(seed_sharding(1).mesh.devices.flat) == 1
+    cfg, hp = preset("gedisc", **CONFIG)
+    three = run(cfg, hp, seeds=3, chunks=2)
+    assert three.eval_returns.shape == (3, four_seeds.eval_returns.shape[1])
+    assert {v.shape for v in three.metrics.values()} == {(3, four_seeds.metrics["value_loss"].shape[1])}
+    assert {v.shape for v in three.train_episodes.values()} == {(3,)}
+    np.testing.assert_allclose(three.eval_returns, four_seeds.eval_returns[:3], rtol=1e-5, atol=1e-4)
+    for k in METRICS:
+        np.testing.assert_allclose(three.metrics[k], four_seeds.metrics[k][:3], rtol=1e-4, atol=1e-6, err_msg=k)
 
 
 def _one_device_process_env(**extra) -> dict:

@@ -37,6 +37,9 @@ def test_memory_plan_uses_equal_groups_that_fit():
     assert plan_sweep(4, 2, gib, 100 * gib).programs == 1  # everything fits: one call
     assert plan_sweep(4, 2, 10 * gib, gib).points_per_program == 1  # never less than one point
     assert "4 points × 2 seeds" in plan_sweep(4, 2, gib, 100 * gib).describe()
+    # sharded over 2 devices, each holding half the runs: the same 30 GiB per device fits all 12 points
+    two = plan_sweep(12, 5, gib, 30 * gib, devices=2)
+    assert (two.points_per_program, two.programs) == (12, 1) and "× 2 devices" in two.describe()
     # the estimate is dominated by the buffer: it grows linearly in M·N and in the observation size
     cfg, _, _ = config_from_overrides(GEDISC_SMALL)
     one = estimate_run_bytes(cfg, obs_size=100, action_size=4)
