@@ -25,7 +25,7 @@ import re
 import sys
 from pathlib import Path
 
-from experiments.run import fail, resolve, train_and_write
+from experiments.run import fail, is_lead, resolve, run_follower, train_and_write
 from gedisc_jax.config import ALGOS, CONF_DIR
 from gedisc_jax.envs import ENV_LISTS, ENV_NAMES
 
@@ -142,8 +142,6 @@ def plan(argv: list[str]) -> Plan:
         for label, algo, extra in variants:
             overrides = common + [f"env={env}", f"algo={algo}"] + extra
             cfg, hp, run_opts, flat = resolve(overrides)
-            if run_opts["distributed"]:
-                fail("distributed=true is supported by experiments.run only (not by experiments.compare yet)")
             programs.append(Program(env, label, algo, overrides, cfg, hp, run_opts, flat))
     if ablation is not None:  # the variant that is the algorithm's default config, if one is, is the reference
         _, _, _, base = resolve(common + [f"env={envs[0]}", f"algo={variants[0][1]}"])
@@ -157,6 +155,14 @@ def main(argv: list[str] | None = None) -> dict:
         print(__doc__ + "\n" + USAGE)
         raise SystemExit(0)
     p = plan(argv)
+    if p.programs[0].run_opts["distributed"]:
+        from gedisc_jax.runner import initialize_distributed
+
+        initialize_distributed()
+    if not is_lead():  # another host of a distributed comparison: it trains its share of each program
+        for q in p.programs:
+            run_follower(q.cfg, q.hp, q.run_opts)
+        return {}
 
     from gedisc_jax.report import MANIFEST, load_runs, write_report
     from gedisc_jax.results import new_run_dir

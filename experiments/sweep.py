@@ -170,8 +170,6 @@ def main(argv: list[str] | None = None) -> list[dict]:
         raise SystemExit(0)
     grid, rest, memory_gb = parse_grid(argv)
     cfg, hp, run_opts, flat = resolve(rest)
-    if run_opts["distributed"]:
-        fail("distributed=true is supported by experiments.run only (not by experiments.sweep yet)")
     follows = flat.get("value_clip") is None and "value_clip" not in grid
     from gedisc_jax.config import ConfigError, validate
     from gedisc_jax.sweep import grid_points
@@ -183,9 +181,19 @@ def main(argv: list[str] | None = None) -> list[dict]:
         fail(str(e))
     from omegaconf import OmegaConf
 
+    from experiments.run import is_lead
     from gedisc_jax.results import new_run_dir
     from gedisc_jax.sweep import sweep
 
+    if run_opts["distributed"]:
+        from gedisc_jax.runner import initialize_distributed
+
+        initialize_distributed()
+    if not is_lead():  # another host of a distributed sweep: it trains its share, process 0 writes
+        sweep(cfg, hp, grid, seeds=run_opts["seeds"], seed=run_opts["seed"], chunks=run_opts["chunks"],
+              memory_bytes=None if memory_gb is None else int(memory_gb * 1024 ** 3), on_plan=None,
+              value_clip_follows_eps1=follows)
+        return []
     try:
         sweep_dir = new_run_dir(run_opts["out"], f"sweep_{cfg.env}_{cfg.algo}")
     except OSError as e:

@@ -103,24 +103,64 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def test_two_processes_equal_one_process_on_two_devices(four_seeds, tmp_path):
-    """``experiments.run distributed=true`` as two processes of one device each (gloo collectives on the
-    CPU, as two hosts would run): one run directory, written by process 0, with the same eval curve as
-    the two-device single-process run of the same config."""
-    ref = four_seeds
+def _two_processes(module: str, args: list[str], tmp_path) -> list[str]:
+    """``python -m module args distributed=true`` as two processes of one CPU device each (gloo
+    collectives, as two hosts would run); both must succeed. Returns their outputs."""
     port = _free_port()
-    args = [f"{k}={v}" for k, v in CONFIG.items()] + ["algo=gedisc", f"seeds={SEEDS}", "chunks=2", "progress=false",
-                                                       "distributed=true", f"out={tmp_path / 'runs'}"]
     procs = []
     for i in range(2):
         env = _one_device_process_env(JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2",
                                       JAX_PROCESS_ID=str(i))
-        procs.append(subprocess.Popen([sys.executable, "-m", "experiments.run", *args], env=env, cwd=tmp_path,
-                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+        procs.append(subprocess.Popen([sys.executable, "-m", module, *args, "distributed=true"], env=env,
+                                      cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
     outs = [p.communicate(timeout=600)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
+    return outs
+
+
+def _curves(eval_csv, runs: int) -> np.ndarray:
+    rows = np.loadtxt(eval_csv, delimiter=",", skiprows=1)  # seed, env_steps, return
+    return np.stack([rows[rows[:, 0] == s, 2] for s in range(runs)])
+
+
+def test_two_processes_equal_one_process_on_two_devices(four_seeds, tmp_path):
+    """``experiments.run distributed=true`` on two processes: one run directory, written by process 0,
+    with the same eval curve as the two-device single-process run of the same config."""
+    args = [f"{k}={v}" for k, v in CONFIG.items()] + ["algo=gedisc", f"seeds={SEEDS}", "chunks=2", "progress=false",
+                                                       f"out={tmp_path / 'runs'}"]
+    outs = _two_processes("experiments.run", args, tmp_path)
     (run_dir,) = (tmp_path / "runs").iterdir()  # process 1 wrote nothing
-    rows = np.loadtxt(run_dir / "eval.csv", delimiter=",", skiprows=1)  # seed, env_steps, return
-    curves = np.stack([rows[rows[:, 0] == s, 2] for s in range(SEEDS)])
-    np.testing.assert_allclose(curves, ref.eval_returns, rtol=1e-5, atol=1e-4)
+    np.testing.assert_allclose(_curves(run_dir / "eval.csv", SEEDS), four_seeds.eval_returns, rtol=1e-5, atol=1e-4)
     assert "run directory" in outs[0] and "run directory" not in outs[1]  # only process 0 reports
+
+
+def test_distributed_sweep_equals_the_in_process_sweep(tmp_path):
+    """``experiments.sweep distributed=true``: 2 points × 3 seeds = 6 runs over the 2 processes (3 per
+    device, the layout of the two-device in-process sweep); process 0 writes the one sweep directory,
+    whose per-point curves equal the in-process sweep's."""
+    from gedisc_jax.sweep import sweep
+
+    cfg, hp = preset("gedisc", **CONFIG)
+    ref = sweep(cfg, hp, {"eps1": [0.2, 0.4]}, seeds=3, chunks=2, on_plan=None, value_clip_follows_eps1=True)
+    args = [f"{k}={v}" for k, v in CONFIG.items()] + ["algo=gedisc", "eps1=[0.2,0.4]", "seeds=3", "chunks=2",
+                                                       "progress=false", f"out={tmp_path / 'runs'}"]
+    outs = _two_processes("experiments.sweep", args, tmp_path)
+    (sweep_dir,) = (tmp_path / "runs").iterdir()
+    for i in range(2):
+        np.testing.assert_allclose(_curves(sweep_dir / f"point_{i}" / "eval.csv", 3), ref.eval_returns[i],
+                                   rtol=1e-5, atol=1e-4)
+    assert "sweep directory" in outs[0] and "sweep directory" not in outs[1]
+
+
+def test_distributed_comparison_writes_one_directory(four_seeds, tmp_path):
+    """``experiments.compare distributed=true`` (GeDISC vs PPO, 4 seeds over the 2 processes): process 0
+    writes the one comparison directory; its GeDISC curve equals the in-process two-device run."""
+    args = [f"{k}={v}" for k, v in CONFIG.items()] + ["algos=[gedisc,ppo]", f"seeds={SEEDS}", "chunks=2",
+                                                       "progress=false", f"out={tmp_path / 'runs'}"]
+    outs = _two_processes("experiments.compare", args, tmp_path)
+    (cmp_dir,) = (tmp_path / "runs").iterdir()
+    manifest = json.loads((cmp_dir / "comparison.json").read_text())
+    assert [r["label"] for r in manifest["runs"]] == ["gedisc", "ppo"]
+    gedisc_dir = cmp_dir / manifest["runs"][0]["dir"]
+    np.testing.assert_allclose(_curves(gedisc_dir / "eval.csv", SEEDS), four_seeds.eval_returns, rtol=1e-5, atol=1e-4)
+    assert "comparison directory" in outs[0] and "comparison directory" not in outs[1]
