@@ -10,7 +10,8 @@
 #
 # Budgets are environment variables: COMPARE_STEPS (MuJoCo comparison, per seed), MINATAR_STEPS,
 # ATARI_STEPS, SEEDS; COMPARE_ENVS and ATARI_GAMES the envs; JOBS picks the groups (default: main compare
-# minatar atari; also xla = the Atari engine benchmark, bench = issue 2's ant trainer rows, sweep = issue 6's sweep-vs-sequential timing, which
+# minatar atari; also xla = the Atari engine benchmark, bench = issue 2's ant trainer rows, sweep = issue 6's sweep-vs-sequential timing, scaling = issue 7's
+# one-GPU sweep baseline; the timings
 # should run alone on the card). One (env, algo) program per process: `experiments.plot` merges the
 # comparison dirs. XLA's GPU autotuning is off by default (AUTOTUNE=0) to shorten twenty concurrent
 # compiles (the MLP and MJX matmuls are tiny); AUTOTUNE=4 restores XLA's default.
@@ -67,11 +68,12 @@ launch() {
     done
   done
   # Issue 6: 3 x 2 grid x 5 seeds on humanoid as one program vs the 6 points one after another.
-  # Then issue 7's one-GPU baseline: a 4 x 2 grid x 5 seeds sweep program alone (same script, --no-sequential).
-  wants sweep && job sweep_timing bash -c "python3 benchmarks/sweep_timing.py --env humanoid --eps1 0.2,0.4,0.8 \
-    --eps2 0.4,0.8 --seeds $SEEDS --total-steps $SWEEP_STEPS --out $LOGS/sweep_timing.json && \
-    python3 benchmarks/sweep_timing.py --env humanoid --eps1 0.1,0.2,0.4,0.8 --eps2 0.4,0.8 --seeds $SEEDS \
-    --total-steps $SWEEP_STEPS --no-sequential --returns-out $LOGS/scaling_1gpu.npz --out $LOGS/scaling_1gpu.json"
+  wants sweep && job sweep_timing python3 benchmarks/sweep_timing.py --env humanoid --eps1 0.2,0.4,0.8 \
+    --eps2 0.4,0.8 --seeds $SEEDS --total-steps $SWEEP_STEPS --out $LOGS/sweep_timing.json
+  # Issue 7's one-GPU baseline: a 4 x 2 grid x 5 seeds sweep program alone (same script, --no-sequential).
+  wants scaling && job scaling_1gpu python3 benchmarks/sweep_timing.py --env humanoid --eps1 0.1,0.2,0.4,0.8 \
+    --eps2 0.4,0.8 --seeds $SEEDS --total-steps $SWEEP_STEPS --no-sequential --returns-out $LOGS/scaling_1gpu.npz \
+    --out $LOGS/scaling_1gpu.json
   echo "launched $(ls $LOGS/*.pid | wc -l) jobs (XLA_FLAGS=$XLA_FLAGS)"
 }
 
