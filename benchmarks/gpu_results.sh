@@ -10,9 +10,9 @@
 #
 # Budgets are environment variables: COMPARE_STEPS (MuJoCo comparison, per seed), MINATAR_STEPS,
 # ATARI_STEPS, SEEDS; COMPARE_ENVS and ATARI_GAMES the envs; JOBS picks the groups (default: main compare
-# minatar atari; also xla = the Atari engine benchmark, bench = issue 2's ant trainer rows, sweep = issue 6's sweep-vs-sequential timing, scaling = issue 7's
-# one-GPU sweep baseline; the timings
-# should run alone on the card). One (env, algo) program per process: `experiments.plot` merges the
+# minatar atari; also xla = the Atari engine benchmark, bench = issue 2's ant trainer rows, sweep = issue 6's
+# sweep-vs-sequential timing, scaling = issue 7's one-GPU sweep baseline; the timings should run alone on
+# the card: use `chain`). One (env, algo) program per process: `experiments.plot` merges the
 # comparison dirs. XLA's GPU autotuning is off by default (AUTOTUNE=0) to shorten twenty concurrent
 # compiles (the MLP and MJX matmuls are tiny); AUTOTUNE=4 restores XLA's default.
 set -u
@@ -20,7 +20,7 @@ ROOT=runs/gpu
 LOGS=$ROOT/logs
 COMPARE_STEPS=${COMPARE_STEPS:-100000}
 MINATAR_STEPS=${MINATAR_STEPS:-100000}
-ATARI_STEPS=${ATARI_STEPS:-200000}
+ATARI_STEPS=${ATARI_STEPS:-204800}  # a multiple of the Atari presets' eval_every (102,400)
 SEEDS=${SEEDS:-5}
 JOBS=${JOBS:-main compare minatar atari}
 AUTOTUNE=${AUTOTUNE:-0}

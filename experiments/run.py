@@ -176,6 +176,15 @@ def resolve(overrides: list[str]) -> tuple:
     return split_run(flat)
 
 
+def steps_note(cfg) -> str | None:
+    """The line that says total_steps is rounded down to whole eval periods (never done silently)."""
+    if cfg.env_steps == cfg.total_steps:
+        return None
+    periods = f"{cfg.num_evals} eval period" + ("s" if cfg.num_evals != 1 else "")
+    return (f"note: total_steps={cfg.total_steps} is not a multiple of eval_every={cfg.eval_every}: training "
+            f"{cfg.env_steps:,} env steps ({periods}); choose a multiple of eval_every to train exactly total_steps")
+
+
 def is_lead() -> bool:
     """Process 0 of a distributed run (or the only process) writes results and prints progress."""
     import jax
@@ -231,6 +240,8 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
     seeds = run_opts["seeds"]
     print(f"{cfg.algo} on {cfg.env}: {seeds} seeds × {cfg.env_steps:,} env steps "
           f"(N = {cfg.num_envs} envs × {cfg.num_steps} steps, M = {cfg.num_batches}) → {run_dir}", flush=True)
+    if (note := steps_note(cfg)) is not None:
+        print(note, flush=True)
     print("compiling (one program for all seeds)…", flush=True)
     writer = RunWriter(run_dir, seeds, cfg.batch_size)
     progress = None

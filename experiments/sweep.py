@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import csv
 import sys
-from experiments.run import fail, resolve
+from experiments.run import fail, resolve, steps_note
 from gedisc_jax.config import HYPERPARAM_KEYS
 
 USAGE = "usage: python -m experiments.sweep KEY=[v1,v2,...] [KEY=[...]] [key=value ...]   (e.g. eps1=[0.2,0.4] seeds=5)"
@@ -202,6 +202,8 @@ def main(argv: list[str] | None = None) -> list[dict]:
     n_points = len(grid_points(grid))
     print(f"sweep of {', '.join(grid)}: {n_points} points × {run_opts['seeds']} seeds of {cfg.algo} on {cfg.env}, "
           f"{cfg.env_steps:,} env steps each → {sweep_dir}", flush=True)
+    if (note := steps_note(cfg)) is not None:
+        print(note, flush=True)
 
     def on_chunk(group, done, steps, evals, metrics):
         if run_opts["progress"]:

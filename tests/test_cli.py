@@ -103,3 +103,15 @@ def test_unwritable_out_is_a_clean_error(tmp_path):
     res = _cli([f"out={blocker}/sub", "total_steps=4096"], cwd=tmp_path, timeout=120)
     assert res.returncode == 2
     assert "cannot create a run directory" in res.stderr
+
+
+def test_rounding_total_steps_down_is_said():
+    """total_steps trains whole eval periods; a remainder is announced with the steps actually trained."""
+    from experiments.run import resolve, steps_note
+
+    cfg = resolve(["env=atari/Breakout", "total_steps=200000"])[0]  # Atari evaluates every 102,400 steps
+    assert cfg.env_steps == 102400
+    assert steps_note(cfg) == ("note: total_steps=200000 is not a multiple of eval_every=102400: training 102,400 "
+                               "env steps (1 eval period); choose a multiple of eval_every to train exactly "
+                               "total_steps")
+    assert steps_note(resolve(["env=atari/Breakout", "total_steps=204800"])[0]) is None
