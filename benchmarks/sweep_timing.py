@@ -36,6 +36,7 @@ import numpy as np  # noqa: E402
 
 from gedisc_jax import preset  # noqa: E402
 from gedisc_jax.config import load_defaults  # noqa: E402
+from gedisc_jax.envs import make_env  # noqa: E402
 from gedisc_jax.runner import run  # noqa: E402
 from gedisc_jax.sweep import grid_points, sweep  # noqa: E402
 
@@ -70,6 +71,13 @@ def main() -> None:
 
     # as experiments.sweep: where the preset's value clip follows ε₁ (GeDISC), each point's does
     follows = load_defaults(a.algo, a.env).get("value_clip") is None
+    # The process's one-time costs (the first env construction: imports, device start-up and the
+    # op-by-op compiles of the physics model; 41 s of a first humanoid make_env on the CPU, 1.2 s the
+    # second time) come before both timed modes, which would otherwise charge them to the first.
+    t0 = time.perf_counter()
+    make_env(cfg.env, cfg.episode_length)
+    warmup_s = time.perf_counter() - t0
+    print(f"process warm-up (first env construction): {warmup_s:.1f} s, not timed below", flush=True)
     t0 = time.perf_counter()
     sw = sweep(cfg, hp, grid, seeds=a.seeds, chunks=a.chunks, value_clip_follows_eps1=follows)
     sweep_wall = time.perf_counter() - t0
@@ -77,7 +85,7 @@ def main() -> None:
     runs_steps = len(points) * a.seeds * cfg.env_steps
     result = {
         "env": a.env, "algo": a.algo, "grid": grid, "seeds": a.seeds, "env_steps_per_run": cfg.env_steps,
-        "eval_every": eval_every, "devices": jax.device_count(),
+        "eval_every": eval_every, "devices": jax.device_count(), "process_warmup_s": warmup_s,
         "sweep": {"plan": sw.plan.describe(), "wall_s": sweep_wall, "compile_s": sw.compile_s,
                   "execution_s": sw.train_s, "sps": runs_steps / sw.train_s},
         "device": jax.devices()[0].device_kind, "jax": jax.__version__, "python": platform.python_version(),
