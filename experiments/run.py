@@ -66,8 +66,6 @@ def check_run_keys(flat: dict) -> None:
     for k in ("progress", "distributed"):
         if not isinstance(flat[k], bool):
             fail(f"{k}={flat[k]!r} must be true or false")
-    if flat["distributed"] and flat["checkpoint_every"]:
-        fail("checkpoint_every > 0 is not supported with distributed=true yet; use checkpoint_every=0")
     v = flat["checkpoint_every"]
     if isinstance(v, bool) or not isinstance(v, int) or v < 0:
         fail(f"checkpoint_every={v!r} must be a non-negative integer (iterations; 0 = no checkpoints)")
@@ -192,13 +190,42 @@ def is_lead() -> bool:
     return jax.process_index() == 0
 
 
-def run_follower(cfg, hp, run_opts: dict) -> dict:
-    """A non-lead process of a distributed run: the same compiled program over its devices, no files."""
+def run_follower(cfg, hp, run_opts: dict, checkpoints=None, resume: bool = False) -> dict:
+    """A non-lead process of a distributed run: the same compiled program over its devices, no files of
+    its own (it takes part in every checkpoint save and restore, which are collective)."""
     from gedisc_jax.results import summarize
     from gedisc_jax.runner import run
 
-    result = run(cfg, hp, seeds=run_opts["seeds"], seed=run_opts["seed"], chunks=run_opts["chunks"])
+    try:
+        result = run(cfg, hp, seeds=run_opts["seeds"], seed=run_opts["seed"], chunks=run_opts["chunks"],
+                     checkpoints=checkpoints, resume=resume)
+    finally:
+        if checkpoints:
+            checkpoints.close()
     return summarize(result, cfg.env, cfg.algo)
+
+
+def share_path(path):
+    """Process 0's ``path`` (a Path, or None if it could not make one) on every process of a distributed
+    run; ``path`` itself in a single-process run."""
+    import jax
+
+    if jax.process_count() == 1:
+        return path
+    from pathlib import Path
+
+    import numpy as np
+    from jax.experimental import multihost_utils
+
+    size = 4096
+    data = np.zeros(size, np.uint8)
+    if path is not None:
+        raw = str(path).encode()
+        if len(raw) > size:
+            fail(f"run directory path longer than {size} bytes: {path}")
+        data[:len(raw)] = np.frombuffer(raw, np.uint8)
+    shared = bytes(np.asarray(multihost_utils.broadcast_one_to_all(data))).rstrip(b"\0").decode()
+    return Path(shared) if shared else None
 
 
 def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | None = None,
@@ -219,17 +246,22 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
 
     if run_opts.get("distributed"):
         initialize_distributed()
-    if not is_lead():  # another host of a distributed run: it trains its share, process 0 writes
-        return run_follower(cfg, hp, run_opts)
+    lead = is_lead()  # process 0 of a distributed run writes; the others train their share
     if resume_dir is None:
-        try:
-            run_dir = new_run_dir(run_opts["out"], name or f"{cfg.env}_{cfg.algo}")
-            OmegaConf.save(OmegaConf.create({**flat_config, **run_opts}), run_dir / "config.yaml")
-        except OSError as e:
-            fail(f"cannot create a run directory under out={run_opts['out']!r}: {e.strerror or e}")
+        run_dir, error = None, None
+        if lead:
+            try:
+                run_dir = new_run_dir(run_opts["out"], name or f"{cfg.env}_{cfg.algo}")
+                OmegaConf.save(OmegaConf.create({**flat_config, **run_opts}), run_dir / "config.yaml")
+            except OSError as e:
+                run_dir, error = None, f"cannot create a run directory under out={run_opts['out']!r}: {e.strerror or e}"
+        run_dir = share_path(run_dir)  # the other processes need it for the (collective) checkpoints
+        if run_dir is None:
+            fail(error or "process 0 could not create the run directory (see its output)")
     else:
         run_dir = resume_dir
-        print(f"resuming {run_dir} from its latest checkpoint", flush=True)
+        if lead:
+            print(f"resuming {run_dir} from its latest checkpoint", flush=True)
     checkpoints = None
     if run_opts["checkpoint_every"] > 0:
         per_chunk = blocks_per_chunk(cfg.num_evals, run_opts["chunks"]) * cfg.iters_per_eval
@@ -237,6 +269,8 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
             checkpoints = Checkpoints(run_dir, run_opts["checkpoint_every"], per_chunk, run_opts["keep_checkpoints"])
         except CheckpointError as e:
             fail(str(e))
+    if not lead:
+        return run_follower(cfg, hp, run_opts, checkpoints, resume=resume_dir is not None)
     seeds = run_opts["seeds"]
     print(f"{cfg.algo} on {cfg.env}: {seeds} seeds × {cfg.env_steps:,} env steps "
           f"(N = {cfg.num_envs} envs × {cfg.num_steps} steps, M = {cfg.num_batches}) → {run_dir}", flush=True)

@@ -35,7 +35,6 @@ BAD = [
     (["learning_rate=3"], "'learning_rate'", "valid keys"),
     (["eval_every=1000"], "eval_every=1000", "multiple of batch_size"),
     (["distributed=yes"], "distributed='yes'", "true or false"),
-    (["distributed=true", "checkpoint_every=4"], "checkpoint_every > 0", "checkpoint_every=0"),
 ]
 
 

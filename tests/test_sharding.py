@@ -6,9 +6,11 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import subprocess
 import sys
 import textwrap
+import time
 from pathlib import Path
 
 import jax
@@ -103,16 +105,23 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _two_processes(module: str, args: list[str], tmp_path) -> list[str]:
-    """``python -m module args distributed=true`` as two processes of one CPU device each (gloo
-    collectives, as two hosts would run); both must succeed. Returns their outputs."""
+def _start_two(module: str, args: list[str], tmp_path, distributed: bool = True) -> list[subprocess.Popen]:
+    """``python -m module args [distributed=true]`` as two processes of one CPU device each (gloo
+    collectives, as two hosts would run; a resumed run takes distributed=true from its config)."""
     port = _free_port()
     procs = []
     for i in range(2):
         env = _one_device_process_env(JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2",
                                       JAX_PROCESS_ID=str(i))
-        procs.append(subprocess.Popen([sys.executable, "-m", module, *args, "distributed=true"], env=env,
-                                      cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True))
+        procs.append(subprocess.Popen([sys.executable, "-m", module, *args] + ["distributed=true"] * distributed,
+                                      env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                                      text=True))
+    return procs
+
+
+def _two_processes(module: str, args: list[str], tmp_path) -> list[str]:
+    """Both processes of ``_start_two`` must succeed. Returns their outputs."""
+    procs = _start_two(module, args, tmp_path)
     outs = [p.communicate(timeout=600)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
     return outs
@@ -164,3 +173,41 @@ def test_distributed_comparison_writes_one_directory(four_seeds, tmp_path):
     gedisc_dir = cmp_dir / manifest["runs"][0]["dir"]
     np.testing.assert_allclose(_curves(gedisc_dir / "eval.csv", SEEDS), four_seeds.eval_returns, rtol=1e-5, atol=1e-4)
     assert "comparison directory" in outs[0] and "comparison directory" not in outs[1]
+
+
+def _kill_after_first_checkpoint(procs, out: Path) -> None:
+    """SIGKILL every process of a distributed run as soon as its first checkpoint is complete."""
+    deadline = time.time() + 600
+    while time.time() < deadline:
+        dirs = list(out.glob("*/checkpoints/0"))
+        if dirs and (dirs[0] / "_CHECKPOINT_METADATA").exists():
+            break
+        time.sleep(0.02)
+    for p in procs:
+        p.send_signal(signal.SIGKILL)
+    for p in procs:
+        p.wait(timeout=60)
+    assert [p.returncode for p in procs] == [-signal.SIGKILL] * 2
+
+
+def test_distributed_run_killed_and_resumed_is_bit_identical(tmp_path):
+    """``checkpoint_every`` with ``distributed=true``: both processes take part in every (collective)
+    orbax save; the pair is killed after the first checkpoint, resumed as a pair, and its logs equal an
+    uninterrupted two-process run's byte for byte."""
+    config = {**CONFIG, "total_steps": 16384, "eval_every": 4096}  # 4 chunks of 16 iterations
+    args = [f"{k}={v}" for k, v in config.items()] + ["algo=gedisc", f"seeds={SEEDS}", "chunks=4", "progress=false",
+                                                       "checkpoint_every=16"]
+    _two_processes("experiments.run", args + [f"out={tmp_path / 'reference'}"], tmp_path)
+    (ref_dir,) = (tmp_path / "reference").iterdir()
+
+    cut = tmp_path / "killed"
+    _kill_after_first_checkpoint(_start_two("experiments.run", args + [f"out={cut}"], tmp_path), cut)
+    (run_dir,) = cut.iterdir()
+    assert not (run_dir / "summary.json").exists(), "the run finished before it could be killed"
+
+    resumed = _start_two("experiments.run", [f"resume={run_dir}"], tmp_path, distributed=False)
+    outs = [p.communicate(timeout=600)[0] for p in resumed]
+    assert [p.returncode for p in resumed] == [0, 0], outs
+    assert "resuming" in outs[0] and "resuming" not in outs[1], outs
+    for name in ("eval.csv", "metrics.csv"):
+        assert (run_dir / name).read_bytes() == (ref_dir / name).read_bytes(), name
