@@ -25,7 +25,7 @@ import re
 import sys
 from pathlib import Path
 
-from experiments.run import fail, is_lead, resolve, run_follower, train_and_write
+from experiments.run import fail, is_lead, resolve, train_and_write
 from gedisc_jax.config import ALGOS, CONF_DIR
 from gedisc_jax.envs import ENV_LISTS, ENV_NAMES
 
@@ -160,8 +160,8 @@ def main(argv: list[str] | None = None) -> dict:
 
         initialize_distributed()
     if not is_lead():  # another host of a distributed comparison: it trains its share of each program
-        for q in p.programs:
-            run_follower(q.cfg, q.hp, q.run_opts)
+        for q in p.programs:  # (train_and_write takes the follower's path: no files, collective steps only)
+            train_and_write(q.cfg, q.hp, q.run_opts, q.flat, name=q.name, label=q.label)
         return {}
 
     from gedisc_jax.report import MANIFEST, load_runs, write_report

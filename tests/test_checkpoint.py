@@ -10,11 +10,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers import CARTPOLE_TINY, GEDISC_SMALL
+from helpers import CARTPOLE_TINY
 
 ROOT = Path(__file__).resolve().parents[1]
-# the learning test's program (same overrides: compiled once per session), a checkpoint after each chunk
-ARGS = GEDISC_SMALL + ["seeds=2", "checkpoint_every=1", "progress=false"]
+# gymnax CartPole (compiles in seconds): 8 chunks of 16 iterations, a checkpoint after each chunk
+ARGS = [f"{k}={v}" for k, v in {**CARTPOLE_TINY, "total_steps": 32768, "eval_every": 4096}.items()] + [
+    "algo=gedisc", "chunks=8", "seeds=2", "checkpoint_every=16", "progress=false"]
 
 
 def _start(args, cwd):
@@ -42,7 +43,7 @@ def test_killed_and_resumed_run_is_bit_identical(tmp_path):
 
     killed = _start(ARGS + [f"out={cut_out}"], tmp_path)
     deadline = time.time() + 900
-    while time.time() < deadline:  # SIGKILL as soon as the first checkpoint is complete (chunk 0 of 2)
+    while time.time() < deadline:  # SIGKILL as soon as the first checkpoint is complete (chunk 0 of 8)
         dirs = list(cut_out.glob("*/checkpoints/0"))
         if dirs and (dirs[0] / "_CHECKPOINT_METADATA").exists():
             break

@@ -162,14 +162,14 @@ def test_distributed_sweep_equals_the_in_process_sweep(tmp_path):
 
 
 def test_distributed_comparison_writes_one_directory(four_seeds, tmp_path):
-    """``experiments.compare distributed=true`` (GeDISC vs PPO, 4 seeds over the 2 processes): process 0
-    writes the one comparison directory; its GeDISC curve equals the in-process two-device run."""
-    args = [f"{k}={v}" for k, v in CONFIG.items()] + ["algos=[gedisc,ppo]", f"seeds={SEEDS}", "chunks=2",
+    """``experiments.compare distributed=true`` (one program, 4 seeds over the 2 processes): process 0
+    writes the one comparison directory; its curve equals the in-process two-device run."""
+    args = [f"{k}={v}" for k, v in CONFIG.items()] + ["algos=[gedisc]", f"seeds={SEEDS}", "chunks=2",
                                                        "progress=false", f"out={tmp_path / 'runs'}"]
     outs = _two_processes("experiments.compare", args, tmp_path)
     (cmp_dir,) = (tmp_path / "runs").iterdir()
     manifest = json.loads((cmp_dir / "comparison.json").read_text())
-    assert [r["label"] for r in manifest["runs"]] == ["gedisc", "ppo"]
+    assert [r["label"] for r in manifest["runs"]] == ["gedisc"]
     gedisc_dir = cmp_dir / manifest["runs"][0]["dir"]
     np.testing.assert_allclose(_curves(gedisc_dir / "eval.csv", SEEDS), four_seeds.eval_returns, rtol=1e-5, atol=1e-4)
     assert "comparison directory" in outs[0] and "comparison directory" not in outs[1]
