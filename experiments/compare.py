@@ -25,7 +25,7 @@ import re
 import sys
 from pathlib import Path
 
-from experiments.run import fail, is_lead, resolve, train_and_write
+from experiments.run import fail, join_processes, resolve, train_and_write
 from gedisc_jax.config import ALGOS, CONF_DIR
 from gedisc_jax.envs import ENV_LISTS, ENV_NAMES
 
@@ -155,12 +155,8 @@ def main(argv: list[str] | None = None) -> dict:
         print(__doc__ + "\n" + USAGE)
         raise SystemExit(0)
     p = plan(argv)
-    if p.programs[0].run_opts["distributed"]:
-        from gedisc_jax.runner import initialize_distributed
-
-        initialize_distributed()
-    if not is_lead():  # another host of a distributed comparison: it trains its share of each program
-        for q in p.programs:  # (train_and_write takes the follower's path: no files, collective steps only)
+    if not join_processes(p.programs[0].run_opts):  # another host of a distributed comparison:
+        for q in p.programs:  # its share of each program (train_and_write's follower path: no files)
             train_and_write(q.cfg, q.hp, q.run_opts, q.flat, name=q.name, label=q.label)
         return {}
 

@@ -183,10 +183,16 @@ def steps_note(cfg) -> str | None:
             f"{cfg.env_steps:,} env steps ({periods}); choose a multiple of eval_every to train exactly total_steps")
 
 
-def is_lead() -> bool:
-    """Process 0 of a distributed run (or the only process) writes results and prints progress."""
+def join_processes(run_opts: dict) -> bool:
+    """Join the distributed run when ``distributed=true`` (before anything touches a device); whether
+    this process leads: process 0 of a distributed run, or the only process, writes results and prints
+    progress, the others train their share."""
     import jax
 
+    if run_opts.get("distributed"):
+        from gedisc_jax.runner import initialize_distributed
+
+        initialize_distributed()
     return jax.process_index() == 0
 
 
@@ -217,13 +223,9 @@ def share_path(path):
     import numpy as np
     from jax.experimental import multihost_utils
 
-    size = 4096
-    data = np.zeros(size, np.uint8)
-    if path is not None:
-        raw = str(path).encode()
-        if len(raw) > size:
-            fail(f"run directory path longer than {size} bytes: {path}")
-        data[:len(raw)] = np.frombuffer(raw, np.uint8)
+    data = np.zeros(4096, np.uint8)  # PATH_MAX: every process sends the same shape
+    raw = np.frombuffer(str(path or "").encode(), np.uint8)
+    data[:len(raw)] = raw
     shared = bytes(np.asarray(multihost_utils.broadcast_one_to_all(data))).rstrip(b"\0").decode()
     return Path(shared) if shared else None
 
@@ -242,11 +244,9 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
 
     from gedisc_jax.checkpoint import CheckpointError, Checkpoints
     from gedisc_jax.results import RunWriter, new_run_dir, plot_curve, summarize, write_summary
-    from gedisc_jax.runner import NonFiniteError, blocks_per_chunk, initialize_distributed, run
+    from gedisc_jax.runner import NonFiniteError, blocks_per_chunk, run
 
-    if run_opts.get("distributed"):
-        initialize_distributed()
-    lead = is_lead()  # process 0 of a distributed run writes; the others train their share
+    lead = join_processes(run_opts)
     if resume_dir is None:
         run_dir, error = None, None
         if lead:

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import csv
 import sys
-from experiments.run import fail, resolve, steps_note
+from experiments.run import fail, join_processes, resolve, steps_note
 from gedisc_jax.config import HYPERPARAM_KEYS
 
 USAGE = "usage: python -m experiments.sweep KEY=[v1,v2,...] [KEY=[...]] [key=value ...]   (e.g. eps1=[0.2,0.4] seeds=5)"
@@ -181,18 +181,14 @@ def main(argv: list[str] | None = None) -> list[dict]:
         fail(str(e))
     from omegaconf import OmegaConf
 
-    from experiments.run import is_lead
     from gedisc_jax.results import new_run_dir
     from gedisc_jax.sweep import sweep
 
-    if run_opts["distributed"]:
-        from gedisc_jax.runner import initialize_distributed
-
-        initialize_distributed()
-    if not is_lead():  # another host of a distributed sweep: it trains its share, process 0 writes
-        sweep(cfg, hp, grid, seeds=run_opts["seeds"], seed=run_opts["seed"], chunks=run_opts["chunks"],
-              memory_bytes=None if memory_gb is None else int(memory_gb * 1024 ** 3), on_plan=None,
-              value_clip_follows_eps1=follows)
+    memory_bytes = None if memory_gb is None else int(memory_gb * 1024 ** 3)
+    sweep_args = dict(seeds=run_opts["seeds"], seed=run_opts["seed"], chunks=run_opts["chunks"],
+                      memory_bytes=memory_bytes, value_clip_follows_eps1=follows)
+    if not join_processes(run_opts):  # another host of a distributed sweep: its share; process 0 writes
+        sweep(cfg, hp, grid, on_plan=None, **sweep_args)
         return []
     try:
         sweep_dir = new_run_dir(run_opts["out"], f"sweep_{cfg.env}_{cfg.algo}")
@@ -210,9 +206,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
             print(f"group {group + 1}: steps {int(steps[-1]):,}/{cfg.env_steps:,} | "
                   f"eval return (mean over the group's runs) {float(evals[:, -1].mean()):.1f}", flush=True)
 
-    result = sweep(cfg, hp, grid, seeds=run_opts["seeds"], seed=run_opts["seed"], chunks=run_opts["chunks"],
-                   memory_bytes=None if memory_gb is None else int(memory_gb * 1024 ** 3), on_chunk=on_chunk,
-                   value_clip_follows_eps1=follows)
+    result = sweep(cfg, hp, grid, on_chunk=on_chunk, **sweep_args)
     rows = write_sweep(sweep_dir, result, run_opts, flat)
     print(sweep_markdown(result, rows))
     print(f"sweep directory: {sweep_dir}")
