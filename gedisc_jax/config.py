@@ -17,6 +17,7 @@ from .envs import ENV_NAMES, GYMNAX_ENVS
 
 ALGOS = ("gedisc", "ppo", "disc", "geppo")
 TRUNCATION_MODES = ("bootstrap", "terminal")
+EVAL_POLICIES = ("mode", "sample")  # evaluation actions: most likely / mean, or drawn from the policy
 ALPHA_RULES = ("code", "paper")
 CENTERS = ("behaviour", "one")
 SAMPLERS = ("replacement", "shuffle")
@@ -75,6 +76,7 @@ class TrainConfig:
     total_steps: int = 1_000_000
     eval_every: int = 4096
     eval_episodes: int = 5
+    eval_policy: str = "mode"  # 'mode': deterministic (the paper's MuJoCo protocol); 'sample': stochastic (Atari)
     episode_length: int | None = None  # None: the env's own limit (MuJoCo 1000, CartPole 500, ...)
     truncation: str = "bootstrap"  # 'bootstrap': V(true final obs) at a time limit; 'terminal': the authors' code
     alpha_rule: str = "code"  # 'code': ×2/÷2 at 1.5·J_targ, clip [2^-10, 64]; 'paper': eq. (7)
@@ -161,6 +163,7 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
         raise ConfigError(f"eval_every={cfg.eval_every} must be a multiple of batch_size={cfg.batch_size}")
     if cfg.total_steps < cfg.eval_every:
         raise ConfigError(f"total_steps={cfg.total_steps} must be at least eval_every={cfg.eval_every}")
+    _choice("eval_policy", cfg.eval_policy, EVAL_POLICIES)
     _choice("truncation", cfg.truncation, TRUNCATION_MODES)
     _choice("alpha_rule", cfg.alpha_rule, ALPHA_RULES)
     _choice("center", cfg.center, CENTERS)

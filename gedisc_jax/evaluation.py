@@ -10,9 +10,14 @@ from .networks import Networks
 from .normalization import RunningMeanStd, normalize_obs
 
 
-def evaluate(env: BraxEnv, networks: Networks, params, obs_rms: RunningMeanStd, key, episodes: int):
+def evaluate(env: BraxEnv, networks: Networks, params, obs_rms: RunningMeanStd, key, episodes: int,
+             policy: str = "mode"):
     """Mean raw return of ``episodes`` episodes run in parallel. A ``while_loop`` stops as soon as
-    every episode has ended, so short early-training episodes cost little."""
+    every episode has ended, so short early-training episodes cost little. ``policy='mode'`` acts
+    deterministically (the paper's MuJoCo protocol); ``'sample'`` draws actions from the policy, which
+    Atari needs: a deterministic policy that never presses FIRE after a lost life in Breakout plays
+    on until the 27,000-step cut."""
+    action_key = jax.random.fold_in(key, 1)  # the reset keeps ``key``: mode evaluations are unchanged
     state = env.reset(key, episodes, with_pool=False)  # each env runs one episode
 
     def cond(carry):
@@ -21,7 +26,11 @@ def evaluate(env: BraxEnv, networks: Networks, params, obs_rms: RunningMeanStd, 
 
     def body(carry):
         t, state, returns, alive = carry
-        action = networks.mode(networks.policy(params, normalize_obs(obs_rms, state.obs)))
+        dist = networks.policy(params, normalize_obs(obs_rms, state.obs))
+        if policy == "sample":
+            action = networks.sample(dist, jax.random.fold_in(action_key, t))
+        else:
+            action = networks.mode(dist)
         state, res = env.step(state, action)
         returns = returns + jnp.where(alive, res.reward, 0.0)
         alive = alive & ~(res.termination | res.truncation)

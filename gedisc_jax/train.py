@@ -199,8 +199,9 @@ class Trainer:
         return EvalPoint(state.params, state.normalizer.obs_rms, jax.random.fold_in(state.key, 7919))
 
     def evaluate_point(self, point: EvalPoint) -> jax.Array:
-        """Mean raw return of ``eval_episodes`` deterministic episodes."""
-        return evaluate(self.env, self.networks, point.params, point.obs_rms, point.key, self.cfg.eval_episodes)
+        """Mean raw return of ``eval_episodes`` episodes (actions as ``eval_policy`` says)."""
+        return evaluate(self.env, self.networks, point.params, point.obs_rms, point.key, self.cfg.eval_episodes,
+                        self.cfg.eval_policy)
 
     def evaluate(self, state: TrainState) -> jax.Array:
         return self.evaluate_point(self.eval_point(state))

@@ -24,6 +24,7 @@ minibatches: 32
 total_steps: 1000000
 eval_every: 4096
 eval_episodes: 5
+eval_policy: mode       # mode (deterministic: mean / most likely action) | sample (drawn from the policy; Atari)
 episode_length: null   # null: the env's own limit (MuJoCo 1000, CartPole 500)
 truncation: bootstrap   # bootstrap | terminal (the authors' code treats time limits as terminal)
 alpha_rule: code        # code (×2/÷2, clip [2^-10, 64]) | paper (eq. 7)

@@ -15,6 +15,7 @@ lr_init: 2.5e-4
 lr_floor: 3.0e-5      # the code's floor (not in Table III)
 total_steps: 10000000 # agent steps (40M frames)
 eval_every: 102400
+eval_policy: sample   # a greedy policy that never presses FIRE stalls Breakout until the 27k-step cut
 network: nature_cnn
 obs_norm: false       # pixels: /255 in the network
 reward_scale: false   # rewards are clipped to {-1, 0, 1} by the env wrapper

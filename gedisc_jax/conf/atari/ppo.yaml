@@ -12,6 +12,7 @@ lr_init: 2.5e-4
 lr_floor: 0.0         # lr = 2.5e-4·frac, annealed to zero
 total_steps: 10000000
 eval_every: 102400
+eval_policy: sample   # a greedy policy that never presses FIRE stalls Breakout until the 27k-step cut
 network: nature_cnn
 obs_norm: false
 reward_scale: false
