@@ -7,20 +7,23 @@
 #   benchmarks/gpu_results.sh collect DIR   # report + tarball of runs/gpu (without checkpoints) into DIR
 #   benchmarks/gpu_results.sh chain "G1" "G2 G3" ...  # launch JOBS=G1, wait for it to end, then JOBS="G2 G3"...
 #                                           # (timings alone on the card, then the learning runs together)
+#   (atari-games and atari-bench are internal: the atari and atari_bench groups' loops)
 #
 # Budgets are environment variables: COMPARE_STEPS (MuJoCo comparison, per seed), MINATAR_STEPS,
-# ATARI_STEPS, SEEDS; COMPARE_ENVS and ATARI_GAMES the envs; JOBS picks the groups (default: main compare
+# ATARI_STEPS, ATARI_EVAL_EVERY, SEEDS; COMPARE_ENVS and ATARI_GAMES the envs; JOBS picks the groups (default: main compare
 # minatar atari; also xla = the Atari engine benchmark, bench = issue 2's ant trainer rows, sweep = issue 6's
-# sweep-vs-sequential timing, scaling = issue 7's one-GPU sweep baseline; the timings should run alone on
-# the card: use `chain`). One (env, algo) program per process: `experiments.plot` merges the
+# sweep-vs-sequential timing, scaling = issue 7's one-GPU sweep baseline, atari_bench = Atari trainer rows;
+# the timings should run alone on the card: use `chain`). One (env, algo) program per process: `experiments.plot` merges the
 # comparison dirs. XLA's GPU autotuning is off by default (AUTOTUNE=0) to shorten twenty concurrent
-# compiles (the MLP and MJX matmuls are tiny); AUTOTUNE=4 restores XLA's default.
+# compiles (the MLP and MJX matmuls are tiny); AUTOTUNE=4 restores XLA's default. The Atari programs
+# (Nature-CNN convolutions) use ATARI_AUTOTUNE=4 unless told otherwise.
 set -u
 ROOT=runs/gpu
 LOGS=$ROOT/logs
 COMPARE_STEPS=${COMPARE_STEPS:-100000}
 MINATAR_STEPS=${MINATAR_STEPS:-100000}
-ATARI_STEPS=${ATARI_STEPS:-204800}  # a multiple of the Atari presets' eval_every (102,400)
+ATARI_STEPS=${ATARI_STEPS:-204800}  # a multiple of ATARI_EVAL_EVERY
+ATARI_EVAL_EVERY=${ATARI_EVAL_EVERY:-20480}  # 20 iterations of 8 envs × 128 steps (the preset: 102,400)
 SEEDS=${SEEDS:-5}
 JOBS=${JOBS:-main compare minatar atari}
 AUTOTUNE=${AUTOTUNE:-0}
@@ -28,7 +31,9 @@ SWEEP_STEPS=${SWEEP_STEPS:-40960}
 COMPARE_ENVS=${COMPARE_ENVS:-humanoid ant hopper}
 ATARI_GAMES=${ATARI_GAMES:-Breakout Pong SpaceInvaders}
 export XLA_PYTHON_CLIENT_PREALLOCATE=false  # many processes share the card
-export XLA_FLAGS="${XLA_FLAGS:-} --xla_gpu_autotune_level=$AUTOTUNE"
+ATARI_AUTOTUNE=${ATARI_AUTOTUNE:-4}  # XLA's default for the CNN programs: cuDNN picks conv algorithms by timing
+BASE_XLA_FLAGS=$(echo "${XLA_FLAGS:-}" | sed 's/--xla_gpu_autotune_level=[0-9]*//g')  # children re-read it
+export XLA_FLAGS="$BASE_XLA_FLAGS --xla_gpu_autotune_level=$AUTOTUNE"
 
 job() {  # job NAME CMD...: one background process with its own log
   local name=$1; shift
@@ -60,13 +65,14 @@ launch() {
         seeds="$SEEDS" total_steps="$MINATAR_STEPS" ent_coef=0.01 out=$ROOT/minatar
     done
   done
-  # Atari at Table III settings (presets applied by env=atari/<Game>), one seed.
-  wants atari && for game in $ATARI_GAMES; do
-    for algo in gedisc ppo; do
-      job "atari_${game}_$algo" python3 -m experiments.compare env=atari/$game algo=$algo seeds=1 \
-        total_steps="$ATARI_STEPS" out=$ROOT/atari
-    done
-  done
+  # Atari at Table III settings (presets applied by env=atari/<Game>), one seed: one game at a time,
+  # its GeDISC and PPO programs side by side (six Atari programs sharing the card at once made no
+  # training progress in 5 minutes, session 6), evaluations every ATARI_EVAL_EVERY steps so that a cut
+  # run still has a curve.
+  wants atari && job atari_games bash "$0" atari-games
+  # Atari trainer rows (Pong, PPO and GeDISC, 20 iterations, no evaluation until the end) with XLA's
+  # autotuning off and on, one program at a time: what the convolutions cost on the GPU.
+  wants atari_bench && job bench_atari bash "$0" atari-bench
   # Issue 6: 3 x 2 grid x 5 seeds on humanoid as one program vs the 6 points one after another.
   wants sweep && job sweep_timing python3 benchmarks/sweep_timing.py --env humanoid --eps1 0.2,0.4,0.8 \
     --eps2 0.4,0.8 --seeds $SEEDS --total-steps $SWEEP_STEPS --out $LOGS/sweep_timing.json
@@ -105,6 +111,25 @@ collect() {
   ls -la "$dest"
 }
 
+atari_games() {  # one game after another; per game, GeDISC and PPO together
+  export XLA_FLAGS="$BASE_XLA_FLAGS --xla_gpu_autotune_level=$ATARI_AUTOTUNE"
+  for game in $ATARI_GAMES; do
+    for algo in gedisc ppo; do
+      python3 -m experiments.compare env=atari/$game algo=$algo seeds=1 total_steps="$ATARI_STEPS" \
+        eval_every="$ATARI_EVAL_EVERY" out=$ROOT/atari >"$LOGS/atari_${game}_$algo.log" 2>&1 </dev/null &
+    done
+    wait
+  done
+}
+
+atari_bench() {
+  for level in 0 4; do
+    XLA_FLAGS="$BASE_XLA_FLAGS --xla_gpu_autotune_level=$level" python3 benchmarks/throughput.py --raw "" \
+      --trainers atari/Pong:ppo:1:noeval:envs=8,atari/Pong:gedisc:1:noeval:envs=8 --steps 20480 \
+      --out "$LOGS/bench_atari_autotune$level.json"
+  done
+}
+
 chain() {
   for group in "$@"; do
     echo "== $(date +%T) group: $group"
@@ -119,5 +144,7 @@ case "${1:-}" in
   wait) wait_jobs "${2:-540}" ;;
   collect) collect "${2:?collect DIR}" ;;
   chain) shift; chain "$@" ;;
+  atari-games) atari_games ;;
+  atari-bench) atari_bench ;;
   *) echo "usage: $0 launch | wait SECONDS | collect DIR | chain GROUPS..." >&2; exit 2 ;;
 esac

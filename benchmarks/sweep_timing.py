@@ -125,9 +125,18 @@ def sequential_points(cfg, sw, sweep_wall: float, a) -> dict:
     }
 
 
+def _returns_path(run: dict, json_file: str) -> Path:
+    """The run's --returns-out file: where it was written, else next to its JSON (results moved together)."""
+    path = Path(run["returns_file"])
+    return path if path.exists() else Path(json_file).parent / path.name
+
+
 def scaling(files: list[str]) -> None:
     """Speed-up and efficiency of each sweep against the first, and bit-for-bit agreement of the curves."""
     runs = [json.loads(Path(f).read_text()) for f in files]
+    for r, f in zip(runs, files):
+        if "returns_file" in r:
+            r["returns_file"] = _returns_path(r, f)
     base = runs[0]
     base_returns = np.load(base["returns_file"])["eval_returns"] if "returns_file" in base else None
     print("| devices | wall s | compile s | execution s | env steps/s | speed-up | efficiency | curves vs first |")

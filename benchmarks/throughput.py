@@ -63,7 +63,8 @@ def main():
     p = argparse.ArgumentParser()
     p.add_argument("--raw", default="humanoid:64,humanoid:320,ant:64,ant:320", help="env:num_envs,...")
     p.add_argument("--trainers", default="humanoid:gedisc:1,humanoid:ppo:1,ant:gedisc:1,ant:ppo:1,humanoid:gedisc:5",
-                   help="env:algo:seeds[:noeval],... (paper preset, --num-envs envs; noeval: one evaluation at the end)")
+                   help="env:algo:seeds[:noeval][:envs=E],... (paper preset, --num-envs envs unless envs=E; "
+                        "noeval: one evaluation at the end), e.g. atari/Pong:ppo:1:noeval:envs=8")
     p.add_argument("--num-envs", type=int, default=64)
     p.add_argument("--steps", type=int, default=131072, help="env steps per seed per trainer measurement")
     p.add_argument("--out", default="bench.json")
@@ -91,8 +92,9 @@ def main():
     for item in filter(None, a.trainers.split(",")):
         env_name, algo, seeds, *flags = item.split(":")
         eval_every = a.steps if "noeval" in flags else 4096
+        num_envs = next((int(f[5:]) for f in flags if f.startswith("envs=")), a.num_envs)
         emit({"kind": "trainer", "env": env_name,
-              **trainer_sps(env_name, algo, a.num_envs, a.steps, int(seeds), eval_every)})
+              **trainer_sps(env_name, algo, num_envs, a.steps, int(seeds), eval_every)})
 
 
 if __name__ == "__main__":
