@@ -92,7 +92,7 @@ def main():
     for item in filter(None, a.trainers.split(",")):
         env_name, algo, seeds, *flags = item.split(":")
         eval_every = a.steps if "noeval" in flags else 4096
-        num_envs = next((int(f[5:]) for f in flags if f.startswith("envs=")), a.num_envs)
+        num_envs = next((int(f.removeprefix("envs=")) for f in flags if f.startswith("envs=")), a.num_envs)
         emit({"kind": "trainer", "env": env_name,
               **trainer_sps(env_name, algo, num_envs, a.steps, int(seeds), eval_every)})
 
