@@ -183,6 +183,21 @@ def steps_note(cfg) -> str | None:
             f"{cfg.env_steps:,} env steps ({periods}); choose a multiple of eval_every to train exactly total_steps")
 
 
+def autotune_note(cfg, backend: str, xla_flags: str) -> str | None:
+    """The line that says XLA's GPU autotuning is off for a network with convolutions: with
+    ``--xla_gpu_autotune_level=0`` XLA takes cuDNN's first-listed conv algorithms, and GeDISC's Atari
+    training ran 28× slower on an H100 (docs/BENCHMARKS.md, session 7)."""
+    import re
+
+    from gedisc_jax.envs import ATARI_PREFIX
+
+    convs = cfg.network in ("nature_cnn", "minatar_cnn") or (cfg.network == "auto" and cfg.env.startswith(ATARI_PREFIX))
+    if backend != "gpu" or not convs or not re.search(r"--xla_gpu_autotune_level=0(?!\d)", xla_flags):
+        return None
+    return ("note: XLA_FLAGS has --xla_gpu_autotune_level=0 and this network has convolutions: GeDISC on Atari "
+            "trained 28x slower with it on an H100 (docs/BENCHMARKS.md); drop the flag to let XLA time cuDNN's algorithms")
+
+
 def join_processes(run_opts: dict) -> bool:
     """Join the distributed run when ``distributed=true`` (before anything touches a device); whether
     this process leads: process 0 of a distributed run, or the only process, writes results and prints
@@ -243,7 +258,7 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
     from omegaconf import OmegaConf
 
     from gedisc_jax.checkpoint import CheckpointError, Checkpoints
-    from gedisc_jax.results import RunWriter, new_run_dir, plot_curve, summarize, write_summary
+    from gedisc_jax.results import RunWriter, eval_axis_label, new_run_dir, plot_curve, summarize, write_summary
     from gedisc_jax.runner import NonFiniteError, blocks_per_chunk, run
 
     lead = join_processes(run_opts)
@@ -274,8 +289,13 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
     seeds = run_opts["seeds"]
     print(f"{cfg.algo} on {cfg.env}: {seeds} seeds × {cfg.env_steps:,} env steps "
           f"(N = {cfg.num_envs} envs × {cfg.num_steps} steps, M = {cfg.num_batches}) → {run_dir}", flush=True)
-    if (note := steps_note(cfg)) is not None:
-        print(note, flush=True)
+    import os
+
+    import jax
+
+    for note in (steps_note(cfg), autotune_note(cfg, jax.default_backend(), os.environ.get("XLA_FLAGS", ""))):
+        if note is not None:
+            print(note, flush=True)
     print("compiling (one program for all seeds)…", flush=True)
     writer = RunWriter(run_dir, seeds, cfg.batch_size)
     progress = None
@@ -310,7 +330,7 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
     write_summary(run_dir / "summary.json", summary)
     shown = cfg.algo if label is None else label
     plot_curve(run_dir / "curve.png", result.eval_steps, result.eval_returns, shown,
-               f"{cfg.env}: {shown}, {seeds} seeds (mean ± std)")
+               f"{cfg.env}: {shown}, {seeds} seeds (mean ± std)", eval_axis_label(cfg.eval_episodes, cfg.eval_policy))
     print_table(summary)
     return summary
 

@@ -65,7 +65,7 @@ def write_sweep(sweep_dir, result, run_opts: dict, flat: dict) -> list[dict]:
     from omegaconf import OmegaConf
 
     from gedisc_jax.report import load_run, plot_curves
-    from gedisc_jax.results import RunWriter, plot_curve, summarize, write_summary
+    from gedisc_jax.results import RunWriter, eval_axis_label, plot_curve, summarize, write_summary
     from gedisc_jax.runner import RunResult
     from gedisc_jax.stats import bootstrap_ci
     from gedisc_jax.sweep import point_label
@@ -87,7 +87,8 @@ def write_sweep(sweep_dir, result, run_opts: dict, flat: dict) -> list[dict]:
                        run_dir=str(d))
         write_summary(d / "summary.json", summary)
         plot_curve(d / "curve.png", result.eval_steps, result.eval_returns[i], point_label(point),
-                   f"{result.cfg.env}: {point_label(point)}")
+                   f"{result.cfg.env}: {point_label(point)}",
+                   eval_axis_label(result.cfg.eval_episodes, result.cfg.eval_policy))
         row = dict(point=i, **point, seeds=result.seeds)
         for name, per_seed in (("final", result.final_return[i]), ("mean", result.mean_return[i])):
             low, high = bootstrap_ci(per_seed, n_boot=10_000, ci=0.95, seed=0)

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .results import eval_axis_label
 from .stats import bootstrap_ci, final_return, mean_return, welch_t_test
 
 MANIFEST = "comparison.json"  # written by experiments.compare into the comparison directory
@@ -318,12 +319,13 @@ def _colors(runs: list[RunData]) -> dict:
     return {label: cmap(i % 10) for i, label in enumerate(_ordered(r.label for r in runs))}
 
 
-def _finish(plt, fig, axes, envs, ylabel: str, title: str, path) -> None:
-    """Label every env panel the same way, then save and close the figure."""
-    for ax, env in zip(axes, envs):
+def _finish(plt, fig, axes, envs, ylabel, title: str, path) -> None:
+    """Label every env panel (``ylabel``: one string, or one per env), then save and close the figure."""
+    ylabels = [ylabel] * len(envs) if isinstance(ylabel, str) else ylabel
+    for ax, env, label in zip(axes, envs, ylabels):
         ax.set_title(env)
         ax.set_xlabel("env steps")
-        ax.set_ylabel(ylabel)
+        ax.set_ylabel(label)
         ax.grid(alpha=0.3)
         ax.legend(fontsize="small")
     fig.suptitle(title)
@@ -342,7 +344,16 @@ def plot_curves(path: str | os.PathLike, runs: list[RunData]) -> None:
             mean, std = r.eval_returns.mean(axis=0), r.eval_returns.std(axis=0)
             ax.plot(r.eval_steps, mean, color=colors[r.label], label=f"{r.label} ({r.seeds} seeds)")
             ax.fill_between(r.eval_steps, mean - std, mean + std, color=colors[r.label], alpha=0.2, linewidth=0)
-    _finish(plt, fig, axes, envs, "eval return (5 episodes, deterministic)", "eval return, mean ± std over seeds", path)
+    _finish(plt, fig, axes, envs, [_eval_label([r for r in runs if r.env == env]) for env in envs],
+            "eval return, mean ± std over seeds", path)
+
+
+def _eval_label(runs: list[RunData]) -> str:
+    """The eval protocol of an env's runs (episodes, policy) from their configs; run directories written
+    before ``eval_policy`` existed evaluated the mode."""
+    labels = {eval_axis_label(int(r.config.get("eval_episodes", 5)), str(r.config.get("eval_policy", "mode")))
+              for r in runs}
+    return labels.pop() if len(labels) == 1 else "eval return (protocols differ: see configs)"
 
 
 def plot_reuse(path: str | os.PathLike, runs: list[RunData]) -> bool:

@@ -114,7 +114,15 @@ def _finite(x):
     return x if math.isfinite(x) else None
 
 
-def plot_curve(path: Path, steps, returns, label: str, title: str) -> None:
+EVAL_POLICY_WORDS = {"mode": "deterministic", "sample": "sampled actions"}
+
+
+def eval_axis_label(episodes: int, policy: str) -> str:
+    """The y-axis of an eval curve: how many episodes and which policy (``eval_policy``) it averages."""
+    return f"eval return ({episodes} episodes, {EVAL_POLICY_WORDS[policy]})"
+
+
+def plot_curve(path: Path, steps, returns, label: str, title: str, ylabel: str) -> None:
     """Mean ± std over seeds of the eval return, as the paper's Fig 4."""
     import matplotlib
 
@@ -126,7 +134,7 @@ def plot_curve(path: Path, steps, returns, label: str, title: str) -> None:
     ax.plot(steps, mean, label=label)
     ax.fill_between(steps, mean - std, mean + std, alpha=0.25)
     ax.set_xlabel("env steps")
-    ax.set_ylabel("eval return (5 episodes, deterministic)")
+    ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.legend()
     ax.grid(alpha=0.3)

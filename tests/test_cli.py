@@ -114,3 +114,17 @@ def test_rounding_total_steps_down_is_said():
                                "env steps (1 eval period); choose a multiple of eval_every to train exactly "
                                "total_steps")
     assert steps_note(resolve(["env=atari/Breakout", "total_steps=204800"])[0]) is None
+
+
+def test_gpu_autotuning_off_for_a_cnn_is_said():
+    """--xla_gpu_autotune_level=0 with convolutions on the GPU gets a note; MLPs, the CPU and other levels do not."""
+    from experiments.run import autotune_note, resolve
+
+    atari = resolve(["env=atari/Breakout"])[0]
+    off = "--xla_force_host_platform_device_count=2 --xla_gpu_autotune_level=0"
+    assert autotune_note(atari, "gpu", off).startswith("note: XLA_FLAGS has --xla_gpu_autotune_level=0")
+    assert autotune_note(atari, "cpu", off) is None
+    assert autotune_note(atari, "gpu", "--xla_gpu_autotune_level=4") is None
+    assert autotune_note(atari, "gpu", "--xla_gpu_autotune_level=02") is None  # not level 0
+    assert autotune_note(resolve(["env=breakout_minatar"])[0], "gpu", off) is None  # auto → mlp
+    assert autotune_note(resolve(["env=breakout_minatar", "network=minatar_cnn"])[0], "gpu", off) is not None

@@ -256,3 +256,19 @@ def test_table1_games_won_counts_the_highest_mean_per_game(tmp_path):
     # a seed with no finished episode leaves the game out of the count
     runs[1].summary["per_seed"][0]["train_return_all"] = None
     assert games_won(runs)[1]["train_return_all"] == {"gedisc": 1, "ppo": 1}
+
+
+def test_curve_axis_names_each_envs_eval_protocol(tmp_path):
+    """The eval-curve y-axis comes from the runs' configs (episodes, eval_policy), per env panel."""
+    from gedisc_jax.report import RunData, _eval_label
+
+    def run(env, config):
+        return RunData(tmp_path, env, "gedisc", "gedisc", config, np.arange(2), np.zeros((1, 2)), None, None, None)
+
+    atari = [run("atari/Pong", {"eval_episodes": 5, "eval_policy": "sample"})] * 2
+    assert _eval_label(atari) == "eval return (5 episodes, sampled actions)"
+    # a run directory from before eval_policy existed evaluated the mode
+    assert _eval_label([run("humanoid", {"eval_episodes": 10})]) == "eval return (10 episodes, deterministic)"
+    mixed = [run("hopper", {"eval_episodes": 5, "eval_policy": "mode"}),
+             run("hopper", {"eval_episodes": 5, "eval_policy": "sample"})]
+    assert _eval_label(mixed) == "eval return (protocols differ: see configs)"
