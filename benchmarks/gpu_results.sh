@@ -10,7 +10,7 @@
 #   (atari-games and atari-bench are internal: the atari and atari_bench groups' loops)
 #
 # Budgets are environment variables: COMPARE_STEPS (MuJoCo comparison, per seed), MINATAR_STEPS,
-# ATARI_STEPS, ATARI_EVAL_EVERY, SEEDS; COMPARE_ENVS and ATARI_GAMES the envs; JOBS picks the groups (default: main compare
+# ATARI_STEPS, ATARI_EVAL_EVERY, ATARI_SEEDS, SEEDS; COMPARE_ENVS and ATARI_GAMES the envs; JOBS picks the groups (default: main compare
 # minatar atari; also xla = the Atari engine benchmark, bench = issue 2's ant trainer rows, sweep = issue 6's
 # sweep-vs-sequential timing, scaling = issue 7's one-GPU sweep baseline, atari_bench = Atari trainer rows;
 # the timings should run alone on the card: use `chain`). One (env, algo) program per process: `experiments.plot` merges the
@@ -24,6 +24,7 @@ COMPARE_STEPS=${COMPARE_STEPS:-100000}
 MINATAR_STEPS=${MINATAR_STEPS:-100000}
 ATARI_STEPS=${ATARI_STEPS:-204800}  # a multiple of ATARI_EVAL_EVERY
 ATARI_EVAL_EVERY=${ATARI_EVAL_EVERY:-20480}  # 20 iterations of 8 envs × 128 steps (the preset: 102,400)
+ATARI_SEEDS=${ATARI_SEEDS:-1}  # seeds per Atari program (one compiled program; the paper ran 3)
 SEEDS=${SEEDS:-5}
 JOBS=${JOBS:-main compare minatar atari}
 AUTOTUNE=${AUTOTUNE:-0}
@@ -115,7 +116,7 @@ atari_games() {  # one game after another; per game, GeDISC and PPO together
   export XLA_FLAGS="$BASE_XLA_FLAGS --xla_gpu_autotune_level=$ATARI_AUTOTUNE"
   for game in $ATARI_GAMES; do
     for algo in gedisc ppo; do
-      python3 -m experiments.compare env=atari/$game algo=$algo seeds=1 total_steps="$ATARI_STEPS" \
+      python3 -m experiments.compare env=atari/$game algo=$algo seeds="$ATARI_SEEDS" total_steps="$ATARI_STEPS" \
         eval_every="$ATARI_EVAL_EVERY" out=$ROOT/atari >"$LOGS/atari_${game}_$algo.log" 2>&1 </dev/null &
     done
     wait
