@@ -7,6 +7,7 @@ Overrides are Hydra-style ``key=value``; defaults live in gedisc_jax/conf (confi
 """
 from __future__ import annotations
 
+import os
 import sys
 import time
 from typing import NoReturn
@@ -186,13 +187,16 @@ def steps_note(cfg) -> str | None:
 def autotune_note(cfg, backend: str, xla_flags: str) -> str | None:
     """The line that says XLA's GPU autotuning is off for a network with convolutions: with
     ``--xla_gpu_autotune_level=0`` XLA takes cuDNN's first-listed conv algorithms, and GeDISC's Atari
-    training ran 28× slower on an H100 (docs/BENCHMARKS.md, session 7)."""
+    training ran 28× slower on an H100 (docs/BENCHMARKS.md, session 7). The network is the one training
+    will choose (``networks.choose_network``); the env is built only when the flag is there."""
     import re
 
-    from gedisc_jax.envs import ATARI_PREFIX
+    if backend != "gpu" or not re.search(r"--xla_gpu_autotune_level=0(?!\d)", xla_flags):
+        return None
+    from gedisc_jax.envs import make_env
+    from gedisc_jax.networks import TRUNKS, choose_network
 
-    convs = cfg.network in ("nature_cnn", "minatar_cnn") or (cfg.network == "auto" and cfg.env.startswith(ATARI_PREFIX))
-    if backend != "gpu" or not convs or not re.search(r"--xla_gpu_autotune_level=0(?!\d)", xla_flags):
+    if choose_network(make_env(cfg.env).obs_shape, cfg.network) not in TRUNKS:  # TRUNKS: the conv trunks
         return None
     return ("note: XLA_FLAGS has --xla_gpu_autotune_level=0 and this network has convolutions: GeDISC on Atari "
             "trained 28x slower with it on an H100 (docs/BENCHMARKS.md); drop the flag to let XLA time cuDNN's algorithms")
@@ -289,8 +293,6 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
     seeds = run_opts["seeds"]
     print(f"{cfg.algo} on {cfg.env}: {seeds} seeds × {cfg.env_steps:,} env steps "
           f"(N = {cfg.num_envs} envs × {cfg.num_steps} steps, M = {cfg.num_batches}) → {run_dir}", flush=True)
-    import os
-
     import jax
 
     for note in (steps_note(cfg), autotune_note(cfg, jax.default_backend(), os.environ.get("XLA_FLAGS", ""))):
