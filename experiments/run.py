@@ -129,12 +129,14 @@ class Progress:
             self.task = self.bar.add_task("train", total=total_steps, info="")
             self.bar.start()
 
-    def update(self, steps: int, eval_mean: float) -> None:
+    def update(self, steps: int, eval_step: int, eval_mean: float) -> None:
+        """``steps`` trained so far; the latest evaluation: its env step and mean return over seeds
+        (evaluations run in groups of chunks, so it may lag the training)."""
         if not self.enabled:
             return
         elapsed = time.perf_counter() - self.t0
         sps = self.seeds * steps / max(elapsed, 1e-9)
-        info = f"SPS {sps:,.0f} (all seeds) | eval return {eval_mean:,.1f}"
+        info = f"SPS {sps:,.0f} (all seeds) | eval return {eval_mean:,.1f} at {eval_step:,}"
         if self.bar:
             self.bar.update(self.task, completed=steps, info=info)
         else:
@@ -302,12 +304,16 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
     writer = RunWriter(run_dir, seeds, cfg.batch_size)
     progress = None
 
+    latest_eval = [0, float("nan")]  # (env step, mean return over seeds) of the newest evaluation
+
     def on_chunk(done_evals, steps, evals, metrics):
         nonlocal progress
         if progress is None:
             progress = Progress(cfg.env_steps, seeds, run_opts["progress"])
         writer.write_chunk(steps, evals, metrics)
-        progress.update(int(steps[-1]), float(evals[:, -1].mean()))
+        if len(steps):
+            latest_eval[:] = [int(steps[-1]), float(evals[:, -1].mean())]
+        progress.update(done_evals * cfg.eval_every, *latest_eval)
 
     try:
         result = run(cfg, hp, seeds=seeds, seed=run_opts["seed"], chunks=run_opts["chunks"], on_chunk=on_chunk,

@@ -202,10 +202,15 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if (note := steps_note(cfg)) is not None:
         print(note, flush=True)
 
+    latest_eval = {}  # group -> (env step, mean return) of its newest evaluation
+
     def on_chunk(group, done, steps, evals, metrics):
-        if run_opts["progress"]:
-            print(f"group {group + 1}: steps {int(steps[-1]):,}/{cfg.env_steps:,} | "
-                  f"eval return (mean over the group's runs) {float(evals[:, -1].mean()):.1f}", flush=True)
+        if len(steps):
+            latest_eval[group] = (int(steps[-1]), float(evals[:, -1].mean()))
+        if run_opts["progress"] and metrics:  # one line per chunk trained
+            step, value = latest_eval.get(group, (0, float("nan")))
+            print(f"group {group + 1}: steps {done * cfg.eval_every:,}/{cfg.env_steps:,} | "
+                  f"eval return (mean over the group's runs) {value:.1f} at {step:,}", flush=True)
 
     result = sweep(cfg, hp, grid, on_chunk=on_chunk, **sweep_args)
     rows = write_sweep(sweep_dir, result, run_opts, flat)

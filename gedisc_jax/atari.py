@@ -109,6 +109,7 @@ class AtariEnv:
     """An ALE game behind the ``BraxEnv`` interface (discrete actions, uint8 frames)."""
 
     discrete = True
+    host_stepped = True  # emulators live on the CPU: the runner evaluates one chunk's points per call
     obs_shape = OBS_SHAPE
     obs_size = math.prod(OBS_SHAPE)
 

@@ -73,9 +73,11 @@ class TrainConfig:
     num_batches: int = 64  # M batches kept in the ring buffer
     epochs: int = 10
     minibatches: int = 32  # gradient steps per epoch
+    minibatch_buckets: int = 4  # static minibatch widths M, M/2, …: the epochs run at the smallest ≥ n_act (1: always M)
     total_steps: int = 1_000_000
     eval_every: int = 4096
     eval_episodes: int = 5
+    eval_batch: int = 128  # evaluation points (per run) evaluated side by side in one call
     eval_policy: str = "mode"  # 'mode': deterministic (the paper's MuJoCo protocol); 'sample': stochastic (Atari)
     episode_length: int | None = None  # None: the env's own limit (MuJoCo 1000, CartPole 500, ...)
     truncation: str = "bootstrap"  # 'bootstrap': V(true final obs) at a time limit; 'terminal': the authors' code
@@ -147,7 +149,7 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
     _choice("env", cfg.env, ENV_NAMES)
     _choice("algo", cfg.algo, ALGOS)
     for name in ("num_envs", "batch_size", "num_batches", "epochs", "minibatches", "total_steps",
-                 "eval_every", "eval_episodes"):
+                 "eval_every", "eval_episodes", "minibatch_buckets", "eval_batch"):
         _positive_int(name, getattr(cfg, name))
     if cfg.episode_length is not None:
         _positive_int("episode_length", cfg.episode_length)

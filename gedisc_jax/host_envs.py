@@ -181,6 +181,8 @@ class HostEnv:
     Continuous actions are clipped to the action space's bounds (as SB3 and CleanRL do for the
     published PPO numbers); discrete action spaces give a categorical policy."""
 
+    host_stepped = True  # instances live on the CPU: the runner evaluates one chunk's points per call
+
     def __init__(self, name: str, episode_length: int | None = None):
         import gymnasium as gym
 

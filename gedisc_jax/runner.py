@@ -110,10 +110,20 @@ class RunResult:
         return self.seeds * self.cfg.env_steps / max(self.train_s, 1e-9)
 
 
+def eval_group_chunks(cfg: TrainConfig, blocks: int, num_chunks: int, host_stepped: bool) -> int:
+    """How many chunks' eval points one evaluation call takes: ⌈eval_batch / blocks⌉ (at most every
+    chunk). Evaluating many points side by side costs about as much as one (a call lasts as long as
+    its longest episode), so fewer, wider calls take most of the evaluation time away. Host-stepped
+    envs (gym/, atari/) keep one chunk per call: their eval instances live on the CPU, one per env."""
+    if host_stepped:
+        return 1
+    return max(1, min(num_chunks, -(-cfg.eval_batch // blocks)))
+
+
 class CompiledRun:
     """AOT-compiled programs for one (config, seeds, seed, chunks): ``init`` (train state and the
     step-0 eval points), ``chunk`` (``blocks`` blocks of iterations → metrics and eval points) and
-    ``evaluate`` (a [seeds, blocks] stack of eval points → returns).
+    ``evaluate`` (``eval_group`` stacks of [seeds, blocks] eval points → returns [seeds, eval_group·blocks]).
 
     Hyperparameters are arguments, not constants, so one CompiledRun serves any values of them."""
 
@@ -128,6 +138,7 @@ class CompiledRun:
         self.padded_runs = padded = padded_runs(runs)
         self.blocks = blocks = blocks_per_chunk(cfg.num_evals, chunks)
         self.num_chunks = cfg.num_evals // blocks
+        self.eval_group = eval_group_chunks(cfg, blocks, self.num_chunks, getattr(trainer.env, "host_stepped", False))
         self.sharding = sharding = seed_sharding(runs)  # every leaf of the vmapped state: run axis first
         self.replicated = replicated = NamedSharding(sharding.mesh, PartitionSpec())
         # the same seed keys at every grid point: points differ only in their hyperparameters
@@ -145,6 +156,10 @@ class CompiledRun:
             point = trainer.eval_point(state)
             return state, jax.tree_util.tree_map(lambda x: jnp.broadcast_to(x, (blocks,) + x.shape), point)
 
+        def evaluate_fn(stacks):  # eval_group stacks [runs, blocks, ...] → returns [runs, eval_group·blocks]
+            points = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=1), *stacks)
+            return jax.vmap(trainer.evaluate_points)(points)
+
         t0 = time.perf_counter()
         init = jax.jit(jax.vmap(init_fn, in_axes=(0, hp_axis)), in_shardings=(sharding, self.hp_sharding),
                        out_shardings=sharding)
@@ -152,10 +167,12 @@ class CompiledRun:
         state_shape, points_shape = jax.tree_util.tree_map(
             lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), lowered_init.out_info)
         self.state_shape = state_shape  # what a checkpoint restores into
-        evaluate = jax.jit(jax.vmap(trainer.evaluate_points), in_shardings=sharding, out_shardings=sharding)
-        chunk = jax.jit(jax.vmap(lambda s, h: trainer.run_chunk(s, h, blocks), in_axes=(0, hp_axis)),
+        evaluate = jax.jit(evaluate_fn, in_shardings=(sharding,), out_shardings=sharding)
+        # axis_name: the update picks one minibatch width for all runs (update.run_epochs)
+        chunk = jax.jit(jax.vmap(lambda s, h: trainer.run_chunk(s, h, blocks), in_axes=(0, hp_axis),
+                                 axis_name=trainer.run_axis),
                         in_shardings=(sharding, self.hp_sharding), out_shardings=sharding, donate_argnums=0)
-        lowered = {"init": lowered_init, "evaluate": evaluate.lower(points_shape),
+        lowered = {"init": lowered_init, "evaluate": evaluate.lower((points_shape,) * self.eval_group),
                    "chunk": chunk.lower(state_shape, hp_shape)}
         self.compile_times: dict[str, float] = {}
 
@@ -168,8 +185,16 @@ class CompiledRun:
         # XLA compiles outside the GIL: the programs (each with its own copy of the physics) compile
         # in parallel, so compile time is the longest of them, not their sum.
         with concurrent.futures.ThreadPoolExecutor(len(lowered)) as pool:
-            self.init, self.evaluate, self.chunk = pool.map(compile_one, lowered)
+            self.init, self._evaluate, self.chunk = pool.map(compile_one, lowered)
         self.compile_s = time.perf_counter() - t0
+
+    def evaluate(self, stacks: list):
+        """Returns of up to ``eval_group`` point stacks, [padded runs, eval_group·blocks] on device, the
+        first len(stacks)·blocks columns theirs (fewer stacks are padded with copies of the last)."""
+        stacks = list(stacks)
+        if not 1 <= len(stacks) <= self.eval_group:
+            raise ValueError(f"{len(stacks)} point stacks for an evaluate program of {self.eval_group}")
+        return self._evaluate(tuple(stacks + [stacks[-1]] * (self.eval_group - len(stacks))))
 
     def put_hyperparams(self, hp: Hyperparams | Sequence[Hyperparams]) -> Hyperparams:
         """One set (``points = 0``) or ``points`` sets, each repeated for its seeds along the run axis."""
@@ -186,6 +211,7 @@ class CompiledRun:
         return x[np.arange(self.padded_runs) % self.runs]
 
 
+RUN_AXIS = "runs"  # the name of the vmap axis over seeds × grid points
 _COMPILED: dict = {}
 
 
@@ -198,7 +224,7 @@ def compiled_run(cfg: TrainConfig, seeds: int, seed: int, chunks: int, points: i
         return _COMPILED[key], True
     if len(_COMPILED) >= 32:  # the least recently used goes; programs are small next to the device memory
         _COMPILED.pop(next(iter(_COMPILED)))
-    _COMPILED[key] = CompiledRun(make_train(cfg), seeds, seed, chunks, points)
+    _COMPILED[key] = CompiledRun(make_train(cfg, run_axis=RUN_AXIS), seeds, seed, chunks, points)
     return _COMPILED[key], False
 
 
@@ -233,17 +259,18 @@ def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None
     compiled, cached = compiled_run(cfg, seeds, seed, chunks, points)
     compile_s = 0.0 if cached else compiled.compile_s
     hp_dev = compiled.put_hyperparams(hp)
-    runs = compiled.runs
+    runs, blocks = compiled.runs, compiled.blocks
     per_block = cfg.iters_per_eval * cfg.batch_size
-    per_chunk_iters = compiled.blocks * cfg.iters_per_eval
+    per_chunk_iters = blocks * cfg.iters_per_eval
     t_run = time.perf_counter()
-    evals: list[np.ndarray] = []
+    evals: list[np.ndarray] = []  # [runs, n] pieces in step order, step 0 first
     metrics: list[dict] = []
+    no_evals, no_steps = np.zeros((runs, 0), np.float32), np.zeros(0, np.int64)
 
-    def collect(c, m, ev):
-        ev, m = to_host((ev, m))  # [padded runs, blocks] and the metrics: the chunk's one host round-trip
-        ev = ev[:runs]
-        m = {k: v[:runs].reshape(runs, -1) for k, v in m.items()}
+    trained = [0]  # eval periods trained so far (for on_chunk's progress)
+
+    def read_metrics(c, m):
+        m = {k: v[:runs].reshape(runs, -1) for k, v in to_host(m).items()}  # the chunk's host round-trip
         bad = np.argwhere(m["nonfinite"] > 0)
         if len(bad):
             run_i, it = bad[np.argmin(bad[:, 1])]
@@ -252,43 +279,61 @@ def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None
             raise NonFiniteError(f"NaN/Inf in params, loss or gradients at iteration {c * per_chunk_iters + it + 1} "
                                  f"of {where}; stopped" + (f" (last good checkpoint: chunk {last})" if last is not None
                                                            else ""))
-        evals.append(ev)
         metrics.append(m)
+        trained[0] = (c + 1) * blocks
         if on_chunk:
-            done = (c + 1) * compiled.blocks
-            on_chunk(done, per_block * np.arange(done - compiled.blocks + 1, done + 1), ev, m)
+            on_chunk(trained[0], no_steps, no_evals, m)
+
+    def read_evals(first_block, n_blocks, ev):
+        ev = to_host(ev)[:runs, :n_blocks]
+        evals.append(ev)
+        if on_chunk:
+            on_chunk(trained[0], per_block * np.arange(first_block + 1, first_block + n_blocks + 1), ev, {})
 
     if resume:
         last, state, old_evals, old_metrics = checkpoints.restore(compiled.state_shape)
         start = last + 1
+        trained[0] = start * blocks
         evals.append(old_evals)
         metrics.append(old_metrics)
         if on_chunk:  # the restored logs, so that writers can rebuild their files
             on_chunk(0, np.zeros(1, np.int64), old_evals[:, :1], {})
             if old_evals.shape[1] > 1:
-                on_chunk(start * compiled.blocks, per_block * np.arange(1, old_evals.shape[1]), old_evals[:, 1:],
+                on_chunk(start * blocks, per_block * np.arange(1, old_evals.shape[1]), old_evals[:, 1:],
                          old_metrics)
     else:
         start = 0
         state, points0 = compiled.init(compiled.keys, hp_dev)
-        evals.append(to_host(compiled.evaluate(points0))[:runs, :1])
+        evals.append(to_host(compiled.evaluate([points0]))[:runs, :1])
         if on_chunk:
             on_chunk(0, np.zeros(1, np.int64), evals[0], {})
 
-    pending = None
+    # Eval points wait on the device until ``eval_group`` chunks' worth have gathered (or the run ends,
+    # or a checkpoint needs the logs complete), then run side by side in one call. Host reads lag one
+    # chunk behind the dispatches, so the device always has the next chunk queued while the host reads.
+    waiting: list = []  # (chunk, eval point stack) not yet evaluated
+    in_flight: list = []  # (chunk dispatched at, reader, args) not yet read, in dispatch order
+
+    def read_until(c):  # everything dispatched before chunk c (all of it for c = None)
+        while in_flight and (c is None or in_flight[0][0] < c):
+            _, reader, args = in_flight.pop(0)
+            reader(*args)
+
     for c in range(start, compiled.num_chunks):
         state, (m, eval_points) = compiled.chunk(state, hp_dev)
-        ev = compiled.evaluate(eval_points)
-        if pending is not None:  # the previous chunk's results are read while this one runs
-            collect(*pending)
-        pending = (c, m, ev)
-        if checkpoints is not None and (checkpoints.due(c) or c == compiled.num_chunks - 1):
+        in_flight.append((c, read_metrics, (c, m)))
+        waiting.append((c, eval_points))
+        save = checkpoints is not None and (checkpoints.due(c) or c == compiled.num_chunks - 1)
+        if len(waiting) == compiled.eval_group or c == compiled.num_chunks - 1 or save:
+            in_flight.append((c, read_evals, (waiting[0][0] * blocks, len(waiting) * blocks,
+                                              compiled.evaluate([p for _, p in waiting]))))
+            waiting.clear()
+        read_until(c)
+        if save:
             # the next chunk donates this state's buffers, so save before dispatching it
-            collect(*pending)
-            pending = None
+            read_until(None)
             checkpoints.save(c, state, evals, metrics)
-    if pending is not None:
-        collect(*pending)
+    read_until(None)
     jax.block_until_ready(state)
     t_end = time.perf_counter()
     eval_returns = np.concatenate(evals, axis=1)

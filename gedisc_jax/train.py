@@ -67,8 +67,11 @@ def explained_variance(pred, target, mask):
 class Trainer:
     """Holds the static parts of a run (env, networks, config) and exposes pure functions."""
 
-    def __init__(self, cfg: TrainConfig, env: BraxEnv | None = None):
+    def __init__(self, cfg: TrainConfig, env: BraxEnv | None = None, run_axis: str | None = None):
+        """``run_axis``: the name of the ``vmap`` axis over runs when the caller vmaps with one (the
+        runner does); the update then picks one minibatch width for all runs (``update.run_epochs``)."""
         self.cfg = cfg
+        self.run_axis = run_axis
         self.env = env or make_env(cfg.env, cfg.episode_length)
         self.networks: Networks = make_networks(self.env.action_size, cfg.hidden, self.env.discrete,
                                                 len(self.env.obs_shape), choose_network(self.env.obs_shape, cfg.network),
@@ -160,7 +163,7 @@ class Trainer:
         lr, critic_lr = lr * hp.lr_scale, critic_lr * hp.lr_scale
         params, opt_state, step_metrics = run_epochs(
             k_upd, state.params, state.opt_state, pre.samples, pre.included, self.networks, hp,
-            state.alpha, lr, critic_lr, cfg)
+            state.alpha, lr, critic_lr, cfg, self.run_axis)
         alpha = adapt_alpha(state.alpha, step_metrics["j_is"], hp.j_target, cfg.alpha_rule) \
             if cfg.is_penalty else state.alpha
         actor_lr = state.actor_lr
@@ -232,5 +235,5 @@ class Trainer:
         return state, metrics, jnp.concatenate([eval0[None], self.evaluate_points(points)])
 
 
-def make_train(cfg: TrainConfig) -> Trainer:
-    return Trainer(cfg)
+def make_train(cfg: TrainConfig, run_axis: str | None = None) -> Trainer:
+    return Trainer(cfg, run_axis=run_axis)

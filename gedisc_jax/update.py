@@ -2,10 +2,15 @@
 the adaptive IS-penalty coefficient and the learning-rate schedule."""
 from __future__ import annotations
 
+import dataclasses
+import functools
+
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
+from jax.flatten_util import ravel_pytree
 
 from .networks import Networks
 from .objectives import (clipped_policy_loss, clipped_value_loss, disc_policy_loss, is_penalty, masked_mean,
@@ -70,7 +75,8 @@ def adapt_alpha(alpha, mean_j_is, j_target, rule: str):
 def sample_with_replacement(key, included, batch_size: int, steps: int):
     """GeDISC code (spec §1.5): per step, N/S samples from the newest batch and a fixed
     K_max = (M−1)·N/S slots from the included old batches, uniform with replacement; slots beyond
-    (n_act − 1)·N/S are masked out."""
+    (n_act − 1)·N/S are masked out. Columns: the N/S newest-batch samples first, then the old ones,
+    so that the unmasked columns are always the first n_act·N/S (see ``minibatch_widths``)."""
     num_slots = included.shape[0]
     per_batch = batch_size // steps
     k_on, k_slot, k_row = jax.random.split(key, 3)
@@ -86,14 +92,14 @@ def sample_with_replacement(key, included, batch_size: int, steps: int):
     pick = jax.random.randint(k_slot, (steps, k_max), 0, jnp.maximum(n_old, 1))
     old_idx = old_slots[pick] * batch_size + jax.random.randint(k_row, (steps, k_max), 0, batch_size)
     old_mask = (jnp.arange(k_max) < n_old * per_batch).astype(jnp.float32)
-    idx = jnp.concatenate([old_idx, on_idx], axis=1)
-    mask = jnp.concatenate([jnp.broadcast_to(old_mask, (steps, k_max)), jnp.ones(on_idx.shape)], axis=1)
+    idx = jnp.concatenate([on_idx, old_idx], axis=1)
+    mask = jnp.concatenate([jnp.ones(on_idx.shape), jnp.broadcast_to(old_mask, (steps, k_max))], axis=1)
     return idx, mask
 
 
 def sample_shuffled(key, included, batch_size: int, steps: int):
     """PPO/GePPO: shuffle all included samples and split them into S minibatches without
-    replacement (size ⌊n/S⌋, remainder dropped); fixed shape M·N/S with a mask."""
+    replacement (size ⌊n/S⌋, remainder dropped); fixed shape M·N/S with a mask (unmasked columns first)."""
     num_slots = included.shape[0]
     total = num_slots * batch_size
     sample_ok = jnp.repeat(included, batch_size)
@@ -106,17 +112,32 @@ def sample_shuffled(key, included, batch_size: int, steps: int):
     return idx, jnp.broadcast_to(mask, idx.shape)
 
 
+def minibatch_widths(num_batches: int, buckets: int) -> tuple[int, ...]:
+    """The static minibatch widths, in batches of N/S rows: M, M/2, …, M/2^(buckets−1) (at least 1),
+    ascending. Both samplers put their unmasked columns first, n_act·N/S of them, so an iteration
+    that keeps n_act batches can run its epochs on the first ``w·N/S`` columns for the smallest
+    width w ≥ n_act: the same draws, the same loss (the cut columns are all masked), less work."""
+    return tuple(sorted({max(1, num_batches >> i) for i in range(buckets)}))
+
+
+def width_index(n_act, widths: tuple[int, ...]):
+    """Index of the smallest width ≥ n_act (the branch ``lax.switch`` runs)."""
+    return jnp.sum(jnp.asarray(widths) < n_act).astype(jnp.int32)
+
+
 SAMPLERS = {"replacement": sample_with_replacement, "shuffle": sample_shuffled}
 
 
 # ---------------------------------------------------------------------------------------------
 def minibatch_loss(params, networks: Networks, mb: Samples, mask, hp, alpha, use_is_penalty: bool,
-                   objective: str = "clip", adv_norm: str = "truncated"):
+                   objective: str = "clip", adv_norm: str = "truncated", diagnostics: bool = True):
     """Loss of one gradient step (spec §1.6): L_π + α·J_IS + vf_coef·L_V − ent_coef·H.
 
     ``objective``: 'clip' (double clip, eq. 6; PPO and GePPO are its special cases) or 'disc'.
     ``adv_norm``: the weight of the advantage normalisation: 'truncated' c = min(1, ρ_k) (GeDISC,
-    DISC), 'untruncated' ρ_k (GePPO in the GeDISC code), 'weighted' ρ_k·w (original GePPO)."""
+    DISC), 'untruncated' ρ_k (GePPO in the GeDISC code), 'weighted' ρ_k·w (original GePPO).
+    ``diagnostics``: also return the log-only statistics (clip fractions, approximate KL, max/min IS
+    weight); the training loop asks for them once per epoch, not in every gradient step."""
     dist_params, values = networks.policy_and_value(params, mb.obs)
     logp, logp_per_dim = networks.log_prob(dist_params, mb.action)
     log_ratio = logp - mb.behaviour_log_prob  # log ρ_θ = log π_θ/μ
@@ -139,13 +160,18 @@ def minibatch_loss(params, networks: Networks, mb: Samples, mask, hp, alpha, use
     loss = policy_loss + hp.vf_coef * value_loss - hp.ent_coef * entropy
     if use_is_penalty:
         loss = loss + alpha * j_is
-    log_pi_ratio = log_ratio - mb.log_rho  # log π_θ/π_k
-    approx_kl = masked_mean(jnp.expm1(log_pi_ratio) - log_pi_ratio, mask)
-    aux = dict(policy_loss=policy_loss, value_loss=value_loss, j_is=j_is, entropy=entropy,
-               inner_clip_frac=inner_frac, outer_clip_frac=outer_frac, approx_kl=approx_kl,
-               max_is_weight=jnp.max(jnp.where(mask > 0, ratio, -jnp.inf)),
-               min_is_weight=jnp.min(jnp.where(mask > 0, ratio, jnp.inf)))
+    aux = dict(policy_loss=policy_loss, value_loss=value_loss, j_is=j_is, entropy=entropy)
+    if diagnostics:
+        log_pi_ratio = log_ratio - mb.log_rho  # log π_θ/π_k
+        aux.update(inner_clip_frac=inner_frac, outer_clip_frac=outer_frac,
+                   approx_kl=masked_mean(jnp.expm1(log_pi_ratio) - log_pi_ratio, mask),
+                   max_is_weight=jnp.max(jnp.where(mask > 0, ratio, -jnp.inf)),
+                   min_is_weight=jnp.min(jnp.where(mask > 0, ratio, jnp.inf)))
     return loss, aux
+
+
+STEP_METRICS = ("policy_loss", "value_loss", "j_is", "entropy", "grad_norm")  # mean over every gradient step
+EPOCH_METRICS = ("inner_clip_frac", "outer_clip_frac", "approx_kl", "max_is_weight", "min_is_weight")
 
 
 def clip_by_global_norm(grads, max_norm):
@@ -162,36 +188,110 @@ def make_optimizer(eps: float = 1e-5):
     return optax.scale_by_adam(eps=eps)
 
 
+def pack_samples(samples: Samples):
+    """The leaves of ``samples`` as few 2-D arrays [R, F] (one per storage dtype: float32, with the
+    integer actions of discrete envs cast exactly; uint8 frames apart), so that a minibatch is one
+    gather per array instead of one per leaf. Returns (arrays, unpack) with ``unpack(rows)`` → Samples."""
+    leaves = {f.name: getattr(samples, f.name) for f in dataclasses.fields(samples)
+              if getattr(samples, f.name) is not None}
+    groups: dict = {}
+    for name, x in leaves.items():
+        storage = jnp.float32 if x.dtype in (jnp.float32, jnp.int32) else x.dtype
+        groups.setdefault(jnp.dtype(storage), []).append(name)
+    arrays, layout = [], []
+    for storage, names in groups.items():
+        cols, parts = 0, []
+        for name in names:
+            x = leaves[name]
+            width = int(np.prod(x.shape[1:], dtype=np.int64))
+            layout.append((name, len(arrays), cols, width, x.shape[1:], x.dtype))
+            parts.append(x.reshape(x.shape[0], width).astype(storage))
+            cols += width
+        arrays.append(parts[0] if len(parts) == 1 else jnp.concatenate(parts, axis=1))
+
+    def unpack(rows) -> Samples:
+        fields = {name: rows[a][:, c:c + w].reshape((rows[a].shape[0],) + shape).astype(dtype)
+                  for name, a, c, w, shape, dtype in layout}
+        return Samples(**fields)
+
+    return tuple(arrays), unpack
+
+
 def run_epochs(key, params, opt_state, samples: Samples, included, networks: Networks, hp, alpha,
-               actor_lr, critic_lr, cfg):
+               actor_lr, critic_lr, cfg, run_axis: str | None = None):
     """Epochs × minibatches gradient steps as nested ``lax.scan``s. ``cfg`` (a TrainConfig, static)
     selects the sampler, objective, advantage normalisation and optimiser split. Returns
-    (params, opt_state, step metrics averaged over all steps)."""
+    (params, opt_state, metrics): the loss terms and gradient norm averaged over all steps, the
+    log-only diagnostics (EPOCH_METRICS) over the first step of each epoch, and the minibatch rows used.
+
+    Few kernels per step (the steps are sequential and latency-bound on a GPU): the samples are
+    packed into one or two arrays (one gather per step), params and Adam's moments are flat vectors
+    (one fused update), and the epochs run at the smallest static width that holds every unmasked
+    column (``minibatch_widths``; ``lax.switch`` once per iteration). ``run_axis``: the name of a
+    ``vmap`` axis over runs; the width then follows the largest n_act over the runs, so the switch is
+    not batched (a batched switch would run every branch)."""
     optimizer = make_optimizer(cfg.adam_eps)
     sample_fn = SAMPLERS[cfg.sampler]
-    grad_fn = jax.grad(minibatch_loss, has_aux=True)
+    per_batch = cfg.batch_size // cfg.minibatches
+    packs, unpack = pack_samples(samples)
+    flat, unravel = ravel_pytree(params)
+    mu, _ = ravel_pytree(opt_state.mu)
+    nu, _ = ravel_pytree(opt_state.nu)
+    lrs = {"actor": actor_lr, "critic": critic_lr, "shared": actor_lr}
+    lr_vec, _ = ravel_pytree({g: jax.tree_util.tree_map(lambda p, g=g: jnp.full(p.shape, lrs[g], p.dtype), params[g])
+                              for g in params})
+    clip_mask = None
+    if cfg.optimizer == "split":  # GePPO: only the actor's gradient is clipped
+        clip_mask, _ = ravel_pytree({g: jax.tree_util.tree_map(lambda p, g=g: jnp.full(p.shape, g == "actor", p.dtype),
+                                                               params[g]) for g in params})
+
+    def loss_fn(flat_params, mb, mask, diagnostics):
+        return minibatch_loss(unravel(flat_params), networks, mb, mask, hp, alpha, cfg.is_penalty, cfg.objective,
+                              cfg.adv_norm, diagnostics)
+
+    grad_fn = jax.grad(lambda p, mb, mask: loss_fn(p, mb, mask, False), has_aux=True)
+
+    def minibatch(step_idx):
+        return unpack(tuple(jnp.take(x, step_idx, axis=0) for x in packs))
 
     def gradient_step(carry, step_in):
-        params, opt_state = carry
+        flat, adam_state, sums = carry
         idx, mask = step_in
-        mb = jax.tree_util.tree_map(lambda x: jnp.take(x, idx, axis=0), samples)
-        grads, aux = grad_fn(params, networks, mb, mask, hp, alpha, cfg.is_penalty, cfg.objective, cfg.adv_norm)
-        if cfg.optimizer == "split":  # GePPO: only the actor's gradient is clipped
-            actor_grads, grad_norm = clip_by_global_norm(grads["actor"], hp.max_grad_norm)
-            grads = {**grads, "actor": actor_grads}
-        else:
-            grads, grad_norm = clip_by_global_norm(grads, hp.max_grad_norm)
-        updates, opt_state = optimizer.update(grads, opt_state, params)
-        lrs = {"actor": actor_lr, "critic": critic_lr, "shared": actor_lr}
-        params = {g: jax.tree_util.tree_map(lambda p, u: p - lrs[g] * u, params[g], updates[g]) for g in params}
-        return (params, opt_state), dict(aux, grad_norm=grad_norm)
+        grads, aux = grad_fn(flat, minibatch(idx), mask)
+        sq = grads * grads
+        grad_norm = jnp.sqrt(jnp.sum(sq if clip_mask is None else sq * clip_mask))
+        scale = jnp.where(grad_norm < hp.max_grad_norm, 1.0, hp.max_grad_norm / jnp.maximum(grad_norm, 1e-12))
+        grads = grads * (scale if clip_mask is None else jnp.where(clip_mask > 0, scale, 1.0))
+        updates, adam_state = optimizer.update(grads, adam_state)
+        step_values = jnp.stack([aux[k] for k in STEP_METRICS[:-1]] + [grad_norm])
+        return (flat - lr_vec * updates, adam_state, sums + step_values), None
 
-    def epoch(carry, epoch_key):
-        idx, mask = sample_fn(epoch_key, included, cfg.batch_size, cfg.minibatches)
-        return jax.lax.scan(gradient_step, carry, (idx, mask))
+    def epochs(width, flat, adam_state):
+        def epoch(carry, epoch_key):
+            idx, mask = sample_fn(epoch_key, included, cfg.batch_size, cfg.minibatches)
+            idx, mask = idx[:, :width], mask[:, :width]
+            _, diag = loss_fn(carry[0], minibatch(idx[0]), mask[0], True)  # the epoch's first step, before it
+            carry, _ = jax.lax.scan(gradient_step, carry, (idx, mask))
+            return carry, jnp.stack([diag[k] for k in EPOCH_METRICS])
 
-    (params, opt_state), metrics = jax.lax.scan(epoch, (params, opt_state), jax.random.split(key, cfg.epochs))
-    return params, opt_state, jax.tree_util.tree_map(jnp.mean, metrics)
+        init = (flat, adam_state, jnp.zeros(len(STEP_METRICS), jnp.float32))
+        (flat, adam_state, sums), diags = jax.lax.scan(epoch, init, jax.random.split(key, cfg.epochs))
+        return flat, adam_state, sums / (cfg.epochs * cfg.minibatches), diags.mean(axis=0)
+
+    adam_state = optax.ScaleByAdamState(count=opt_state.count, mu=mu, nu=nu)
+    widths = minibatch_widths(included.shape[0], cfg.minibatch_buckets)
+    n_act = included.sum()
+    if run_axis is not None:
+        n_act = jax.lax.pmax(n_act, run_axis)
+    branches = [functools.partial(epochs, w * per_batch) for w in widths]
+    choice = width_index(n_act, widths)
+    flat, adam_state, step_means, epoch_means = (branches[0](flat, adam_state) if len(branches) == 1 else
+                                                 jax.lax.switch(choice, branches, flat, adam_state))
+    metrics = {**dict(zip(STEP_METRICS, step_means)), **dict(zip(EPOCH_METRICS, epoch_means)),
+               "minibatch_rows": jnp.asarray(widths)[choice] * per_batch}
+    new_opt_state = optax.ScaleByAdamState(count=adam_state.count, mu=unravel(adam_state.mu),
+                                           nu=unravel(adam_state.nu))
+    return unravel(flat), new_opt_state, metrics
 
 
 def total_variation(params, networks: Networks, samples: Samples, sample_mask):

@@ -643,10 +643,12 @@ def test_sample_with_replacement_shapes_and_ranges():
     idx, mask = np.asarray(idx), np.asarray(mask)
     k_max = (M - 1) * per
     assert idx.shape == (S, k_max + per) and mask.shape == idx.shape
-    on, on_mask = idx[:, k_max:], mask[:, k_max:]
+    on, on_mask = idx[:, :per], mask[:, :per]  # newest batch first, then the old slots
     assert ((on >= (M - 1) * N) & (on < M * N)).all()
     assert (on_mask == 1.0).all()
-    old, old_mask = idx[:, :k_max], mask[:, :k_max]
+    old, old_mask = idx[:, per:], mask[:, per:]
+    # the unmasked columns are the first n_act·N/S: a minibatch cut to that width loses nothing
+    assert (mask[:, :n_act * per] == 1.0).all() and (mask[:, n_act * per:] == 0.0).all()
     assert set(np.unique(old_mask).tolist()) <= {0.0, 1.0}
     np.testing.assert_array_equal(old_mask.sum(1), [(n_act - 1) * per] * S)
     valid_old = old[old_mask == 1.0]
@@ -662,10 +664,10 @@ def test_sample_with_replacement_all_old_excluded_and_single_slot():
     M, N, S = 4, 16, 2
     idx, mask = sample_with_replacement(jax.random.PRNGKey(1), jnp.array([False, False, False, True]), N, S)
     idx, mask = np.asarray(idx), np.asarray(mask)
-    k_max = (M - 1) * N // S
-    assert idx.shape == (S, k_max + N // S)
-    assert (mask[:, :k_max] == 0.0).all() and (mask[:, k_max:] == 1.0).all()
-    assert ((idx[:, k_max:] >= (M - 1) * N) & (idx[:, k_max:] < M * N)).all()
+    k_max, per = (M - 1) * N // S, N // S
+    assert idx.shape == (S, k_max + per)
+    assert (mask[:, per:] == 0.0).all() and (mask[:, :per] == 1.0).all()
+    assert ((idx[:, :per] >= (M - 1) * N) & (idx[:, :per] < M * N)).all()
     # M = 1: only on-policy samples
     idx1, mask1 = sample_with_replacement(jax.random.PRNGKey(2), jnp.array([True]), N, S)
     idx1, mask1 = np.asarray(idx1), np.asarray(mask1)
@@ -678,8 +680,9 @@ def test_sample_with_replacement_all_included():
     idx, mask = sample_with_replacement(jax.random.PRNGKey(3), jnp.array([True, True, True]), N, S)
     idx, mask = np.asarray(idx), np.asarray(mask)
     assert (mask == 1.0).all()
-    k_max = (M - 1) * N // S
-    assert ((idx[:, :k_max] >= 0) & (idx[:, :k_max] < (M - 1) * N)).all()
+    per = N // S
+    assert ((idx[:, per:] >= 0) & (idx[:, per:] < (M - 1) * N)).all()
+    assert ((idx[:, :per] >= (M - 1) * N) & (idx[:, :per] < M * N)).all()
 
 
 def test_sample_shuffled_permutation_of_included():

@@ -21,9 +21,11 @@ num_envs: 64        # E parallel envs; N = E × T (64 × 32 on a GPU; num_envs=1
 batch_size: 2048    # N
 epochs: 10
 minibatches: 32
+minibatch_buckets: 4 # static minibatch widths M, M/2, M/4, M/8 batches: each iteration's epochs run at the smallest that holds its n_act reused batches (same draws, same loss; 1 = always the full width)
 total_steps: 1000000
 eval_every: 4096
 eval_episodes: 5
+eval_batch: 128     # evaluation points per run evaluated side by side in one call (every few chunks and at the end)
 eval_policy: mode       # mode (deterministic: mean / most likely action) | sample (drawn from the policy; Atari)
 episode_length: null   # null: the env's own limit (MuJoCo 1000, CartPole 500)
 truncation: bootstrap   # bootstrap | terminal (the authors' code treats time limits as terminal)

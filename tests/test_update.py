@@ -1,0 +1,185 @@
+"""The update stage (update.run_epochs) against a plain loop written here: per-leaf gathers, gradients of
+``minibatch_loss`` on the parameter tree, global-norm clipping and Adam in NumPy, the full minibatch
+width. The compiled path packs the samples, flattens params and Adam's moments and cuts the minibatch
+to a static width that follows n_act; none of that may change the maths."""
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+import pytest
+
+from gedisc_jax.config import Hyperparams, TrainConfig
+from gedisc_jax.networks import make_networks
+from gedisc_jax.update import (EPOCH_METRICS, SAMPLERS, STEP_METRICS, Samples, minibatch_loss, minibatch_widths,
+                               pack_samples, run_epochs, width_index)
+
+OBS, ACT, N, S = 3, 2, 32, 4  # obs dim, action dim, batch size, minibatches
+
+
+def make_samples(rng, M, discrete=False, per_dim=False, weight=False, uint8_obs=False):
+    R = M * N
+    obs = rng.integers(0, 255, (R, OBS)).astype(np.uint8) if uint8_obs else rng.normal(size=(R, OBS)).astype(np.float32)
+    action = rng.integers(0, 3, R).astype(np.int32) if discrete else rng.normal(size=(R, ACT)).astype(np.float32)
+    on_policy = np.zeros(R, np.float32)
+    on_policy[-N:] = 1.0
+    return Samples(
+        obs=jnp.asarray(obs), action=jnp.asarray(action),
+        behaviour_log_prob=jnp.asarray(rng.normal(-2.0, 0.3, R).astype(np.float32)),
+        log_rho=jnp.asarray(rng.normal(0.0, 0.2, R).astype(np.float32)),
+        advantage=jnp.asarray(rng.normal(size=R).astype(np.float32)),
+        target=jnp.asarray(rng.normal(size=R).astype(np.float32)),
+        old_value=jnp.asarray(rng.normal(size=R).astype(np.float32)),
+        on_policy=jnp.asarray(on_policy),
+        behaviour_log_prob_per_dim=(jnp.asarray(rng.normal(-1.0, 0.2, (R, ACT)).astype(np.float32))
+                                    if per_dim else None),
+        weight=jnp.asarray(rng.uniform(0.5, 1.5, R).astype(np.float32)) if weight else None)
+
+
+def test_pack_samples_round_trip_with_one_array_per_storage_dtype():
+    rng = np.random.default_rng(0)
+    for kwargs, n_arrays in ((dict(per_dim=True, weight=True), 1), (dict(discrete=True), 1),
+                             (dict(discrete=True, uint8_obs=True), 2)):
+        samples = make_samples(rng, 3, **kwargs)
+        arrays, unpack = pack_samples(samples)
+        assert len(arrays) == n_arrays
+        idx = jnp.asarray(rng.integers(0, 3 * N, 17))
+        got = unpack(tuple(jnp.take(a, idx, axis=0) for a in arrays))
+        for f in dataclasses.fields(Samples):
+            want = getattr(samples, f.name)
+            if want is None:
+                assert getattr(got, f.name) is None
+                continue
+            want = np.asarray(want)[np.asarray(idx)]
+            assert getattr(got, f.name).dtype == want.dtype, f.name
+            np.testing.assert_array_equal(np.asarray(getattr(got, f.name)), want, err_msg=f.name)
+
+
+def test_minibatch_widths_and_index():
+    assert minibatch_widths(64, 4) == (8, 16, 32, 64)
+    assert minibatch_widths(64, 1) == (64,)
+    assert minibatch_widths(4, 4) == (1, 2, 4)
+    assert minibatch_widths(1, 4) == (1,)
+    widths = (8, 16, 32, 64)
+    for n_act, want in ((1, 0), (8, 0), (9, 1), (16, 1), (17, 2), (33, 3), (64, 3)):
+        assert int(width_index(jnp.int32(n_act), widths)) == want, n_act
+
+
+def reference_epochs(key, params, samples, included, networks, hp, alpha, actor_lr, critic_lr, cfg):
+    """A plain loop: the sampler's full-width draws, per-leaf gathers, jax.grad of minibatch_loss on the
+    parameter tree, clipping and Adam (optax's formulas) in NumPy float32, per-group learning rates."""
+    sample_fn = SAMPLERS[cfg.sampler]
+    p = jax.tree_util.tree_map(np.asarray, params)
+    mu = jax.tree_util.tree_map(np.zeros_like, p)
+    nu = jax.tree_util.tree_map(np.zeros_like, p)
+    b1, b2 = np.float32(0.9), np.float32(0.999)
+    count = 0
+    steps, diags = [], []
+    lrs = {"actor": actor_lr, "critic": critic_lr, "shared": actor_lr}
+    grad = jax.jit(jax.grad(lambda q, mb, m: minibatch_loss(q, networks, mb, m, hp, alpha, cfg.is_penalty,
+                                                            cfg.objective, cfg.adv_norm), has_aux=True))
+    for epoch_key in jax.random.split(key, cfg.epochs):
+        idx, mask = map(np.asarray, sample_fn(epoch_key, included, cfg.batch_size, cfg.minibatches))
+        for s in range(cfg.minibatches):
+            mb = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[idx[s]]), samples)
+            g, aux = grad(p, mb, jnp.asarray(mask[s]))
+            if s == 0:
+                _, d = minibatch_loss(p, networks, mb, jnp.asarray(mask[s]), hp, alpha, cfg.is_penalty,
+                                      cfg.objective, cfg.adv_norm)
+                diags.append([float(d[k]) for k in EPOCH_METRICS])
+            g = jax.tree_util.tree_map(np.asarray, g)
+            clipped = ["actor"] if cfg.optimizer == "split" else list(g)
+            norm = np.sqrt(sum(np.sum(leaf.astype(np.float64) ** 2) for grp in clipped
+                               for leaf in jax.tree_util.tree_leaves(g[grp])))
+            scale = np.float32(1.0 if norm < hp.max_grad_norm else hp.max_grad_norm / norm)
+            g = {grp: jax.tree_util.tree_map(lambda x: x * scale, g[grp]) if grp in clipped else g[grp] for grp in g}
+            count += 1
+            mu = jax.tree_util.tree_map(lambda m, x: b1 * m + (1 - b1) * x, mu, g)
+            nu = jax.tree_util.tree_map(lambda v, x: b2 * v + (1 - b2) * x * x, nu, g)
+            upd = jax.tree_util.tree_map(lambda m, v: (m / (1 - b1 ** count)) / (np.sqrt(v / (1 - b2 ** count))
+                                                                                   + np.float32(cfg.adam_eps)), mu, nu)
+            p = {grp: jax.tree_util.tree_map(lambda w, u: w - np.float32(lrs[grp]) * u, p[grp], upd[grp]) for grp in p}
+            steps.append([float(aux[k]) for k in STEP_METRICS[:-1]] + [norm])
+    return p, mu, nu, np.mean(steps, axis=0), np.mean(diags, axis=0)
+
+
+CASES = {
+    # GeDISC: replacement sampler, 3 of 8 batches kept → width 4 of 8 (half the rows cut), no clipping
+    "gedisc": (dict(sampler="replacement", num_batches=8), dict(max_grad_norm=np.inf),
+               [True, False, False, True, False, False, False, True], {}),
+    # DISC objective with per-dimension ratios, clipping that binds
+    "disc": (dict(sampler="replacement", num_batches=8, objective="disc"), dict(max_grad_norm=0.05),
+             [True, True, False, True, False, True, True, True], dict(per_dim=True)),
+    # GePPO: shuffle sampler, age weights, split optimiser (actor-only clipping, its own critic lr)
+    "geppo": (dict(sampler="shuffle", num_batches=4, optimizer="split", adv_norm="weighted", is_penalty=False),
+              dict(max_grad_norm=0.05, eps2=np.inf, eps1=0.1), [False, True, False, True], dict(weight=True)),
+    # PPO-like on a discrete env: one batch, centre 1
+    "discrete": (dict(sampler="shuffle", num_batches=1, is_penalty=False), dict(max_grad_norm=0.5, eps2=np.inf),
+                 [True], dict(discrete=True)),
+}
+
+
+@pytest.mark.parametrize("case", list(CASES))
+def test_run_epochs_equals_the_plain_loop(case):
+    cfg_kw, hp_kw, included, sample_kw = CASES[case]
+    cfg = TrainConfig(batch_size=N, minibatches=S, epochs=2, **cfg_kw)
+    hp = Hyperparams(**{**dict(eps1=0.2, eps2=0.8, value_clip=0.2, ent_coef=0.01), **hp_kw})
+    rng = np.random.default_rng(1)
+    discrete = sample_kw.get("discrete", False)
+    networks = make_networks(3 if discrete else ACT, (8, 8), discrete)
+    params = networks.init(jax.random.PRNGKey(2), OBS)
+    samples = make_samples(rng, cfg.num_batches, **sample_kw)
+    included = jnp.asarray(included)
+    key = jax.random.PRNGKey(3)
+    actor_lr, critic_lr = 3e-3, 1e-3 if cfg.optimizer == "split" else 3e-3
+    opt_state = optax.scale_by_adam(eps=cfg.adam_eps).init(params)
+    got_params, got_opt, metrics = jax.jit(
+        lambda p, o, smp: run_epochs(key, p, o, smp, included, networks, hp.as_arrays(), jnp.float32(0.5),
+                                     jnp.float32(actor_lr), jnp.float32(critic_lr), cfg))(params, opt_state, samples)
+    want_params, want_mu, want_nu, want_steps, want_diags = reference_epochs(
+        key, params, samples, included, networks, hp, 0.5, actor_lr, critic_lr, cfg)
+    tol = dict(rtol=2e-4, atol=2e-6)
+    for got, want in ((got_params, want_params), (got_opt.mu, want_mu), (got_opt.nu, want_nu)):
+        jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(np.asarray(a), b, **tol), got, want)
+    assert int(got_opt.count) == cfg.epochs * cfg.minibatches
+    for k, want in zip(STEP_METRICS, want_steps):
+        np.testing.assert_allclose(float(metrics[k]), want, rtol=1e-4, atol=1e-6, err_msg=k)
+    for k, want in zip(EPOCH_METRICS, want_diags):
+        np.testing.assert_allclose(float(metrics[k]), want, rtol=1e-4, atol=1e-6, err_msg=k)
+    # the static width: the smallest of M, M/2, … batches that holds n_act
+    n_act = int(np.sum(included))
+    width = min(w for w in minibatch_widths(cfg.num_batches, cfg.minibatch_buckets) if w >= n_act)
+    assert int(metrics["minibatch_rows"]) == width * (N // S)
+    if case == "gedisc":
+        assert width == 4  # the cut ran: 32 of 64 rows per step
+    # the parameters moved (a no-op update would pass the comparisons only by accident)
+    assert max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for a, b in
+               zip(jax.tree_util.tree_leaves(got_params), jax.tree_util.tree_leaves(params))) > 1e-4
+
+
+def test_width_follows_the_largest_n_act_over_a_named_run_axis():
+    """Under the runner's vmap (axis name) the switch is not batched: every run uses the width of the
+    largest n_act, and each run's result equals the same run alone (its cut columns are all masked)."""
+    cfg = TrainConfig(batch_size=N, minibatches=S, epochs=1, num_batches=8)
+    hp = Hyperparams(eps1=0.2, eps2=0.8, value_clip=0.2).as_arrays()
+    networks = make_networks(ACT, (8, 8))
+    params = networks.init(jax.random.PRNGKey(4), OBS)
+    opt_state = optax.scale_by_adam(eps=cfg.adam_eps).init(params)
+    samples = make_samples(np.random.default_rng(5), 8)
+    included = jnp.asarray([[False] * 7 + [True], [True, True, False, True, True, False, False, True]])
+    keys = jax.random.split(jax.random.PRNGKey(6), 2)
+
+    def one(key, inc, axis):
+        return run_epochs(key, params, opt_state, samples, inc, networks, hp, jnp.float32(1.0),
+                          jnp.float32(3e-3), jnp.float32(3e-3), cfg, axis)
+
+    together = jax.jit(jax.vmap(lambda k, i: one(k, i, "runs"), axis_name="runs"))(keys, included)
+    np.testing.assert_array_equal(np.asarray(together[2]["minibatch_rows"]), [8 * (N // S)] * 2)  # n_act 5 → 8
+    for r in range(2):
+        alone = jax.jit(lambda k, i: one(k, i, None))(keys[r], included[r])
+        assert int(alone[2]["minibatch_rows"]) == (1 if r == 0 else 8) * (N // S)
+        jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(np.asarray(a)[r], np.asarray(b),
+                                                                       rtol=2e-5, atol=1e-7), together[0], alone[0])
