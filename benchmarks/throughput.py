@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import time
@@ -53,7 +54,10 @@ def trainer_sps(env_name: str, algo: str, num_envs: int, total_steps: int, seeds
     which isolates the training loop from the (latency-bound, up to 1000 sequential steps) evaluations."""
     cfg, hp = preset(algo, env=env_name, num_envs=num_envs, total_steps=total_steps, eval_every=eval_every)
     r = run(cfg, hp, seeds=seeds, chunks=4)
+    rows = r.metrics.get("minibatch_rows")  # the update's static width (rows per gradient step), newer code only
     return {"algo": algo, "seeds": seeds, "num_envs": num_envs, "env_steps": cfg.env_steps, "eval_every": eval_every,
+            **({"minibatch_rows_mean": float(rows.mean()), "n_act_mean": float(r.metrics["n_act"].mean())}
+               if rows is not None else {}),
             "sps": r.sps, "train_s": r.train_s, "compile_s": r.compile_s, "wall_s": r.wall_s,
             "compile_by_program": {k: round(v, 1) for k, v in r.compile_times.items()},
             "final_eval_mean": float(r.eval_returns[:, -1].mean())}
@@ -78,7 +82,7 @@ def main():
             "backend": jax.default_backend(), "python": platform.python_version(),
             "versions": {"jax": jax.__version__, "flax": flax.__version__, "optax": optax.__version__,
                          "brax": brax.__version__, "mujoco": mujoco.__version__},
-            "command": " ".join(sys.argv), "results": []}
+            "command": " ".join(sys.argv), "xla_flags": os.environ.get("XLA_FLAGS", ""), "results": []}
     print(json.dumps({k: v for k, v in info.items() if k != "results"}), flush=True)
 
     def emit(row):

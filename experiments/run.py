@@ -62,6 +62,8 @@ def check_run_keys(flat: dict) -> None:
         v = flat[k]
         if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
             fail(f"{k}={v!r} must be a positive integer")
+    if flat["compile_cache"] is not None and not isinstance(flat["compile_cache"], str):
+        fail(f"compile_cache={flat['compile_cache']!r} must be a directory or null (no persistent compilation cache)")
     if isinstance(flat["seed"], bool) or not isinstance(flat["seed"], int) or flat["seed"] < 0:
         fail(f"seed={flat['seed']!r} must be a non-negative integer")
     for k in ("progress", "distributed"):
@@ -96,6 +98,9 @@ def load_for_resume(argv: list[str]) -> tuple:
     if not (run_dir / "checkpoints").is_dir():
         fail(f"resume={str(run_dir)!r} has no checkpoints/ (was it started with checkpoint_every > 0?)")
     flat = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
+    defaults = OmegaConf.to_container(OmegaConf.load(CONF_DIR / "config.yaml"))
+    for k in RUN_KEYS:  # a run key added after that run was started: its default
+        flat.setdefault(k, defaults[k])
     for a in argv:
         if a.startswith("progress="):
             flat["progress"] = a.partition("=")[2].lower() == "true"
@@ -205,16 +210,22 @@ def autotune_note(cfg, backend: str, xla_flags: str) -> str | None:
 
 
 def join_processes(run_opts: dict) -> bool:
-    """Join the distributed run when ``distributed=true`` (before anything touches a device); whether
-    this process leads: process 0 of a distributed run, or the only process, writes results and prints
-    progress, the others train their share."""
+    """Start this process's part of a run (before anything touches a device): the persistent
+    compilation cache (``compile_cache``; its directory printed once) and, when ``distributed=true``,
+    the distributed run. Returns whether this process leads: process 0 of a distributed run, or the
+    only process, writes results and prints progress, the others train their share."""
     import jax
 
-    if run_opts.get("distributed"):
-        from gedisc_jax.runner import initialize_distributed
+    from gedisc_jax.runner import _cache_dir_in_use, enable_compile_cache, initialize_distributed
 
+    first = not _cache_dir_in_use
+    cache = enable_compile_cache(run_opts.get("compile_cache"))
+    if run_opts.get("distributed"):
         initialize_distributed()
-    return jax.process_index() == 0
+    lead = jax.process_index() == 0
+    if lead and first and cache:
+        print(f"compilation cache: {cache} (compile_cache=null turns it off)", flush=True)
+    return lead
 
 
 def run_follower(cfg, hp, run_opts: dict, checkpoints=None, resume: bool = False) -> dict:
@@ -300,7 +311,9 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
     for note in (steps_note(cfg), autotune_note(cfg, jax.default_backend(), os.environ.get("XLA_FLAGS", ""))):
         if note is not None:
             print(note, flush=True)
-    print("compiling (one program for all seeds)…", flush=True)
+    devices = jax.devices()
+    print(f"compiling for {jax.default_backend()} ({devices[0].device_kind} × {len(devices)}; one program for "
+          f"all seeds)…", flush=True)
     writer = RunWriter(run_dir, seeds, cfg.batch_size)
     progress = None
 

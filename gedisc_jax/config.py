@@ -241,7 +241,7 @@ def _to_float(v):
 
 CONF_DIR = Path(__file__).parent / "conf"
 RUN_KEYS = ("seeds", "seed", "out", "progress", "chunks", "checkpoint_every", "keep_checkpoints",
-            "resume", "distributed")  # keys of the CLI, not of the train config
+            "resume", "distributed", "compile_cache")  # keys of the CLI, not of the train config
 
 
 def suite_of(env: str) -> str | None:

@@ -58,6 +58,31 @@ def initialize_distributed() -> None:
                                num_processes=env("JAX_NUM_PROCESSES"), process_id=env("JAX_PROCESS_ID"))
 
 
+DEFAULT_COMPILE_CACHE = "~/.cache/gedisc_jax/xla"
+_cache_dir_in_use: list = []  # set once per process
+
+
+def enable_compile_cache(path: str | None = DEFAULT_COMPILE_CACHE) -> str | None:
+    """Turn on JAX's persistent compilation cache in ``path`` (None: off), so that a command run a second
+    time loads its programs instead of compiling them. ``JAX_COMPILATION_CACHE_DIR``, when set, wins (jax
+    reads it itself). Returns the directory in use, or None. Call before the first compile."""
+    import os
+
+    if _cache_dir_in_use:
+        return _cache_dir_in_use[0]
+    env_dir = os.environ.get("JAX_COMPILATION_CACHE_DIR")
+    if env_dir:
+        directory = env_dir
+    elif path is None:
+        return None
+    else:
+        directory = os.path.expanduser(str(path))
+        os.makedirs(directory, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", directory)
+    _cache_dir_in_use.append(directory)
+    return directory
+
+
 def put(tree, sharding):
     """Host values (the same on every process) → arrays laid out by ``sharding``, which may span the
     devices of several processes (``jax.device_put`` needs every device addressable)."""

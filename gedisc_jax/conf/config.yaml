@@ -14,6 +14,7 @@ chunks: 20          # about this many host round-trips (progress, logs) per run
 checkpoint_every: 0 # >0: save the whole run state at the first chunk end past every multiple of this many iterations, and at the end (0: off)
 keep_checkpoints: 2 # the last K checkpoints are kept
 resume: null        # RUN_DIR: continue a killed run from its latest checkpoint (its own config is used)
+compile_cache: ~/.cache/gedisc_jax/xla  # JAX's persistent compilation cache (a second run of a command skips XLA's compile); null: off. JAX_COMPILATION_CACHE_DIR wins when set
 distributed: false  # true: one process per host; jax.distributed.initialize() from the JAX_* variables or the cluster (SLURM, …)
 
 # --- structure (static) ---------------------------------------------------------------------------
