@@ -12,7 +12,9 @@ import sys
 import time
 from typing import NoReturn
 
-from gedisc_jax.config import ALGOS, CONF_DIR, ConfigError, RUN_KEYS, split_config, suite_overlay, validate
+from gedisc_jax import faults
+from gedisc_jax.config import (ALGOS, CONF_DIR, RUN_DEFAULTS, RUN_KEYS, ConfigError, split_config, suite_overlay,
+                               validate, validate_run_options)
 
 USAGE = "usage: python -m experiments.run [key=value ...]   (e.g. env=humanoid seeds=5 algo=ppo)"
 
@@ -73,6 +75,10 @@ def check_run_keys(flat: dict) -> None:
     v = flat["keep_checkpoints"]
     if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
         fail(f"keep_checkpoints={v!r} must be a positive integer")
+    try:
+        validate_run_options(flat)
+    except ConfigError as e:
+        fail(str(e))
 
 
 def load_for_resume(argv: list[str]) -> tuple:
@@ -96,6 +102,8 @@ def load_for_resume(argv: list[str]) -> tuple:
     if not (run_dir / "checkpoints").is_dir():
         fail(f"resume={str(run_dir)!r} has no checkpoints/ (was it started with checkpoint_every > 0?)")
     flat = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
+    for k, v in RUN_DEFAULTS.items():  # a config.yaml written before the key existed
+        flat.setdefault(k, v)
     for a in argv:
         if a.startswith("progress="):
             flat["progress"] = a.partition("=")[2].lower() == "true"
@@ -250,14 +258,18 @@ def share_path(path):
 
 
 def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | None = None,
-                    label: str | None = None, resume_dir=None) -> dict:
+                    label: str | None = None, resume_dir=None, on_run_dir=None, continue_with: str | None = None) -> dict:
     """Train a validated config on ``run_opts['seeds']`` seeds as one compiled program and write a run
     directory under ``run_opts['out']`` (config.yaml, eval.csv, metrics.csv, tb/, summary.json,
     curve.png); print progress and the closing table. Returns the summary (summary.json's content).
 
     ``name`` is the run directory's prefix (default ``<env>_<algo>``); ``label`` names the run in
     plots and tables (default the algorithm; stored in summary.json when given). ``resume_dir``:
-    continue that run from its latest checkpoint, in its own directory."""
+    continue that run from its newest usable checkpoint, in its own directory. ``on_run_dir(path)`` is
+    called once the directory exists. Faults raise ``faults.Fault`` with the line to print: a write that
+    fails (``WriteFailed``: the path, the OS error, the last good checkpoint), SIGINT/SIGTERM
+    (``Interrupted``) — each saying how to continue (``continue_with``, default this command's
+    ``resume=RUN_DIR``); no usable checkpoint to resume from (``NoUsableCheckpoint``, exit code 2)."""
     # Heavy imports only once the input is known to be good.
     from omegaconf import OmegaConf
 
@@ -271,23 +283,40 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
         if lead:
             try:
                 run_dir = new_run_dir(run_opts["out"], name or f"{cfg.env}_{cfg.algo}")
-                OmegaConf.save(OmegaConf.create({**flat_config, **run_opts}), run_dir / "config.yaml")
             except OSError as e:
                 run_dir, error = None, f"cannot create a run directory under out={run_opts['out']!r}: {e.strerror or e}"
+            else:
+                try:
+                    faults.atomic_write(run_dir / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(
+                        {**flat_config, **run_opts})), site="config.yaml")
+                except faults.WriteFailed as e:
+                    error = f"{e}; nothing was trained"
+                    run_dir = None
         run_dir = share_path(run_dir)  # the other processes need it for the (collective) checkpoints
         if run_dir is None:
             fail(error or "process 0 could not create the run directory (see its output)")
     else:
         run_dir = resume_dir
         if lead:
-            print(f"resuming {run_dir} from its latest checkpoint", flush=True)
+            print(f"resuming {run_dir} from its newest usable checkpoint", flush=True)
+    if on_run_dir is not None and lead:
+        on_run_dir(run_dir)
+    resume_cmd = continue_with or f"python -m experiments.run resume={run_dir}"
+    per_chunk = blocks_per_chunk(cfg.num_evals, run_opts["chunks"]) * cfg.iters_per_eval
+    keep = run_opts["keep_checkpoints"]
     checkpoints = None
-    if run_opts["checkpoint_every"] > 0:
-        per_chunk = blocks_per_chunk(cfg.num_evals, run_opts["chunks"]) * cfg.iters_per_eval
+    if run_opts["checkpoint_every"] > 0 or resume_dir is not None:
         try:
-            checkpoints = Checkpoints(run_dir, run_opts["checkpoint_every"], per_chunk, run_opts["keep_checkpoints"])
+            quiet = {} if lead else {"warn": lambda message: None}  # process 0 tells
+            checkpoints = Checkpoints(run_dir, run_opts["checkpoint_every"], per_chunk, keep, **quiet)
         except CheckpointError as e:
             fail(str(e))
+        if resume_dir is not None and not checkpoints.usable_steps():  # checksums, before anything compiles
+            checkpoints.close()
+            raise checkpoints._none_usable()
+    stop = faults.active()
+    if stop is not None and checkpoints is None:  # SIGTERM with checkpoint_every=0: a preemption checkpoint
+        stop.checkpoint_factory = lambda: Checkpoints(run_dir, 0, per_chunk, keep)
     if not lead:
         return run_follower(cfg, hp, run_opts, checkpoints, resume=resume_dir is not None)
     seeds = run_opts["seeds"]
@@ -299,8 +328,8 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
         if note is not None:
             print(note, flush=True)
     print("compiling (one program for all seeds)…", flush=True)
-    writer = RunWriter(run_dir, seeds, cfg.batch_size)
     progress = None
+    writer = None
 
     def on_chunk(done_evals, steps, evals, metrics):
         nonlocal progress
@@ -310,31 +339,64 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
         progress.update(int(steps[-1]), float(evals[:, -1].mean()))
 
     try:
-        result = run(cfg, hp, seeds=seeds, seed=run_opts["seed"], chunks=run_opts["chunks"], on_chunk=on_chunk,
-                     checkpoints=checkpoints, resume=resume_dir is not None)
+        try:
+            writer = RunWriter(run_dir, seeds, cfg.batch_size)
+            result = run(cfg, hp, seeds=seeds, seed=run_opts["seed"], chunks=run_opts["chunks"], on_chunk=on_chunk,
+                         checkpoints=checkpoints, resume=resume_dir is not None)
+        finally:
+            if progress:
+                progress.close()
+            if writer:
+                writer.close()
+            if checkpoints:
+                checkpoints.close()
+        summary = summarize(result, cfg.env, cfg.algo)
+        if label is not None:
+            summary["label"] = label
+        summary["run_dir"] = str(run_dir)
+        shown = cfg.algo if label is None else label
+        plot_curve(run_dir / "curve.png", result.eval_steps, result.eval_returns, shown,
+                   f"{cfg.env}: {shown}, {seeds} seeds (mean ± std)",
+                   eval_axis_label(cfg.eval_episodes, cfg.eval_policy))
+        write_summary(run_dir / "summary.json", summary)  # last: it marks the run as finished
+    except faults.Interrupted as e:
+        raise faults.Interrupted(e.signum, e.iteration, e.checkpoint,
+                                 interrupted_message(e, run_dir, resume_cmd, run_opts)) from None
+    except OSError as e:  # a failed write (WriteFailed names its path; any other under the run directory)
+        e = e if isinstance(e, faults.WriteFailed) else faults.WriteFailed(getattr(e, "filename", None) or run_dir, e)
+        raise faults.Fault(f"{e}; {kept_message(run_dir, per_chunk, resume_cmd, e)}") from None
     except (NonFiniteError, CheckpointError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        raise SystemExit(1)
-    except OSError as e:  # e.g. the disk filled while writing logs
-        print(f"error: writing {run_dir} failed: {e.strerror or e} (checkpoints already written stay loadable)",
-              file=sys.stderr)
-        raise SystemExit(1)
-    finally:
-        if progress:
-            progress.close()
-        writer.close()
-        if checkpoints:
-            checkpoints.close()
-    summary = summarize(result, cfg.env, cfg.algo)
-    if label is not None:
-        summary["label"] = label
-    summary["run_dir"] = str(run_dir)
-    write_summary(run_dir / "summary.json", summary)
-    shown = cfg.algo if label is None else label
-    plot_curve(run_dir / "curve.png", result.eval_steps, result.eval_returns, shown,
-               f"{cfg.env}: {shown}, {seeds} seeds (mean ± std)", eval_axis_label(cfg.eval_episodes, cfg.eval_policy))
+        raise faults.Fault(str(e)) from None
     print_table(summary)
     return summary
+
+
+def interrupted_message(e, run_dir, resume_cmd: str, run_opts: dict) -> str:
+    """The one line an interrupted run prints: where it stopped and how to continue."""
+    import signal
+
+    if e.checkpoint is not None:
+        return f"interrupted at iteration {e.iteration}; continue with: {resume_cmd}"
+    why = "checkpoint_every=0" + (", preempt_checkpoint=false" if e.signum == signal.SIGTERM else "")
+    return (f"interrupted at iteration {e.iteration}; no checkpoint was saved ({why}), so the run cannot be resumed: "
+            f"its logs up to iteration {e.iteration} are in {run_dir}; start it again (with checkpoint_every > 0 "
+            f"to be able to resume)")
+
+
+def kept_message(run_dir, per_chunk: int, resume_cmd: str, error) -> str:
+    """After a failed write: the last good checkpoint (left as it was) and how to continue."""
+    import errno
+
+    from gedisc_jax.checkpoint import CHECKPOINT_DIR, MANIFEST
+
+    ckpt_dir = run_dir / CHECKPOINT_DIR
+    good = sorted((int(p.name) for p in ckpt_dir.iterdir() if p.name.isdigit() and (p / MANIFEST).is_file()),
+                  reverse=True) if ckpt_dir.is_dir() else []
+    if not good:
+        return f"no checkpoint was saved, so the run cannot be resumed: its logs so far are in {run_dir}; start it again"
+    fix = "free some space" if error.errno in (errno.ENOSPC, errno.EDQUOT) else "fix the cause"
+    return (f"the last good checkpoint is {ckpt_dir / str(good[0])} (iteration {(good[0] + 1) * per_chunk}), "
+            f"left intact; {fix}, then continue with: {resume_cmd}")
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -342,14 +404,17 @@ def main(argv: list[str] | None = None) -> dict:
     if any(a in ("-h", "--help") for a in argv):
         print(__doc__ + "\n" + USAGE)
         raise SystemExit(0)
-    if any(a.startswith("resume=") for a in argv):
-        cfg, hp, run_opts, flat, run_dir = load_for_resume(argv)
-        return train_and_write(cfg, hp, run_opts, flat, resume_dir=run_dir)
-    cfg, hp, run_opts, flat = resolve(argv)
-    if run_opts["resume"] is not None:
-        fail("resume= must be given on the command line")
-    return train_and_write(cfg, hp, run_opts, flat)
+    with faults.reporting():
+        if any(a.startswith("resume=") for a in argv):
+            cfg, hp, run_opts, flat, run_dir = load_for_resume(argv)
+            with faults.StopSignals(run_opts["preempt_checkpoint"]):
+                return train_and_write(cfg, hp, run_opts, flat, resume_dir=run_dir)
+        cfg, hp, run_opts, flat = resolve(argv)
+        if run_opts["resume"] is not None:
+            fail("resume= must be given on the command line")
+        with faults.StopSignals(run_opts["preempt_checkpoint"]):
+            return train_and_write(cfg, hp, run_opts, flat)
 
 
 if __name__ == "__main__":
-    main()
+    faults.cli(main)

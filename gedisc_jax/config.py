@@ -239,7 +239,16 @@ def _to_float(v):
 
 CONF_DIR = Path(__file__).parent / "conf"
 RUN_KEYS = ("seeds", "seed", "out", "progress", "chunks", "checkpoint_every", "keep_checkpoints",
-            "resume", "distributed")  # keys of the CLI, not of the train config
+            "resume", "distributed", "preempt_checkpoint")  # keys of the CLI, not of the train config
+RUN_DEFAULTS = {"preempt_checkpoint": True}  # run keys newer than some saved config.yaml files
+
+
+def validate_run_options(run_opts: Mapping[str, Any]) -> None:
+    """Raise ConfigError (one line) on a bad value of the fault-handling run keys."""
+    v = run_opts.get("preempt_checkpoint", True)
+    if not isinstance(v, bool):
+        raise ConfigError(f"preempt_checkpoint={v!r} must be true or false (whether SIGTERM saves a checkpoint "
+                          f"with checkpoint_every=0)")
 
 
 def suite_of(env: str) -> str | None:

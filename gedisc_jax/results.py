@@ -5,11 +5,15 @@ from __future__ import annotations
 import csv
 import datetime as _dt
 import json
+import io
 import math
 import os
+import time
 from pathlib import Path
 
 import numpy as np
+
+from . import faults
 
 
 def new_run_dir(base: str | os.PathLike, name: str) -> Path:
@@ -29,49 +33,85 @@ def new_run_dir(base: str | os.PathLike, name: str) -> Path:
     raise RuntimeError(f"could not create a new run directory under {base}")
 
 
+class _EventFile:
+    """TensorBoard scalars written synchronously (tensorboardX's SummaryWriter writes from a background
+    thread, whose failure on a full disk is a traceback the run never hears of); same event-file format."""
+
+    def __init__(self, logdir: Path):
+        from tensorboardX.event_file_writer import EventsWriter
+
+        self.dir = Path(logdir)
+        try:
+            faults.inject("tb", self.dir)
+            self.dir.mkdir(parents=True, exist_ok=True)
+            self._writer = EventsWriter(str(self.dir / "events"))
+        except OSError as e:
+            raise faults.WriteFailed(self.dir, e) from e
+
+    def add_scalar(self, tag: str, value: float, step: int) -> None:
+        from tensorboardX.proto import event_pb2
+        from tensorboardX.summary import scalar
+
+        event = event_pb2.Event(summary=scalar(tag, value), step=step, wall_time=time.time())
+        try:
+            self._writer.write_event(event)
+        except OSError as e:
+            raise faults.WriteFailed(self._writer._file_name, e) from e
+
+    def flush(self) -> None:
+        try:
+            faults.inject("tb", self._writer._file_name)
+            self._writer.flush()
+        except OSError as e:
+            raise faults.WriteFailed(self._writer._file_name, e) from e
+
+    def close(self) -> None:
+        try:
+            self._writer.close()
+        except OSError:
+            pass
+
+
 class RunWriter:
-    """Streams eval.csv, metrics.csv and TensorBoard scalars while a run progresses."""
+    """Streams eval.csv, metrics.csv and TensorBoard scalars while a run progresses. Each chunk's rows are
+    written whole or not at all (a failed write cuts the file back and raises ``faults.WriteFailed``)."""
 
     def __init__(self, run_dir: Path, seeds: int, batch_size: int, tensorboard: bool = True):
         self.dir, self.seeds, self.batch_size = Path(run_dir), seeds, batch_size
-        self._eval = open(self.dir / "eval.csv", "w", newline="")
-        self._eval_csv = csv.writer(self._eval)
-        self._eval_csv.writerow(["seed", "env_steps", "return"])
+        self._eval = faults.AppendFile(self.dir / "eval.csv")
+        self._eval.append(_rows([["seed", "env_steps", "return"]]))
         self._metrics = None
-        self._metrics_csv = None
         self._metric_names: list[str] = []
         self._iteration = 0
-        self._tb = None
-        if tensorboard:
-            from tensorboardX import SummaryWriter
-
-            self._tb = [SummaryWriter(str(self.dir / "tb" / f"seed_{s}")) for s in range(seeds)]
+        self._tb = [_EventFile(self.dir / "tb" / f"seed_{s}") for s in range(seeds)] if tensorboard else None
 
     def write_chunk(self, eval_steps, eval_returns, metrics: dict) -> None:
+        rows = []
         for j, step in enumerate(eval_steps):
             for s in range(self.seeds):
-                self._eval_csv.writerow([s, int(step), float(eval_returns[s, j])])
+                rows.append([s, int(step), float(eval_returns[s, j])])
                 if self._tb:
                     self._tb[s].add_scalar("eval/return", float(eval_returns[s, j]), int(step))
-        self._eval.flush()
-        if not metrics:
-            return
-        if self._metrics is None:
-            self._metric_names = sorted(metrics)
-            self._metrics = open(self.dir / "metrics.csv", "w", newline="")
-            self._metrics_csv = csv.writer(self._metrics)
-            self._metrics_csv.writerow(["seed", "iteration", "env_steps"] + self._metric_names)
-        n = next(iter(metrics.values())).shape[1]
-        for i in range(n):
-            it = self._iteration + i + 1
-            for s in range(self.seeds):
-                row = [float(metrics[k][s, i]) for k in self._metric_names]
-                self._metrics_csv.writerow([s, it, it * self.batch_size] + row)
-                if self._tb:
-                    for k, v in zip(self._metric_names, row):
-                        self._tb[s].add_scalar(f"train/{k}", v, it * self.batch_size)
-        self._iteration += n
-        self._metrics.flush()
+        self._eval.append(_rows(rows))
+        if metrics:
+            if self._metrics is None:
+                self._metric_names = sorted(metrics)
+                self._metrics = faults.AppendFile(self.dir / "metrics.csv")
+                self._metrics.append(_rows([["seed", "iteration", "env_steps"] + self._metric_names]))
+            n = next(iter(metrics.values())).shape[1]
+            rows = []
+            for i in range(n):
+                it = self._iteration + i + 1
+                for s in range(self.seeds):
+                    row = [float(metrics[k][s, i]) for k in self._metric_names]
+                    rows.append([s, it, it * self.batch_size] + row)
+                    if self._tb:
+                        for k, v in zip(self._metric_names, row):
+                            self._tb[s].add_scalar(f"train/{k}", v, it * self.batch_size)
+            self._metrics.append(_rows(rows))
+            self._iteration += n
+        for w in self._tb or []:
+            w.flush()
 
     def close(self) -> None:
         self._eval.close()
@@ -79,6 +119,12 @@ class RunWriter:
             self._metrics.close()
         for w in self._tb or []:
             w.close()
+
+
+def _rows(rows) -> str:
+    buf = io.StringIO()
+    csv.writer(buf).writerows(rows)
+    return buf.getvalue()
 
 
 def summarize(result, env: str, algo: str) -> dict:
@@ -139,8 +185,10 @@ def plot_curve(path: Path, steps, returns, label: str, title: str, ylabel: str) 
     ax.legend()
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    try:
+        faults.save_figure(fig, path, dpi=120)
+    finally:
+        plt.close(fig)
 
 
 def write_summary(path: Path, summary: dict) -> None:
@@ -149,4 +197,4 @@ def write_summary(path: Path, summary: dict) -> None:
             return str(x)
         return x
 
-    path.write_text(json.dumps(json.loads(json.dumps(summary, default=clean)), indent=2) + "\n")
+    faults.atomic_write(path, json.dumps(json.loads(json.dumps(summary, default=clean)), indent=2) + "\n")

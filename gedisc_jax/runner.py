@@ -13,6 +13,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from . import faults
 from .config import HYPERPARAM_KEYS, Hyperparams, TrainConfig, validate
 from .train import Trainer, make_train
 
@@ -287,6 +288,11 @@ def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None
             collect(*pending)
             pending = None
             checkpoints.save(c, state, evals, metrics)
+        if c < compiled.num_chunks - 1 and faults.stop_requested():  # faults: SIGINT/SIGTERM after this chunk
+            if pending is not None:
+                collect(*pending)
+                pending = None
+            raise faults.interrupt(c, (c + 1) * per_chunk_iters, checkpoints, state, evals, metrics)
     if pending is not None:
         collect(*pending)
     jax.block_until_ready(state)

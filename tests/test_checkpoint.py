@@ -45,7 +45,7 @@ def test_killed_and_resumed_run_is_bit_identical(tmp_path):
     deadline = time.time() + 900
     while time.time() < deadline:  # SIGKILL as soon as the first checkpoint is complete (chunk 0 of 8)
         dirs = list(cut_out.glob("*/checkpoints/0"))
-        if dirs and (dirs[0] / "_CHECKPOINT_METADATA").exists():
+        if dirs and (dirs[0] / "SHA256SUMS").exists():  # written once the save is complete
             break
         time.sleep(0.02)
     killed.send_signal(signal.SIGKILL)

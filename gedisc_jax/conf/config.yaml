@@ -14,6 +14,7 @@ chunks: 20          # about this many host round-trips (progress, logs) per run
 checkpoint_every: 0 # >0: save the whole run state at the first chunk end past every multiple of this many iterations, and at the end (0: off)
 keep_checkpoints: 2 # the last K checkpoints are kept
 resume: null        # RUN_DIR: continue a killed run from its latest checkpoint (its own config is used)
+preempt_checkpoint: true # SIGTERM (a scheduler's preemption) saves a checkpoint after the chunk in flight even with checkpoint_every=0
 distributed: false  # true: one process per host; jax.distributed.initialize() from the JAX_* variables or the cluster (SLURM, …)
 
 # --- structure (static) ---------------------------------------------------------------------------

@@ -1,0 +1,292 @@
+"""Faults a long run meets, turned into one line and an exit code: Ctrl-C and preemption (SIGINT /
+SIGTERM: finish the chunk in flight, save a checkpoint, stop), a write that fails (a full disk: the path
+and the OS error, nothing half-written) and, in ``checkpoint.py``, a damaged checkpoint (skipped).
+
+The entry points (``experiments.run``, ``.sweep``, ``.compare``) run their ``main`` under ``cli`` and
+``StopSignals``; the runner asks ``stop_requested()`` after each chunk and raises ``interrupt(...)``.
+"""
+from __future__ import annotations
+
+import errno as _errno
+import os
+import re
+import signal
+import sys
+import threading
+from pathlib import Path
+
+SIGNAL_NAMES = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}
+# Tests make a write site fail with ENOSPC: "site[:n],..." (the n-th write there fails; n = 1 if left out).
+INJECT_ENV = "GEDISC_INJECT_ENOSPC"
+
+
+class Fault(Exception):
+    """A fault the user is told about in one line (``prefix + str(e)``); ``exit_code`` is the process's."""
+
+    exit_code = 1
+    prefix = "error: "
+
+
+class WriteFailed(Fault, OSError):
+    """Writing ``path`` failed with an OS error (ENOSPC, EDQUOT, EIO, …)."""
+
+    def __init__(self, path, error: BaseException):
+        self.path, self.error = Path(path), error
+        self.errno = getattr(error, "errno", None)
+        Fault.__init__(self, f"writing {self.path} failed: {os_error_text(error)}")
+
+
+class Interrupted(Fault):
+    """The run stopped on SIGINT / SIGTERM after a whole chunk. ``checkpoint``: the checkpoint directory
+    saved for it (None: none saved). Exit code 128 + the signal's number (130, 143)."""
+
+    prefix = ""
+
+    def __init__(self, signum: int, iteration: int, checkpoint: Path | None, message: str = ""):
+        self.signum, self.iteration, self.checkpoint = signum, iteration, checkpoint
+        self.exit_code = 128 + int(signum)
+        Fault.__init__(self, message or f"interrupted at iteration {iteration}")
+
+
+def os_error_text(error: BaseException) -> str:
+    """``No space left on device [Errno 28]`` from an OSError or from the messages tensorstore and orbax
+    raise (``... No space left on device [os_error_code='28']``); else the error's first line."""
+    for e in _chain(error):
+        if isinstance(e, OSError) and e.errno:
+            return f"{e.strerror or os.strerror(e.errno)} [Errno {e.errno}]"
+    for e in _chain(error):
+        m = re.search(r"os_error_code='?(\d+)", str(e))
+        if m:
+            code = int(m.group(1))
+            return f"{os.strerror(code)} [Errno {code}]"
+    first = (str(error).strip().splitlines() or [type(error).__name__])[0]
+    return first if len(first) <= 300 else first[:300] + "…"
+
+
+def _chain(error):
+    seen = []
+    while error is not None and error not in seen:
+        seen.append(error)
+        error = error.__cause__ or error.__context__
+    return seen
+
+
+_injected: dict[str, int] = {}
+
+
+def inject(site: str, path) -> None:
+    """Fault injection for tests: raise OSError(ENOSPC) at the n-th write of ``site`` when
+    GEDISC_INJECT_ENOSPC names it (``eval.csv``, ``metrics.csv``, ``tb``, ``checkpoint``, ``curve.png``,
+    ``summary.json``, ``comparison.json``, ``report``, ``sweep``)."""
+    spec = os.environ.get(INJECT_ENV)
+    if not spec:
+        return
+    for item in spec.split(","):
+        name, _, n = item.strip().partition(":")
+        if name == site:
+            _injected[site] = count = _injected.get(site, 0) + 1
+            if count == int(n or 1):
+                raise OSError(_errno.ENOSPC, os.strerror(_errno.ENOSPC), str(path))
+
+
+def reset_injection() -> None:
+    _injected.clear()
+
+
+def atomic_write(path, data: str | bytes, site: str | None = None) -> None:
+    """Write ``path`` whole or not at all: a temporary file in the same directory, then a rename (an
+    earlier version of the file stays if the write fails). Raises WriteFailed."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    try:
+        inject(site or path.name, path)
+        with open(tmp, "wb") as f:
+            f.write(data.encode() if isinstance(data, str) else data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        _remove(tmp)
+        raise WriteFailed(path, e) from e
+
+
+def save_figure(fig, path, site: str | None = None, **kwargs) -> None:
+    """``fig.savefig`` to a temporary file, renamed into place (no half-written figure). Raises WriteFailed."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+    try:
+        inject(site or path.name, path)
+        fig.savefig(tmp, **kwargs)
+        os.replace(tmp, path)
+    except OSError as e:
+        _remove(tmp)
+        raise WriteFailed(path, e) from e
+
+
+def _remove(path) -> None:
+    try:
+        os.unlink(path)
+    except OSError:
+        pass
+
+
+class AppendFile:
+    """A log file written in whole records: ``append(text)`` writes all of ``text`` or, if the write fails
+    (a full disk), cuts the file back to its previous length and raises WriteFailed, so the file never
+    ends in half a row."""
+
+    def __init__(self, path, site: str | None = None):
+        self.path, self.site = Path(path), site or Path(path).name
+        try:
+            self._f = open(self.path, "wb", buffering=0)
+        except OSError as e:
+            raise WriteFailed(self.path, e) from e
+        self.size = 0
+
+    def append(self, text: str) -> None:
+        data = memoryview(text.encode())
+        try:
+            inject(self.site, self.path)
+            while data:
+                data = data[self._f.write(data):]
+        except OSError as e:
+            try:
+                os.ftruncate(self._f.fileno(), self.size)  # needs no space
+            except OSError:
+                pass
+            raise WriteFailed(self.path, e) from e
+        self.size += len(text.encode())
+
+    def close(self) -> None:
+        try:
+            self._f.close()
+        except OSError:
+            pass
+
+
+# --- SIGINT / SIGTERM ---------------------------------------------------------------------------------
+
+_active: "StopSignals | None" = None
+
+
+class StopSignals:
+    """While active (``with StopSignals(): ...``, main thread only), the first SIGINT or SIGTERM asks the
+    run to stop after the chunk in flight (``stop_requested()``); it prints one line and restores the
+    default actions, so that a second signal stops the process at once."""
+
+    def __init__(self, preempt_checkpoint: bool = True):
+        self.preempt_checkpoint = preempt_checkpoint
+        self.signum: int | None = None
+        self.checkpoint_factory = None  # () -> Checkpoints, for a SIGTERM save in a run without checkpoints
+        self._old: dict = {}
+
+    def _handle(self, signum, frame) -> None:
+        if self.signum is None:
+            self.signum = signum
+            for s in SIGNAL_NAMES:  # a second signal: the default action, at once
+                signal.signal(s, signal.SIG_DFL)
+            again = "Ctrl-C" if signum == signal.SIGINT else "a second SIGTERM"
+            print(f"{SIGNAL_NAMES.get(signum, signum)}: stopping after the chunk in flight and saving a checkpoint "
+                  f"({again} stops at once)", file=sys.stderr, flush=True)
+
+    def __enter__(self) -> "StopSignals":
+        global _active
+        if threading.current_thread() is threading.main_thread():
+            for s in SIGNAL_NAMES:
+                self._old[s] = signal.signal(s, self._handle)
+        self._previous, _active = _active, self
+        return self
+
+    def __exit__(self, *exc) -> None:
+        global _active
+        for s, old in self._old.items():
+            signal.signal(s, old)
+        self._old.clear()
+        _active = self._previous
+
+    def requested(self) -> int | None:
+        """The signal received, agreed by every process of a distributed run (a collective: all processes
+        ask after the same chunk)."""
+        import jax
+
+        if jax.process_count() == 1:
+            return self.signum
+        import numpy as np
+        from jax.experimental import multihost_utils
+
+        got = np.asarray(multihost_utils.process_allgather(np.int32(self.signum or 0)))
+        return int(got.max()) or None
+
+
+def active() -> StopSignals | None:
+    return _active
+
+
+def stop_requested() -> int | None:
+    """The signal (SIGINT/SIGTERM) that asked the run in progress to stop, or None."""
+    return _active.requested() if _active is not None else None
+
+
+def interrupt(chunk: int, iteration: int, checkpoints, state, evals, metrics) -> Interrupted:
+    """The runner's hook after chunk ``chunk`` (iterations done: ``iteration``) once a stop is requested:
+    save a checkpoint of it (with checkpoints on; on SIGTERM also without, if ``preempt_checkpoint``),
+    unless it was just saved, and return the ``Interrupted`` to raise."""
+    stop = _active
+    signum = stop.requested() if stop is not None else signal.SIGINT
+    if checkpoints is None and signum == signal.SIGTERM and stop.preempt_checkpoint and stop.checkpoint_factory:
+        checkpoints = stop.checkpoint_factory()
+        try:
+            checkpoints.save(chunk, state, evals, metrics)
+        finally:
+            checkpoints.close()
+        return Interrupted(signum, iteration, checkpoints.step_dir(chunk))
+    saved = None
+    if checkpoints is not None:
+        if checkpoints.last_saved != chunk:
+            checkpoints.save(chunk, state, evals, metrics)
+        saved = checkpoints.step_dir(chunk)
+    return Interrupted(signum, iteration, saved)
+
+
+class reporting:
+    """``with reporting(): ...`` in a command's ``main``: a ``Fault`` is printed as its one line on stderr
+    and becomes ``SystemExit(exit_code)``."""
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, kind, error, tb):
+        if isinstance(error, Fault):
+            print(f"{error.prefix}{error}", file=sys.stderr, flush=True)
+            raise SystemExit(error.exit_code) from None
+        return False
+
+
+def cli(main) -> None:
+    """Run a command's ``main()`` as a process: a non-zero ``SystemExit`` (or a ``Fault``) ends it
+    through ``os._exit`` once stdout/stderr are flushed, so that no background thread (orbax,
+    tensorstore) prints a traceback while the interpreter shuts down."""
+    try:
+        main()
+    except SystemExit as e:
+        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
+        if code == 0:
+            raise
+        if not isinstance(e.code, int):
+            print(e.code, file=sys.stderr)
+        _exit(code)
+    except Fault as e:
+        print(f"{e.prefix}{e}", file=sys.stderr)
+        _exit(e.exit_code)
+    except KeyboardInterrupt:  # before the run's handlers were installed: nothing was trained yet
+        print("interrupted (SIGINT) before training started; nothing to continue", file=sys.stderr)
+        _exit(128 + signal.SIGINT)
+
+
+def _exit(code: int) -> None:
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass
+    os._exit(code)
