@@ -26,6 +26,7 @@ import sys
 from pathlib import Path
 
 from experiments.run import fail, join_processes, resolve, train_and_write
+from gedisc_jax import faults
 from gedisc_jax.config import ALGOS, CONF_DIR
 from gedisc_jax.envs import ENV_LISTS, ENV_NAMES
 
@@ -149,55 +150,154 @@ def plan(argv: list[str]) -> Plan:
     return Plan(programs, envs, [v[0] for v in variants], ablation, reference, title)
 
 
+def _resume_plan(argv: list[str]) -> tuple[Path, dict, list[str]]:
+    """``resume=COMPARE_DIR`` (alone, or with progress=): the comparison's directory, its manifest and
+    the original arguments (re-planned exactly as the first time). One-line error, exit 2, otherwise."""
+    cmp_dir, progress = None, []
+    for a in argv:
+        key, _, value = a.partition("=")
+        if key == "resume":
+            cmp_dir = Path(value)
+        elif key == "progress":
+            progress = [a]
+        else:
+            fail(f"{a!r} cannot be combined with resume=: a resumed comparison keeps its own arguments "
+                 f"({cmp_dir or 'COMPARE_DIR'}/comparison.json)")
+    from gedisc_jax.report import MANIFEST
+
+    if cmp_dir is None or not (cmp_dir / MANIFEST).is_file():
+        fail(f"resume={str(cmp_dir)!r} is not a comparison directory (no {MANIFEST})")
+    try:
+        manifest = json.loads((cmp_dir / MANIFEST).read_text())
+        command = manifest["command"][3:]
+    except (ValueError, KeyError, TypeError) as e:
+        fail(f"resume={str(cmp_dir)!r}: {cmp_dir / MANIFEST} is damaged ({e}); the comparison cannot be resumed")
+    if len(manifest.get("runs", [])) == len(manifest.get("programs", [])) and (cmp_dir / "results.md").is_file():
+        fail(f"resume={str(cmp_dir)!r}: this comparison already finished (results.md exists); nothing to resume")
+    return cmp_dir, manifest, [a for a in command if not a.startswith("progress=")] + progress
+
+
+def _finished(run_dir: Path) -> dict | None:
+    try:
+        return json.loads((run_dir / "summary.json").read_text())
+    except (OSError, ValueError):
+        return None
+
+
 def main(argv: list[str] | None = None) -> dict:
     argv = sys.argv[1:] if argv is None else list(argv)
     if any(a in ("-h", "--help") for a in argv):
         print(__doc__ + "\n" + USAGE)
         raise SystemExit(0)
-    p = plan(argv)
-    if not join_processes(p.programs[0].run_opts):  # another host of a distributed comparison:
-        for q in p.programs:  # its share of each program (train_and_write's follower path: no files)
-            train_and_write(q.cfg, q.hp, q.run_opts, q.flat, name=q.name, label=q.label)
-        return {}
+    with faults.reporting():
+        resuming = any(a.startswith("resume=") for a in argv)
+        if resuming:
+            cmp_dir, manifest, argv = _resume_plan(argv)
+        p = plan(argv)
+        with faults.StopSignals(p.programs[0].run_opts["preempt_checkpoint"]):
+            if not join_processes(p.programs[0].run_opts):  # another host of a distributed comparison:
+                for q in p.programs:  # its share of each program (train_and_write's follower path: no files)
+                    train_and_write(q.cfg, q.hp, q.run_opts, q.flat, name=q.name, label=q.label)
+                return {}
+            return _compare(p, argv, cmp_dir if resuming else None, manifest if resuming else None)
 
+
+def _compare(p: Plan, argv: list[str], cmp_dir: Path | None, manifest: dict | None) -> dict:
+    from gedisc_jax.checkpoint import CHECKPOINT_DIR, NoUsableCheckpoint
     from gedisc_jax.report import MANIFEST, load_runs, write_report
     from gedisc_jax.results import new_run_dir
 
-    out = p.programs[0].run_opts["out"]
-    try:
-        cmp_dir = new_run_dir(out, "compare")
-    except OSError as e:
-        fail(f"cannot create a comparison directory under out={out!r}: {e.strerror or e}")
-    manifest = {
-        "command": ["python", "-m", "experiments.compare", *argv],
-        "title": p.title, "envs": p.envs, "labels": p.labels, "ablation": p.ablation,
-        "row_name": "algorithm" if p.ablation is None else "variant", "reference": p.reference,
-        "seeds": p.programs[0].run_opts["seeds"],
-        "programs": [{"env": q.env, "label": q.label, "algo": q.algo, "overrides": q.overrides} for q in p.programs],
-        "runs": [],  # appended as each program finishes: what experiments.plot reads
-    }
+    if cmp_dir is None:
+        out = p.programs[0].run_opts["out"]
+        try:
+            cmp_dir = new_run_dir(out, "compare")
+        except OSError as e:
+            fail(f"cannot create a comparison directory under out={out!r}: {e.strerror or e}")
+        manifest = {
+            "command": ["python", "-m", "experiments.compare", *argv],
+            "title": p.title, "envs": p.envs, "labels": p.labels, "ablation": p.ablation,
+            "row_name": "algorithm" if p.ablation is None else "variant", "reference": p.reference,
+            "seeds": p.programs[0].run_opts["seeds"],
+            "programs": [{"env": q.env, "label": q.label, "algo": q.algo, "overrides": q.overrides}
+                         for q in p.programs],
+            "runs": [],  # appended as each program finishes: what experiments.plot reads
+            "started": {},  # program index -> its run directory, once it has one (what resume= continues)
+        }
+    resume_cmd = f"python -m experiments.compare resume={cmp_dir}"
 
     def save_manifest():
-        (cmp_dir / MANIFEST).write_text(json.dumps(manifest, indent=2) + "\n")
+        faults.atomic_write(cmp_dir / MANIFEST, json.dumps(manifest, indent=2) + "\n", site="comparison.json")
 
-    save_manifest()
+    try:
+        save_manifest()
+    except faults.WriteFailed as e:
+        raise faults.Fault(f"{e}; nothing was trained yet: free some space and start the comparison again") from None
     n = len(p.programs)
     print(f"{p.title}: {n} programs × {manifest['seeds']} seeds → {cmp_dir}", flush=True)
+    finished = {(r["env"], r["label"]): r for r in manifest["runs"]}
+    started = manifest.setdefault("started", {})
     summaries = []
     for i, q in enumerate(p.programs, 1):
-        print(f"\n[{i}/{n}] {q.label} on {q.env}", flush=True)
-        summary = train_and_write(q.cfg, q.hp, {**q.run_opts, "out": str(cmp_dir)}, q.flat, name=q.name,
-                                  label=q.label)
-        summaries.append(summary)
-        manifest["runs"].append({"env": q.env, "label": q.label, "algo": q.algo,
-                                 "dir": Path(summary["run_dir"]).name,
-                                 "wall_s": summary["wall_s"], "compile_s": summary["compile_s"]})
-        save_manifest()
-        print(f"[{i}/{n}] {q.label} on {q.env}: wall {summary['wall_s']:.1f} s "
-              f"(compile {summary['compile_s']:.1f} s)", flush=True)
+        where = f"[{i}/{n}] {q.label} on {q.env}"
+        done = finished.get((q.env, q.label))
+        if done is not None and (summary := _finished(cmp_dir / done["dir"])) is not None:
+            print(f"\n{where}: finished earlier ({done['dir']}), kept", flush=True)
+            summaries.append(summary)
+            continue
+        if (signum := faults.stop_requested()) is not None:
+            raise faults.Interrupted(signum, 0, None, f"interrupted before {where}; continue with: {resume_cmd}")
+        print(f"\n{where}", flush=True)
+        run_dir = cmp_dir / started[str(i)] if str(i) in started else None
+        resume_dir = None
+        if run_dir is not None and _finished(run_dir) is None and (run_dir / CHECKPOINT_DIR).is_dir():
+            resume_dir = run_dir
+        elif run_dir is not None and _finished(run_dir) is None:
+            print(f"{where}: {run_dir.name} has no checkpoint to continue from; starting the program again",
+                  flush=True)
+
+        def on_run_dir(d, i=i):
+            started[str(i)] = Path(d).name
+            save_manifest()
+
+        try:
+            summary = _finished(run_dir) if run_dir is not None else None  # finished, but not yet recorded
+            if summary is None:
+                run = lambda resume_dir: train_and_write(  # noqa: E731
+                    q.cfg, q.hp, {**q.run_opts, "out": str(cmp_dir)}, q.flat, name=q.name, label=q.label,
+                    resume_dir=resume_dir, on_run_dir=on_run_dir, continue_with=resume_cmd)
+                try:
+                    summary = run(resume_dir)
+                except NoUsableCheckpoint as e:
+                    if resume_dir is None:
+                        raise
+                    print(f"{where}: {e}; starting the program again", flush=True)
+                    summary = run(None)
+            summaries.append(summary)
+            manifest["runs"].append({"env": q.env, "label": q.label, "algo": q.algo,
+                                     "dir": Path(summary["run_dir"]).name,
+                                     "wall_s": summary["wall_s"], "compile_s": summary["compile_s"]})
+            save_manifest()
+        except faults.Interrupted as e:
+            if e.checkpoint is None:  # no checkpoint of this program: it starts again, the finished ones stay
+                raise faults.Interrupted(e.signum, e.iteration, None,
+                                         f"{where}: interrupted at iteration {e.iteration} (no checkpoint saved: "
+                                         f"checkpoint_every=0; this program starts again, the {i - 1} finished "
+                                         f"ones are kept); continue with: {resume_cmd}") from None
+            raise faults.Interrupted(e.signum, e.iteration, e.checkpoint, f"{where}: {e}") from None
+        except faults.WriteFailed as e:  # comparison.json (train_and_write says what it keeps itself)
+            raise faults.Fault(f"{where}: {e}; the {i - 1} finished programs are kept; free some space, then "
+                               f"continue with: {resume_cmd}") from None
+        except faults.Fault as e:
+            e.args = (f"{where}: {e}",)
+            raise
+        print(f"{where}: wall {summary['wall_s']:.1f} s (compile {summary['compile_s']:.1f} s)", flush=True)
 
     runs, info = load_runs([cmp_dir])
-    markdown = write_report(cmp_dir, runs, **info)
+    try:
+        markdown = write_report(cmp_dir, runs, **info)
+    except faults.WriteFailed as e:
+        raise faults.Fault(f"{e}; every program finished and is kept; free some space, then write the report "
+                           f"with: python -m experiments.plot {cmp_dir}") from None
     print()
     print(markdown)
     print("wall time per program (compile included):")
@@ -209,4 +309,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    faults.cli(main)

@@ -273,7 +273,7 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
     # Heavy imports only once the input is known to be good.
     from omegaconf import OmegaConf
 
-    from gedisc_jax.checkpoint import CheckpointError, Checkpoints
+    from gedisc_jax.checkpoint import CheckpointError, Checkpoints, NoUsableCheckpoint
     from gedisc_jax.results import RunWriter, eval_axis_label, new_run_dir, plot_curve, summarize, write_summary
     from gedisc_jax.runner import NonFiniteError, blocks_per_chunk, run
 
@@ -365,6 +365,8 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
     except OSError as e:  # a failed write (WriteFailed names its path; any other under the run directory)
         e = e if isinstance(e, faults.WriteFailed) else faults.WriteFailed(getattr(e, "filename", None) or run_dir, e)
         raise faults.Fault(f"{e}; {kept_message(run_dir, per_chunk, resume_cmd, e)}") from None
+    except NoUsableCheckpoint:
+        raise
     except (NonFiniteError, CheckpointError) as e:
         raise faults.Fault(str(e)) from None
     print_table(summary)

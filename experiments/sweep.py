@@ -15,9 +15,18 @@ eval.csv, metrics.csv, summary.json, curve.png), readable by experiments.plot.
 from __future__ import annotations
 
 import csv
+import io
+import json
 import sys
+import types
+from pathlib import Path
+
 from experiments.run import fail, join_processes, resolve, steps_note
+from gedisc_jax import faults
 from gedisc_jax.config import HYPERPARAM_KEYS
+
+MANIFEST = "sweep.json"  # the command, the groups and which of them finished (what resume= reads)
+GROUPS_DIR = "groups"  # group_<g>.npz: a finished group's results, exact
 
 USAGE = "usage: python -m experiments.sweep KEY=[v1,v2,...] [KEY=[...]] [key=value ...]   (e.g. eps1=[0.2,0.4] seeds=5)"
 OWN_KEYS = ("memory_gb",)
@@ -73,7 +82,7 @@ def write_sweep(sweep_dir, result, run_opts: dict, flat: dict) -> list[dict]:
     rows, point_dirs = [], []
     for i, (point, hp) in enumerate(zip(result.points, result.hps)):
         d = sweep_dir / f"point_{i}"
-        d.mkdir()
+        d.mkdir(exist_ok=True)  # rewritten whole on resume (a write failed here the first time)
         OmegaConf.save(OmegaConf.create({**flat, **run_opts, **point}), d / "config.yaml")
         writer = RunWriter(d, result.seeds, result.cfg.batch_size, tensorboard=False)
         writer.write_chunk(result.eval_steps, result.eval_returns[i], {k: v[i] for k, v in result.metrics.items()})
@@ -164,13 +173,74 @@ def plot_returns(path, result, rows) -> None:
     plt.close(fig)
 
 
+def save_group(sweep_dir: Path, g: int, r) -> None:
+    """A finished group's results, exactly (``load_group`` reads them back)."""
+    import numpy as np
+
+    arrays = {"eval_steps": r.eval_steps, "eval_returns": r.eval_returns,
+              "times": np.array([r.compile_s, r.train_s, r.wall_s]),
+              **{f"metrics/{k}": v for k, v in r.metrics.items()},
+              **{f"episodes/{k}": v for k, v in r.train_episodes.items()}}
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    (sweep_dir / GROUPS_DIR).mkdir(exist_ok=True)
+    faults.atomic_write(sweep_dir / GROUPS_DIR / f"group_{g}.npz", buf.getvalue(), site="sweep")
+
+
+def load_group(sweep_dir: Path, g: int):
+    import numpy as np
+
+    with np.load(sweep_dir / GROUPS_DIR / f"group_{g}.npz") as z:
+        compile_s, train_s, wall_s = z["times"]
+        return types.SimpleNamespace(
+            eval_steps=z["eval_steps"], eval_returns=z["eval_returns"], compile_s=float(compile_s),
+            train_s=float(train_s), wall_s=float(wall_s),
+            metrics={k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("metrics/")},
+            train_episodes={k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("episodes/")})
+
+
+def _resume_args(argv: list[str]) -> tuple[Path, dict, list[str]]:
+    """``resume=SWEEP_DIR`` (alone, or with progress=): the directory, its sweep.json and the original
+    arguments. One-line error, exit 2, otherwise."""
+    sweep_dir, progress = None, []
+    for a in argv:
+        key, _, value = a.partition("=")
+        if key == "resume":
+            sweep_dir = Path(value)
+        elif key == "progress":
+            progress = [a]
+        else:
+            fail(f"{a!r} cannot be combined with resume=: a resumed sweep keeps its own arguments "
+                 f"({sweep_dir or 'SWEEP_DIR'}/{MANIFEST})")
+    if sweep_dir is None or not (sweep_dir / MANIFEST).is_file():
+        fail(f"resume={str(sweep_dir)!r} is not a sweep directory (no {MANIFEST})")
+    if (sweep_dir / "sweep.csv").is_file():
+        fail(f"resume={str(sweep_dir)!r}: this sweep already finished (sweep.csv exists); nothing to resume")
+    try:
+        manifest = json.loads((sweep_dir / MANIFEST).read_text())
+        command = [a for a in manifest["command"] if not a.startswith("progress=")] + progress
+        int(manifest["points_per_program"])
+    except (ValueError, KeyError, TypeError) as e:
+        fail(f"resume={str(sweep_dir)!r}: {sweep_dir / MANIFEST} is damaged ({e}); the sweep cannot be resumed")
+    return sweep_dir, manifest, command
+
+
 def main(argv: list[str] | None = None) -> list[dict]:
     argv = sys.argv[1:] if argv is None else argv
     if any(a in ("-h", "--help") for a in argv):
         print(__doc__ + "\n" + USAGE)
         raise SystemExit(0)
-    grid, rest, memory_gb = parse_grid(argv)
-    cfg, hp, run_opts, flat = resolve(rest)
+    with faults.reporting():
+        sweep_dir = manifest = None
+        if any(a.startswith("resume=") for a in argv):
+            sweep_dir, manifest, argv = _resume_args(argv)
+        grid, rest, memory_gb = parse_grid(argv)
+        cfg, hp, run_opts, flat = resolve(rest)
+        with faults.StopSignals(run_opts["preempt_checkpoint"]):
+            return _sweep(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, sweep_dir, manifest)
+
+
+def _sweep(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, sweep_dir, manifest) -> list[dict]:
     follows = flat.get("value_clip") is None and "value_clip" not in grid
     from gedisc_jax.config import ConfigError, validate
     from gedisc_jax.sweep import grid_points
@@ -191,28 +261,74 @@ def main(argv: list[str] | None = None) -> list[dict]:
     if not join_processes(run_opts):  # another host of a distributed sweep: its share; process 0 writes
         sweep(cfg, hp, grid, on_plan=None, **sweep_args)
         return []
-    try:
-        sweep_dir = new_run_dir(run_opts["out"], f"sweep_{cfg.env}_{cfg.algo}")
-    except OSError as e:
-        fail(f"cannot create a sweep directory under out={run_opts['out']!r}: {e.strerror or e}")
-    OmegaConf.save(OmegaConf.create({**flat, **run_opts, "grid": grid}), sweep_dir / "config.yaml")
+    resuming = sweep_dir is not None
+    if not resuming:
+        try:
+            sweep_dir = new_run_dir(run_opts["out"], f"sweep_{cfg.env}_{cfg.algo}")
+        except OSError as e:
+            fail(f"cannot create a sweep directory under out={run_opts['out']!r}: {e.strerror or e}")
+        manifest = {"command": list(argv), "points_per_program": None, "done": []}
+    resume_cmd = f"python -m experiments.sweep resume={sweep_dir}"
+
+    def save_manifest():
+        faults.atomic_write(sweep_dir / MANIFEST, json.dumps(manifest, indent=2) + "\n", site="sweep.json")
+
     n_points = len(grid_points(grid))
+    try:
+        if not resuming:
+            faults.atomic_write(sweep_dir / "config.yaml",
+                                OmegaConf.to_yaml(OmegaConf.create({**flat, **run_opts, "grid": grid})))
+            save_manifest()
+    except faults.WriteFailed as e:
+        raise faults.Fault(f"{e}; nothing was trained: free some space and start the sweep again") from None
     print(f"sweep of {', '.join(grid)}: {n_points} points × {run_opts['seeds']} seeds of {cfg.algo} on {cfg.env}, "
           f"{cfg.env_steps:,} env steps each → {sweep_dir}", flush=True)
     if (note := steps_note(cfg)) is not None:
         print(note, flush=True)
+    done = {g: load_group(sweep_dir, g) for g in manifest["done"]}
+    if done:
+        print(f"resuming: group(s) {', '.join(str(g + 1) for g in sorted(done))} finished earlier, kept", flush=True)
 
-    def on_chunk(group, done, steps, evals, metrics):
+    def on_chunk(group, done_evals, steps, evals, metrics):
         if run_opts["progress"]:
             print(f"group {group + 1}: steps {int(steps[-1]):,}/{cfg.env_steps:,} | "
                   f"eval return (mean over the group's runs) {float(evals[:, -1].mean()):.1f}", flush=True)
 
-    result = sweep(cfg, hp, grid, on_chunk=on_chunk, **sweep_args)
-    rows = write_sweep(sweep_dir, result, run_opts, flat)
+    def on_plan(text):
+        print(text, flush=True)
+
+    def on_group(g, r):
+        save_group(sweep_dir, g, r)
+        manifest["done"].append(g)
+        save_manifest()
+
+    try:
+        result = sweep(cfg, hp, grid, on_chunk=on_chunk, on_plan=on_plan, done_groups=done, on_group=on_group,
+                       points_per_program=manifest["points_per_program"],
+                       on_start=lambda plan: _record_plan(manifest, plan, save_manifest), **sweep_args)
+        rows = write_sweep(sweep_dir, result, run_opts, flat)
+    except faults.Interrupted as e:
+        g = getattr(e, "group", None)
+        total = manifest.get("groups") or "?"
+        kept = len(manifest["done"])
+        at = f"at iteration {e.iteration} of group {g + 1} of {total}" if g is not None and e.iteration else (
+            f"before group {g + 1} of {total}" if g is not None else "")
+        raise faults.Interrupted(e.signum, e.iteration, None,
+                                 f"interrupted {at}; {kept} finished group(s) kept (a group in flight starts again: "
+                                 f"sweeps save no checkpoints within a group); continue with: {resume_cmd}") from None
+    except OSError as e:
+        e = e if isinstance(e, faults.WriteFailed) else faults.WriteFailed(getattr(e, "filename", None) or sweep_dir, e)
+        raise faults.Fault(f"{e}; {len(manifest['done'])} finished group(s) are kept; free some space, then "
+                           f"continue with: {resume_cmd}") from None
     print(sweep_markdown(result, rows))
     print(f"sweep directory: {sweep_dir}")
     return rows
 
 
+def _record_plan(manifest: dict, plan, save_manifest) -> None:
+    manifest["points_per_program"], manifest["groups"] = plan.points_per_program, plan.programs
+    save_manifest()
+
+
 if __name__ == "__main__":
-    main()
+    faults.cli(main)

@@ -185,8 +185,8 @@ class StopSignals:
             self.signum = signum
             for s in SIGNAL_NAMES:  # a second signal: the default action, at once
                 signal.signal(s, signal.SIG_DFL)
-            again = "Ctrl-C" if signum == signal.SIGINT else "a second SIGTERM"
-            print(f"{SIGNAL_NAMES.get(signum, signum)}: stopping after the chunk in flight and saving a checkpoint "
+            again = "a second Ctrl-C" if signum == signal.SIGINT else "a second SIGTERM"
+            print(f"{SIGNAL_NAMES.get(signum, signum)}: stopping after the chunk in flight "
                   f"({again} stops at once)", file=sys.stderr, flush=True)
 
     def __enter__(self) -> "StopSignals":

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import io
 import json
 import math
 import os
@@ -22,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import faults
 from .results import eval_axis_label
 from .stats import bootstrap_ci, final_return, mean_return, welch_t_test
 
@@ -203,12 +205,13 @@ def result_rows(runs: list[RunData], reference: str | None = "gedisc") -> list[d
 
 
 def write_results_csv(path: str | os.PathLike, rows: list[dict]) -> None:
-    with open(path, "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=RESULT_COLUMNS)
-        w.writeheader()
-        for row in rows:
-            w.writerow({k: ("" if v is None else (f"{v:.6g}" if isinstance(v, float) else v))
-                        for k, v in row.items()})
+    f = io.StringIO()
+    w = csv.DictWriter(f, fieldnames=RESULT_COLUMNS)
+    w.writeheader()
+    for row in rows:
+        w.writerow({k: ("" if v is None else (f"{v:.6g}" if isinstance(v, float) else v))
+                    for k, v in row.items()})
+    faults.atomic_write(path, f.getvalue(), site="report")  # whole or not at all
 
 
 def _num(x, fmt=".1f") -> str:
@@ -330,8 +333,10 @@ def _finish(plt, fig, axes, envs, ylabel, title: str, path) -> None:
         ax.legend(fontsize="small")
     fig.suptitle(title)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    try:
+        faults.save_figure(fig, path, site="report", dpi=120)
+    finally:
+        plt.close(fig)
 
 
 def plot_curves(path: str | os.PathLike, runs: list[RunData]) -> None:
@@ -387,5 +392,5 @@ def write_report(out_dir: str | os.PathLike, runs: list[RunData], reference: str
     markdown = results_markdown(rows, reference, row_name, title)
     if any(training_episode_means(r)["train_return_all"] is not None for r in runs):
         markdown += "\n" + table1_markdown(runs)
-    (out / "results.md").write_text(markdown)
+    faults.atomic_write(out / "results.md", markdown, site="report")
     return markdown

@@ -20,6 +20,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
+from . import faults
 from .config import HYPERPARAM_KEYS, ConfigError, Hyperparams, TrainConfig, validate
 
 MEMORY_FRACTION = 0.7  # of the device's memory that a sweep's programs may plan to use
@@ -117,13 +118,19 @@ class SweepResult:
 
 def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float]], seeds: int = 1, seed: int = 0,
           chunks: int = 20, memory_bytes: int | None = None, on_chunk: Callable | None = None,
-          on_plan: Callable | None = print, value_clip_follows_eps1: bool = False) -> SweepResult:
+          on_plan: Callable | None = print, value_clip_follows_eps1: bool = False,
+          points_per_program: int | None = None, done_groups: Mapping[int, object] | None = None,
+          on_group: Callable | None = None, on_start: Callable | None = None) -> SweepResult:
     """Train every point of ``grid`` (on top of ``base``) on ``seeds`` seeds; see the module docstring.
 
     ``on_chunk(group, done_evals, eval_steps, eval_returns [points_in_group·seeds, n], metrics)`` is
     called after each chunk of each program call; ``on_plan`` receives the memory plan's one-line text.
     ``value_clip_follows_eps1``: each point's value clip is its ε₁ (the GeDISC code's rule, what
-    ``value_clip: null`` means in the config)."""
+    ``value_clip: null`` means in the config).
+
+    Resuming: ``points_per_program`` fixes the groups (the plan of the first attempt), ``done_groups``
+    {group: its earlier result} are not trained again, and ``on_group(group, result)`` is called as each
+    group finishes (to keep it); ``on_start(plan)`` before the first. A SIGINT/SIGTERM (``faults``) stops after the chunk in flight."""
     import time
 
     from .envs import make_env
@@ -141,16 +148,35 @@ def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float
     import jax
 
     plan = plan_sweep(len(points), seeds, run_bytes, budget, jax.device_count())
+    if points_per_program is not None:
+        if points_per_program <= 0 or len(points) % points_per_program:
+            raise ConfigError(f"points_per_program={points_per_program} must divide the {len(points)} points")
+        plan = dataclasses.replace(plan, points_per_program=points_per_program)
     if on_plan:
         on_plan(plan.describe())
+    if on_start:
+        on_start(plan)
     t0 = time.perf_counter()
     parts, compile_s = [], 0.0
     k = plan.points_per_program
     for g in range(plan.programs):
+        if done_groups and g in done_groups:
+            parts.append(done_groups[g])
+            continue
+        if (signum := faults.stop_requested()) is not None:
+            stop = faults.Interrupted(signum, 0, None, f"interrupted before group {g + 1} of {plan.programs}")
+            stop.group = g
+            raise stop
         callback = None if on_chunk is None else (lambda *a, g=g: on_chunk(g, *a))
-        r = run_sweep(cfg, hps[g * k:(g + 1) * k], seeds=seeds, seed=seed, chunks=chunks, on_chunk=callback)
+        try:
+            r = run_sweep(cfg, hps[g * k:(g + 1) * k], seeds=seeds, seed=seed, chunks=chunks, on_chunk=callback)
+        except faults.Interrupted as e:
+            e.group = g  # which group was in flight
+            raise
         compile_s += r.compile_s
         parts.append(r)
+        if on_group is not None:
+            on_group(g, r)
     shape = lambda x: x.reshape((len(points), seeds) + x.shape[1:])
     cat = lambda xs: shape(np.concatenate(xs, axis=0))
     return SweepResult(
