@@ -56,7 +56,7 @@ def write_manifest(step_dir: Path) -> None:
     """SHA256SUMS of every file of a finished checkpoint, written atomically: its presence is what
     marks the checkpoint as complete."""
     lines = [f"{_sha256(p)}  {p.relative_to(step_dir).as_posix()}\n" for p in _files(step_dir)]
-    faults.atomic_write(step_dir / MANIFEST, "".join(lines), site="checkpoint")
+    faults.atomic_write(step_dir / MANIFEST, "".join(lines))
 
 
 def verify(step_dir: Path) -> str | None:

@@ -32,7 +32,7 @@ class WriteFailed(Fault, OSError):
 
     def __init__(self, path, error: BaseException):
         self.path, self.error = Path(path), error
-        self.errno = getattr(error, "errno", None)
+        self.errno = os_errno(error)
         Fault.__init__(self, f"writing {self.path} failed: {os_error_text(error)}")
 
 
@@ -59,8 +59,22 @@ def os_error_text(error: BaseException) -> str:
         if m:
             code = int(m.group(1))
             return f"{os.strerror(code)} [Errno {code}]"
-    first = (str(error).strip().splitlines() or [type(error).__name__])[0]
+    # tensorstore's own status (OUT_OF_RANGE: Error reading ...) is the deepest cause; orbax wraps it
+    status = [e for e in _chain(error) if re.match(r"[A-Z][A-Z_]+: ", str(e))]
+    first = (str(status[-1] if status else error).strip().splitlines() or [type(error).__name__])[0]
     return first if len(first) <= 300 else first[:300] + "…"
+
+
+def os_errno(error: BaseException) -> int | None:
+    """The OS error number of an OSError, or of a tensorstore / orbax message (``os_error_code='28'``)."""
+    for e in _chain(error):
+        if isinstance(e, OSError) and e.errno:
+            return e.errno
+    for e in _chain(error):
+        m = re.search(r"os_error_code='?(\d+)", str(e))
+        if m:
+            return int(m.group(1))
+    return None
 
 
 def _chain(error):

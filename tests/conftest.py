@@ -14,7 +14,8 @@ os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
 # Modules run in this order, not alphabetically: the tests that train the shared small configs first
 # (they compile them), then the ones that reuse those programs — in this process (the CLI, checkpoint
 # and NaN tests) or from the persistent cache (subprocesses, notebook kernels). Unlisted modules go first.
-MODULE_ORDER = ["test_training", "test_cli", "test_compare", "test_sweep", "test_checkpoint", "test_notebooks"]
+MODULE_ORDER = ["test_training", "test_cli", "test_compare", "test_sweep", "test_checkpoint", "test_faults",
+                "test_notebooks"]
 
 
 def pytest_collection_modifyitems(items):
