@@ -180,7 +180,7 @@ def _kill_after_first_checkpoint(procs, out: Path) -> None:
     deadline = time.time() + 600
     while time.time() < deadline:
         dirs = list(out.glob("*/checkpoints/0"))
-        if dirs and (dirs[0] / "_CHECKPOINT_METADATA").exists():
+        if dirs and (dirs[0] / "SHA256SUMS").exists():  # written once the save is complete
             break
         time.sleep(0.02)
     for p in procs:
