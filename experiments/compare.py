@@ -196,14 +196,54 @@ def main(argv: list[str] | None = None) -> dict:
         p = plan(argv)
         with faults.StopSignals(p.programs[0].run_opts["preempt_checkpoint"]):
             if not join_processes(p.programs[0].run_opts):  # another host of a distributed comparison:
-                for q in p.programs:  # its share of each program (train_and_write's follower path: no files)
-                    train_and_write(q.cfg, q.hp, q.run_opts, q.flat, name=q.name, label=q.label)
+                _follow(p, cmp_dir if resuming else None, manifest if resuming else None)
                 return {}
             return _compare(p, argv, cmp_dir if resuming else None, manifest if resuming else None)
 
 
+def _program_state(cmp_dir: Path | None, manifest: dict | None, i: int, q: Program) -> tuple[str, object]:
+    """What a (resumed) comparison does with program ``i`` (1-based): ("done", summary) finished and
+    recorded; ("recorded", summary) finished but not yet in the manifest; ("resume", run_dir) continue
+    from its checkpoints; ("fresh", earlier run_dir or None) train it in a new directory."""
+    if manifest is None:
+        return "fresh", None
+    done = {(r["env"], r["label"]): r for r in manifest.get("runs", [])}.get((q.env, q.label))
+    if done is not None and (summary := _finished(cmp_dir / done["dir"])) is not None:
+        return "done", summary
+    name = manifest.get("started", {}).get(str(i))
+    if name is None:
+        return "fresh", None
+    from gedisc_jax.checkpoint import CHECKPOINT_DIR
+
+    run_dir = cmp_dir / name
+    if (summary := _finished(run_dir)) is not None:
+        return "recorded", summary
+    return ("resume", run_dir) if (run_dir / CHECKPOINT_DIR).is_dir() else ("fresh", run_dir)
+
+
+def _follow(p: Plan, cmp_dir: Path | None, manifest: dict | None) -> None:
+    """A non-lead process: its share of each program process 0 trains (train_and_write's follower path,
+    no files), making the same choices from the same files and asking for a stop at the same points."""
+    from gedisc_jax.checkpoint import NoUsableCheckpoint
+
+    for i, q in enumerate(p.programs, 1):
+        kind, where = _program_state(cmp_dir, manifest, i, q)
+        if kind in ("done", "recorded"):
+            continue
+        if (signum := faults.stop_requested()) is not None:
+            raise faults.Interrupted(signum, 0, None, f"interrupted before program {i}")
+        run = lambda resume_dir: train_and_write(q.cfg, q.hp, q.run_opts, q.flat, name=q.name,  # noqa: E731
+                                                 label=q.label, resume_dir=resume_dir)
+        try:
+            run(where if kind == "resume" else None)
+        except NoUsableCheckpoint:
+            if kind != "resume":
+                raise
+            run(None)
+
+
 def _compare(p: Plan, argv: list[str], cmp_dir: Path | None, manifest: dict | None) -> dict:
-    from gedisc_jax.checkpoint import CHECKPOINT_DIR, NoUsableCheckpoint
+    from gedisc_jax.checkpoint import NoUsableCheckpoint
     from gedisc_jax.report import MANIFEST, load_runs, write_report
     from gedisc_jax.results import new_run_dir
 
@@ -234,33 +274,30 @@ def _compare(p: Plan, argv: list[str], cmp_dir: Path | None, manifest: dict | No
         raise faults.Fault(f"{e}; nothing was trained yet: free some space and start the comparison again") from None
     n = len(p.programs)
     print(f"{p.title}: {n} programs × {manifest['seeds']} seeds → {cmp_dir}", flush=True)
-    finished = {(r["env"], r["label"]): r for r in manifest["runs"]}
     started = manifest.setdefault("started", {})
+    decided = [_program_state(cmp_dir, manifest, i, q) for i, q in enumerate(p.programs, 1)]  # before any change
     summaries = []
     for i, q in enumerate(p.programs, 1):
         where = f"[{i}/{n}] {q.label} on {q.env}"
-        done = finished.get((q.env, q.label))
-        if done is not None and (summary := _finished(cmp_dir / done["dir"])) is not None:
-            print(f"\n{where}: finished earlier ({done['dir']}), kept", flush=True)
-            summaries.append(summary)
+        kind, known = decided[i - 1]
+        if kind == "done":
+            print(f"\n{where}: finished earlier ({Path(known['run_dir']).name}), kept", flush=True)
+            summaries.append(known)
             continue
-        if (signum := faults.stop_requested()) is not None:
+        if kind != "recorded" and (signum := faults.stop_requested()) is not None:
             raise faults.Interrupted(signum, 0, None, f"interrupted before {where}; continue with: {resume_cmd}")
         print(f"\n{where}", flush=True)
-        run_dir = cmp_dir / started[str(i)] if str(i) in started else None
-        resume_dir = None
-        if run_dir is not None and _finished(run_dir) is None and (run_dir / CHECKPOINT_DIR).is_dir():
-            resume_dir = run_dir
-        elif run_dir is not None and _finished(run_dir) is None:
-            print(f"{where}: {run_dir.name} has no checkpoint to continue from; starting the program again",
-                  flush=True)
+        resume_dir = known if kind == "resume" else None
+        if kind == "fresh" and known is not None:
+            print(f"{where}: {known.name} has no checkpoint to continue from; starting the program again "
+                  f"in a new directory", flush=True)
 
         def on_run_dir(d, i=i):
             started[str(i)] = Path(d).name
             save_manifest()
 
         try:
-            summary = _finished(run_dir) if run_dir is not None else None  # finished, but not yet recorded
+            summary = known if kind == "recorded" else None  # finished, but not yet recorded
             if summary is None:
                 run = lambda resume_dir: train_and_write(  # noqa: E731
                     q.cfg, q.hp, {**q.run_opts, "out": str(cmp_dir)}, q.flat, name=q.name, label=q.label,

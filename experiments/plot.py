@@ -45,7 +45,11 @@ def main(argv: list[str] | None = None) -> str:
             out = new_run_dir(base.resolve(), "report")
     except OSError as e:
         fail(f"cannot write the report: {e.strerror or e}")
-    markdown = write_report(out, runs, **info)
+    try:
+        markdown = write_report(out, runs, **info)
+    except OSError as e:  # faults.WriteFailed: the file and the OS error (a full disk); nothing half-written
+        print(f"error: {e}; the runs are untouched: free some space and run this again", file=sys.stderr)
+        raise SystemExit(1)
     print(markdown)
     print(f"report directory: {out}")
     return markdown

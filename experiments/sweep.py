@@ -259,7 +259,9 @@ def _sweep(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, sweep_dir, mani
     sweep_args = dict(seeds=run_opts["seeds"], seed=run_opts["seed"], chunks=run_opts["chunks"],
                       memory_bytes=memory_bytes, value_clip_follows_eps1=follows)
     if not join_processes(run_opts):  # another host of a distributed sweep: its share; process 0 writes
-        sweep(cfg, hp, grid, on_plan=None, **sweep_args)
+        resumed = {} if manifest is None else dict(points_per_program=manifest["points_per_program"],
+                                                   done_groups={g: load_group(sweep_dir, g) for g in manifest["done"]})
+        sweep(cfg, hp, grid, on_plan=None, **resumed, **sweep_args)  # the groups process 0 trains, no more
         return []
     resuming = sweep_dir is not None
     if not resuming:

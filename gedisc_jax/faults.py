@@ -158,7 +158,8 @@ class AppendFile:
         self.size = 0
 
     def append(self, text: str) -> None:
-        data = memoryview(text.encode())
+        encoded = text.encode()
+        data = memoryview(encoded)
         try:
             inject(self.site, self.path)
             while data:
@@ -169,7 +170,7 @@ class AppendFile:
             except OSError:
                 pass
             raise WriteFailed(self.path, e) from e
-        self.size += len(text.encode())
+        self.size += len(encoded)
 
     def close(self) -> None:
         try:
