@@ -201,8 +201,11 @@ class StopSignals:
             for s in SIGNAL_NAMES:  # a second signal: the default action, at once
                 signal.signal(s, signal.SIG_DFL)
             again = "a second Ctrl-C" if signum == signal.SIGINT else "a second SIGTERM"
-            print(f"{SIGNAL_NAMES.get(signum, signum)}: stopping after the chunk in flight "
-                  f"({again} stops at once)", file=sys.stderr, flush=True)
+            line = f"{SIGNAL_NAMES.get(signum, signum)}: stopping after the chunk in flight ({again} stops at once)"
+            try:
+                print(line, file=sys.stderr, flush=True)
+            except RuntimeError:  # the signal came in the middle of another write to stderr
+                os.write(2, (line + "\n").encode())
 
     def __enter__(self) -> "StopSignals":
         global _active
