@@ -13,6 +13,7 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
+from . import faults
 from .config import HYPERPARAM_KEYS, Hyperparams, TrainConfig, validate
 from .train import Trainer, make_train
 
@@ -358,6 +359,14 @@ def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None
             # the next chunk donates this state's buffers, so save before dispatching it
             read_until(None)
             checkpoints.save(c, state, evals, metrics)
+        if c < compiled.num_chunks - 1 and faults.stop_requested():  # faults: SIGINT/SIGTERM after this chunk
+            # evaluate what waits and read everything, so that the checkpoint holds the logs up to chunk c
+            if waiting:
+                in_flight.append((c, read_evals, (waiting[0][0] * blocks, len(waiting) * blocks,
+                                                  compiled.evaluate([p for _, p in waiting]))))
+                waiting.clear()
+            read_until(None)
+            raise faults.interrupt(c, (c + 1) * per_chunk_iters, checkpoints, state, evals, metrics)
     read_until(None)
     jax.block_until_ready(state)
     t_end = time.perf_counter()

@@ -15,6 +15,7 @@ checkpoint_every: 0 # >0: save the whole run state at the first chunk end past e
 keep_checkpoints: 2 # the last K checkpoints are kept
 resume: null        # RUN_DIR: continue a killed run from its latest checkpoint (its own config is used)
 compile_cache: ~/.cache/gedisc_jax/xla  # JAX's persistent compilation cache (a second run of a command skips XLA's compile); null: off. JAX_COMPILATION_CACHE_DIR wins when set
+preempt_checkpoint: true # SIGTERM (a scheduler's preemption) saves a checkpoint after the chunk in flight even with checkpoint_every=0
 distributed: false  # true: one process per host; jax.distributed.initialize() from the JAX_* variables or the cluster (SLURM, …)
 
 # --- structure (static) ---------------------------------------------------------------------------
