@@ -119,7 +119,9 @@ class BraxEnv:
         self.episode_length = episode_length
         self.backend = BRAX_ENVS[name]
         self._env = _load_brax(name)
-        self.obs_size = int(self._env.observation_size)
+        # brax's ``observation_size`` runs ``reset`` eagerly, op by op (≈ 1,300 small XLA compiles for
+        # humanoid: 100 s on a 2-core CPU, 41 s on the GPU machine's); the shape alone needs only a trace
+        self.obs_size = int(jax.eval_shape(self._env.reset, jax.random.PRNGKey(0)).obs.shape[-1])
         self.obs_shape = (self.obs_size,)
         self.action_size = int(self._env.action_size)
         self.discrete = False
