@@ -125,9 +125,14 @@ class BraxEnv:
         self.obs_shape = (self.obs_size,)
         self.action_size = int(self._env.action_size)
         self.discrete = False
+        # jitted pieces are traced once per shape and reused by every program that calls them at that
+        # shape (the init program's warm-up rollout and the chunk's rollouts step the same E envs), so
+        # tracing the physics, the slowest part of building the programs, is not repeated
+        self._physics_step = jax.jit(jax.vmap(self._env.step))
+        self._reset_keys = jax.jit(jax.vmap(self._env.reset))
 
     def _reset_many(self, key: jax.Array, num_envs: int):
-        return jax.vmap(self._env.reset)(jax.random.split(key, num_envs))
+        return self._reset_keys(jax.random.split(key, num_envs))
 
     def reset(self, key: jax.Array, num_envs: int, with_pool: bool = True) -> EnvState:
         return _reset_state(self._reset_many, key, num_envs, with_pool)
@@ -138,7 +143,7 @@ class BraxEnv:
     def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult]:
         """Step every env with ``action`` clipped to the action bounds, then auto-reset ended ones."""
         action = jnp.clip(action, ACTION_LOW, ACTION_HIGH)
-        nxt = jax.vmap(self._env.step)(state.physics, action)
+        nxt = self._physics_step(state.physics, action)
         return _auto_reset(state, nxt, nxt.obs, nxt.reward, nxt.done > 0.5, self.episode_length)
 
 
