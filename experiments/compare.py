@@ -25,7 +25,7 @@ import re
 import sys
 from pathlib import Path
 
-from experiments.run import fail, join_processes, resolve, train_and_write
+from experiments.run import fail, join_processes, resolve, resume_dir_arg, train_and_write
 from gedisc_jax import faults
 from gedisc_jax.config import ALGOS, CONF_DIR
 from gedisc_jax.envs import ENV_LISTS, ENV_NAMES
@@ -153,17 +153,9 @@ def plan(argv: list[str]) -> Plan:
 def _resume_plan(argv: list[str]) -> tuple[Path, dict, list[str]]:
     """``resume=COMPARE_DIR`` (alone, or with progress=): the comparison's directory, its manifest and
     the original arguments (re-planned exactly as the first time). One-line error, exit 2, otherwise."""
-    cmp_dir, progress = None, []
-    for a in argv:
-        key, _, value = a.partition("=")
-        if key == "resume":
-            cmp_dir = Path(value)
-        elif key == "progress":
-            progress = [a]
-        else:
-            fail(f"{a!r} cannot be combined with resume=: a resumed comparison keeps its own arguments "
-                 f"({cmp_dir or 'COMPARE_DIR'}/comparison.json)")
     from gedisc_jax.report import MANIFEST
+
+    cmp_dir, progress = resume_dir_arg(argv, "comparison", MANIFEST)
 
     if cmp_dir is None or not (cmp_dir / MANIFEST).is_file():
         fail(f"resume={str(cmp_dir)!r} is not a comparison directory (no {MANIFEST})")

@@ -83,6 +83,25 @@ def check_run_keys(flat: dict) -> None:
         fail(str(e))
 
 
+def resume_dir_arg(argv: list[str], what: str, keeps: str) -> tuple:
+    """``resume=DIR`` (alone, or with progress=) of a run, comparison or sweep: (DIR or None, the
+    progress= arguments). Any other argument is a one-line error, exit 2: a resumed ``what`` keeps its
+    own arguments (``keeps``, a file inside DIR)."""
+    from pathlib import Path
+
+    directory, progress = None, []
+    for a in argv:
+        key, _, value = a.partition("=")
+        if key == "resume":
+            directory = Path(value)
+        elif key == "progress":
+            progress = [a]
+        else:
+            fail(f"{a!r} cannot be combined with resume=: a resumed {what} keeps its own arguments "
+                 f"({directory or what.upper() + '_DIR'}/{keeps})")
+    return directory, progress
+
+
 def load_for_resume(argv: list[str]) -> tuple:
     """``resume=RUN_DIR`` (alone, or with progress=): the run's own saved config, validated."""
     from pathlib import Path

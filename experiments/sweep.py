@@ -21,7 +21,7 @@ import sys
 import types
 from pathlib import Path
 
-from experiments.run import fail, join_processes, resolve, steps_note
+from experiments.run import fail, join_processes, resolve, resume_dir_arg, steps_note
 from gedisc_jax import faults
 from gedisc_jax.config import HYPERPARAM_KEYS
 
@@ -202,16 +202,7 @@ def load_group(sweep_dir: Path, g: int):
 def _resume_args(argv: list[str]) -> tuple[Path, dict, list[str]]:
     """``resume=SWEEP_DIR`` (alone, or with progress=): the directory, its sweep.json and the original
     arguments. One-line error, exit 2, otherwise."""
-    sweep_dir, progress = None, []
-    for a in argv:
-        key, _, value = a.partition("=")
-        if key == "resume":
-            sweep_dir = Path(value)
-        elif key == "progress":
-            progress = [a]
-        else:
-            fail(f"{a!r} cannot be combined with resume=: a resumed sweep keeps its own arguments "
-                 f"({sweep_dir or 'SWEEP_DIR'}/{MANIFEST})")
+    sweep_dir, progress = resume_dir_arg(argv, "sweep", MANIFEST)
     if sweep_dir is None or not (sweep_dir / MANIFEST).is_file():
         fail(f"resume={str(sweep_dir)!r} is not a sweep directory (no {MANIFEST})")
     if (sweep_dir / "sweep.csv").is_file():

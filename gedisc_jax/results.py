@@ -92,7 +92,8 @@ class RunWriter:
                 rows.append([s, int(step), float(eval_returns[s, j])])
                 if self._tb:
                     self._tb[s].add_scalar("eval/return", float(eval_returns[s, j]), int(step))
-        self._eval.append(_rows(rows))
+        if rows:  # a call brings metrics (one per chunk) or evaluations (a group of chunks), or both
+            self._eval.append(_rows(rows))
         if metrics:
             if self._metrics is None:
                 self._metric_names = sorted(metrics)

@@ -154,7 +154,7 @@ def test_a_failed_append_leaves_whole_rows_and_a_failed_replace_the_old_file(tmp
 # site[:n] -> the chunk whose write fails (None: after training); chunk c is saved as checkpoints/c
 # (eval.csv: header, step 0, chunk 0, chunk 1; tb: 2 event files, then a flush per seed per chunk)
 # (summary.json is written as config.yaml and the report files are: whole or not at all, tested above)
-SITES = {"eval.csv:4": 1, "metrics.csv:4": 2, "tb:7": 1, "checkpoint:3": 2, "curve.png": None}
+SITES = {"eval.csv:4": 1, "metrics.csv:4": 2, "tb:9": 1, "checkpoint:3": 2, "curve.png": None}
 
 
 @pytest.mark.parametrize("site", SITES)
@@ -235,8 +235,8 @@ def test_sigint_saves_a_checkpoint_exits_130_and_the_resumed_run_is_bit_identica
 
     def ctrl_c_in_chunk_4(self, *args):  # a real SIGINT, delivered while chunk 4 runs
         write_chunk(self, *args)
-        calls.append(1)
-        if len(calls) == 5:  # chunk 3's logs, written while chunk 4 runs
+        calls.append(bool(args[2]))  # metrics come once per chunk (evaluations come in groups)
+        if args[2] and sum(calls) == 4:  # chunk 3's metrics, read while chunk 4 runs
             os.kill(os.getpid(), signal.SIGINT)
 
     monkeypatch.setattr(RunWriter, "write_chunk", ctrl_c_in_chunk_4)
@@ -278,7 +278,7 @@ def test_sigterm_without_checkpoints_saves_one_for_preemption_exits_143_and_resu
 
     out = tmp_path / "out"
     proc = _start("experiments.run", ARGS + [f"out={out}", "checkpoint_every=0"], tmp_path)
-    _wait_for_rows("out/*/eval.csv", tmp_path, 1 + 2 * 2, proc)  # step 0 and chunk 0 written: chunk 1 in flight
+    _wait_for_rows("out/*/metrics.csv", tmp_path, 1 + 2 * PER_CHUNK, proc)  # chunk 0's metrics: chunk 1 in flight
     proc.send_signal(signal.SIGTERM)
     stdout, stderr = proc.communicate(timeout=300)
     assert proc.returncode == 143, stderr[-2000:]
@@ -301,7 +301,7 @@ SLOW_RUN = ("import sys, time; from gedisc_jax.results import RunWriter; w = Run
 def test_a_second_ctrl_c_stops_at_once_and_the_saved_checkpoints_stay(tmp_path):
     out = tmp_path / "out"
     proc = _start(SLOW_RUN, ARGS + [f"out={out}"], tmp_path)  # 0.5 s after each chunk's logs
-    _wait_for_rows("out/*/eval.csv", tmp_path, 1 + 3 * 2, proc)  # chunk 1's logs: checkpoint 0 is saved
+    _wait_for_rows("out/*/metrics.csv", tmp_path, 1 + 2 * 2 * PER_CHUNK, proc)  # chunk 1's: checkpoint 0 is saved
     proc.send_signal(signal.SIGINT)
     assert proc.stderr.readline().startswith("SIGINT: stopping after the chunk in flight")
     t = time.perf_counter()
@@ -326,8 +326,8 @@ def test_compare_interrupted_in_its_second_program_resumes_only_that_one(referen
 
     def sigterm_in_program_2(self, *a):
         write_chunk(self, *a)
-        calls.append(1)
-        if len(calls) == 8 + 1 + 3:  # program 1: step 0 + 8 chunks; program 2: step 0 + 2 chunks
+        calls.append(bool(a[2]))  # metrics come once per chunk
+        if a[2] and sum(calls) == 8 + 2:  # program 1's 8 chunks, program 2's first 2 (once: not on eval calls)
             os.kill(os.getpid(), signal.SIGTERM)
 
     monkeypatch.setattr(RunWriter, "write_chunk", sigterm_in_program_2)
