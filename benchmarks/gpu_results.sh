@@ -10,7 +10,8 @@
 #   (atari-games and atari-bench are internal: the atari and atari_bench groups' loops)
 #
 # Budgets are environment variables: COMPARE_STEPS (MuJoCo comparison, per seed), MINATAR_STEPS,
-# ATARI_STEPS, ATARI_EVAL_EVERY, ATARI_SEEDS, SEEDS; COMPARE_ENVS and ATARI_GAMES the envs; JOBS picks the groups (default: main compare
+# ATARI_STEPS, ATARI_EVAL_EVERY, ATARI_SEEDS, SEEDS; LR_HORIZON (lr_horizon_steps of the compare and minatar
+# jobs: a cut run follows the lr schedule of a run of that many steps; unset = each run's own total_steps); COMPARE_ENVS and ATARI_GAMES the envs; JOBS picks the groups (default: main compare
 # minatar atari; also xla = the Atari engine benchmark, bench = issue 2's ant trainer rows, sweep = issue 6's
 # sweep-vs-sequential timing, scaling = issue 7's one-GPU sweep baseline, atari_bench = Atari trainer rows;
 # the timings should run alone on the card: use `chain`). One (env, algo) program per process: `experiments.plot` merges the
@@ -26,6 +27,8 @@ ATARI_STEPS=${ATARI_STEPS:-204800}  # a multiple of ATARI_EVAL_EVERY
 ATARI_EVAL_EVERY=${ATARI_EVAL_EVERY:-20480}  # 20 iterations of 8 envs × 128 steps (the preset: 102,400)
 ATARI_SEEDS=${ATARI_SEEDS:-1}  # seeds per Atari program (one compiled program; the paper ran 3)
 SEEDS=${SEEDS:-5}
+LR_HORIZON=${LR_HORIZON:-}  # e.g. 1000000: COMPARE_STEPS=102400 is then the first tenth of the 1M schedule
+HORIZON_ARG=${LR_HORIZON:+lr_horizon_steps=$LR_HORIZON}
 JOBS=${JOBS:-main compare minatar atari}
 AUTOTUNE=${AUTOTUNE:-0}
 SWEEP_STEPS=${SWEEP_STEPS:-40960}
@@ -56,14 +59,14 @@ launch() {
   wants compare && for env in $COMPARE_ENVS; do
     for algo in gedisc ppo disc geppo; do
       job "cmp_${env}_${algo}" python3 -m experiments.compare env=$env algo=$algo seeds="$SEEDS" \
-        total_steps="$COMPARE_STEPS" out=$ROOT/compare
+        total_steps="$COMPARE_STEPS" $HORIZON_ARG out=$ROOT/compare
     done
   done
   # MinAtar: one process per (game, algorithm); eval.csv streams, so a cut run still has its curve.
   wants minatar && for game in breakout spaceinvaders asterix freeway; do
     for algo in gedisc ppo; do
       job "minatar_${game}_$algo" python3 -m experiments.compare env=${game}_minatar algo=$algo \
-        seeds="$SEEDS" total_steps="$MINATAR_STEPS" ent_coef=0.01 out=$ROOT/minatar
+        seeds="$SEEDS" total_steps="$MINATAR_STEPS" $HORIZON_ARG ent_coef=0.01 out=$ROOT/minatar
     done
   done
   # Atari at Table III settings (presets applied by env=atari/<Game>), one seed: one game at a time,

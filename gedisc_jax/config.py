@@ -74,6 +74,7 @@ class TrainConfig:
     epochs: int = 10
     minibatches: int = 32  # gradient steps per epoch
     total_steps: int = 1_000_000
+    lr_horizon_steps: int | None = None  # the lr schedule anneals over a run of this many steps (None: total_steps)
     eval_every: int = 4096
     eval_episodes: int = 5
     eval_policy: str = "mode"  # 'mode': deterministic (the paper's MuJoCo protocol); 'sample': stochastic (Atari)
@@ -113,6 +114,14 @@ class TrainConfig:
     @property
     def num_iterations(self) -> int:  # K
         return self.num_evals * self.iters_per_eval
+
+    @property
+    def lr_iterations(self) -> int:
+        """K_h, the iterations the lr schedule anneals over: those of a run of ``lr_horizon_steps`` env steps
+        with this config (``num_iterations`` when None), so that a run cut short follows the full run's lr."""
+        if self.lr_horizon_steps is None:
+            return self.num_iterations
+        return (self.lr_horizon_steps // self.eval_every) * self.iters_per_eval
 
     @property
     def env_steps(self) -> int:
@@ -163,6 +172,11 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
         raise ConfigError(f"eval_every={cfg.eval_every} must be a multiple of batch_size={cfg.batch_size}")
     if cfg.total_steps < cfg.eval_every:
         raise ConfigError(f"total_steps={cfg.total_steps} must be at least eval_every={cfg.eval_every}")
+    if cfg.lr_horizon_steps is not None:
+        _positive_int("lr_horizon_steps", cfg.lr_horizon_steps)
+        if cfg.lr_horizon_steps < cfg.eval_every:  # a horizon stands for a run's total_steps: one eval period at least
+            raise ConfigError(f"lr_horizon_steps={cfg.lr_horizon_steps} must be null (= total_steps) or at least "
+                              f"eval_every={cfg.eval_every} (it is the total_steps of the run whose lr schedule to follow)")
     _choice("eval_policy", cfg.eval_policy, EVAL_POLICIES)
     _choice("truncation", cfg.truncation, TRUNCATION_MODES)
     _choice("alpha_rule", cfg.alpha_rule, ALPHA_RULES)

@@ -155,7 +155,7 @@ class Trainer:
         if cfg.lr_rule == "tv":
             lr = state.actor_lr
         else:
-            lr = learning_rate(hp, k.astype(jnp.float32), cfg.num_iterations)
+            lr = learning_rate(hp, k.astype(jnp.float32), cfg.lr_iterations)  # K_h: lr_horizon_steps
         critic_lr = hp.lr_critic if cfg.optimizer == "split" else lr
         lr, critic_lr = lr * hp.lr_scale, critic_lr * hp.lr_scale
         params, opt_state, step_metrics = run_epochs(

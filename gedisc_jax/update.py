@@ -30,7 +30,8 @@ class Samples(struct.PyTreeNode):
 
 
 def learning_rate(hp, iteration, num_iterations: int):
-    """max(lr_floor, lr_init·(1 − (k−1)/K)) for k = 1..K."""
+    """max(lr_floor, lr_init·(1 − (k−1)/K)) for k = 1..K; K is the schedule's horizon in iterations
+    (``TrainConfig.lr_iterations``: the run's own K, or that of a run of ``lr_horizon_steps``)."""
     frac = 1.0 - (iteration - 1.0) / num_iterations
     return jnp.maximum(hp.lr_floor, hp.lr_init * frac)
 

@@ -22,6 +22,7 @@ batch_size: 2048    # N
 epochs: 10
 minibatches: 32
 total_steps: 1000000
+lr_horizon_steps: null  # null: the lr anneals over total_steps; N: over a run of N steps (a cut run keeps the full run's schedule)
 eval_every: 4096
 eval_episodes: 5
 eval_policy: mode       # mode (deterministic: mean / most likely action) | sample (drawn from the policy; Atari)
