@@ -28,6 +28,7 @@ OPTIMIZERS = ("joint", "split")
 LR_RULES = ("anneal", "tv")
 SAMPLE_WEIGHTS = ("uniform", "age")
 NETWORKS = ("auto", "mlp", "nature_cnn", "minatar_cnn")  # see networks.choose_network
+HOST_VECTORS = ("auto", "sync", "async")  # host_envs.HOST_VECTOR_MODES
 
 
 class ConfigError(ValueError):
@@ -79,6 +80,8 @@ class TrainConfig:
     eval_episodes: int = 5
     eval_policy: str = "mode"  # 'mode': deterministic (the paper's MuJoCo protocol); 'sample': stochastic (Atari)
     episode_length: int | None = None  # None: the env's own limit (MuJoCo 1000, CartPole 500, ...)
+    stagger_starts: bool = True  # env i's first episode starts at step ⌊i·L/E⌋ (its shortened return is not logged)
+    host_vector: str = "auto"  # host envs (gym/<id>): 'async' worker processes on every core, 'sync' one core, auto
     truncation: str = "bootstrap"  # 'bootstrap': V(true final obs) at a time limit; 'terminal': the authors' code
     alpha_rule: str = "code"  # 'code': ×2/÷2 at 1.5·J_targ, clip [2^-10, 64]; 'paper': eq. (7)
     center: str = "behaviour"  # inner-clip centre ρ_k = π_k/μ ('behaviour') or 1 ('one', PPO)
@@ -201,7 +204,8 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
             raise ConfigError(f"network={cfg.network!r} shares its trunk between policy and value, so "
                               f"optimizer='split' (separate actor/critic Adam) is not defined; use optimizer=joint")
     _number("policy_head_gain", cfg.policy_head_gain, 0.0, math.inf, low_open=True, high_open=True)
-    for flag in ("obs_norm", "reward_scale"):
+    _choice("host_vector", cfg.host_vector, HOST_VECTORS)
+    for flag in ("obs_norm", "reward_scale", "stagger_starts"):
         if not isinstance(getattr(cfg, flag), bool):
             raise ConfigError(f"{flag}={getattr(cfg, flag)!r} must be true or false")
     _number("adam_eps", cfg.adam_eps, 0.0, math.inf, low_open=True, high_open=True)

@@ -40,6 +40,9 @@ class EnvState(struct.PyTreeNode):
     reset_pool: Any  # fresh initial states used to auto-reset envs that end during a rollout
     step_count: jax.Array  # [E] int32, steps in the current episode
     episode_return: jax.Array  # [E] float32, raw return of the current episode
+    # [E] bool, only with staggered starts (``stagger_starts``): the current episode is the first one, begun at
+    # a step-count offset, so it is cut short and left out of the training-episode statistics. None: no stagger
+    uncounted: jax.Array | None = None
 
     @property
     def obs(self) -> jax.Array:
@@ -70,6 +73,34 @@ def _select(mask, on_true, on_false):
     return jax.tree_util.tree_map(pick, on_true, on_false)
 
 
+def start_offsets(num_envs: int, episode_length: int) -> jax.Array:
+    """Staggered starts: env i begins with step count ⌊i·L/E⌋, so its first episode is cut by the time limit
+    after L − ⌊i·L/E⌋ steps and the E envs' time limits fall on different steps from then on."""
+    return jnp.asarray([i * episode_length // num_envs for i in range(num_envs)], jnp.int32)
+
+
+def stagger_starts(env, state: EnvState) -> EnvState:
+    """``state`` (E envs just reset) with staggered step counts (``start_offsets``) and the shortened first
+    episodes marked ``uncounted``. Envs without a time-limit counter to offset (Atari: the ALE engine
+    keeps its own) are returned unchanged."""
+    if not hasattr(env, "offset_step_counts"):
+        return state
+    offsets = start_offsets(state.step_count.shape[-1], env.episode_length)
+    return env.offset_step_counts(state, offsets).replace(uncounted=offsets > 0)
+
+
+def count_episodes(state: EnvState, result: "StepResult", done) -> tuple["StepResult", jax.Array | None]:
+    """Leave the episodes that staggered starts cut short (``state.uncounted``) out of the episode statistics:
+    their finished return is zeroed and they are not reported as ended episodes. Returns the result and the
+    new ``uncounted`` (cleared where an episode ended); without stagger both pass through unchanged."""
+    if state.uncounted is None:
+        return result, None
+    ended = done if result.episode_end is None else result.episode_end
+    result = result.replace(finished_return=jnp.where(state.uncounted, 0.0, result.finished_return),
+                            episode_end=ended & ~state.uncounted)
+    return result, state.uncounted & ~done
+
+
 def _auto_reset(state: EnvState, next_physics, final_obs, reward, termination, episode_length: int):
     """Shared by every adapter: count the step, flag truncation at the episode limit, restart ended envs
     from the reset pool, and report the true final observation."""
@@ -80,8 +111,9 @@ def _auto_reset(state: EnvState, next_physics, final_obs, reward, termination, e
     physics = _select(done, state.reset_pool, next_physics)
     result = StepResult(obs=physics.obs, final_obs=final_obs, reward=reward, termination=termination,
                         truncation=truncation, finished_return=jnp.where(done, episode_return, 0.0))
+    result, uncounted = count_episodes(state, result, done)
     new_state = state.replace(physics=physics, step_count=jnp.where(done, 0, step_count),
-                              episode_return=jnp.where(done, 0.0, episode_return))
+                              episode_return=jnp.where(done, 0.0, episode_return), uncounted=uncounted)
     return new_state, result
 
 
@@ -132,6 +164,11 @@ class BraxEnv:
 
     def refresh_reset_pool(self, state: EnvState, key: jax.Array) -> EnvState:
         return state.replace(reset_pool=self._reset_many(key, state.step_count.shape[0]))
+
+    @staticmethod
+    def offset_step_counts(state: EnvState, offsets: jax.Array) -> EnvState:
+        """Start the current episodes at step ``offsets`` [E] (the time limit is this adapter's counter)."""
+        return state.replace(step_count=offsets)
 
     def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult]:
         """Step every env with ``action`` clipped to the action bounds, then auto-reset ended ones."""
@@ -208,6 +245,8 @@ class GymnaxEnv:
     def refresh_reset_pool(self, state: EnvState, key: jax.Array) -> EnvState:
         return state.replace(reset_pool=self._reset_many(key, state.step_count.shape[0]))
 
+    offset_step_counts = staticmethod(BraxEnv.offset_step_counts)
+
     def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult]:
         phys = state.physics
         keys = jax.vmap(jax.random.split)(phys.key)
@@ -218,13 +257,13 @@ class GymnaxEnv:
                            terminated.astype(bool), self.episode_length)
 
 
-def make_env(name: str, episode_length: int | None = None):
-    """The adapter for ``name``: Brax/MJX (continuous), gymnax (discrete), a host env (gym/<id>) or an
-    Atari game (atari/<Game>)."""
+def make_env(name: str, episode_length: int | None = None, host_vector: str = "auto"):
+    """The adapter for ``name``: Brax/MJX (continuous), gymnax (discrete), a host env (gym/<id>; stepped in
+    worker processes or in this one, as ``host_vector`` says) or an Atari game (atari/<Game>)."""
     if name.startswith("gym/"):
         from .host_envs import HostEnv  # imported lazily: it imports this module
 
-        return HostEnv(name, episode_length)
+        return HostEnv(name, episode_length, host_vector)
     if name.startswith(ATARI_PREFIX):
         from .atari import AtariEnv
 

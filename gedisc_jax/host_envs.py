@@ -10,8 +10,13 @@ Design:
   runner's ``vmap`` over seeds (and the evaluation's extra ``vmap`` over eval points) the callback is
   called once with the whole batch (leading batch axes, then E), never once per seed. Under a seed
   sharding XLA runs it once, on the full logical value.
-- The instances live on the host, in one gymnasium ``SyncVectorEnv`` per (task, role, total batch
-  size), created lazily at the first reset: role 'train' (``with_pool=True``) and role 'eval'
+- The instances live on the host, in one set per (task, role, total batch size, vector mode), created
+  lazily at the first reset: ``host_vector='async'`` spreads them over a pool of worker processes (one per
+  CPU core, each stepping a contiguous slice of the instances in its own gymnasium ``SyncVectorEnv``), so
+  a step takes the time of one slice; ``'sync'`` steps them all in one ``SyncVectorEnv`` in this process;
+  ``'auto'`` (default) is async when the process may use more than one core. Both give the same
+  trajectories for the same seeds (every instance is seeded the same way, and each step waits for all
+  workers). role 'train' (``with_pool=True``) and role 'eval'
   (``with_pool=False``), so evaluation runs on separate instances. The init program (which resets)
   and the chunk program (which steps) find the same instances through this registry.
 - Call order is forced by data dependence: ``HostPhysics.tick`` counts each instance's host steps;
@@ -23,12 +28,17 @@ Design:
   since gymnasium resets ended instances itself.
 - Seeding: each instance's integer seed is derived from the JAX key given to ``reset``, so the same
   run seed gives the same results.
+- Staggered starts (``stagger_starts``): ``offset_step_counts`` sets each instance's gymnasium TimeLimit
+  counter after the reset, on the host, consuming and returning the step tokens like a step.
 """
 from __future__ import annotations
 
 import functools
 import math
+import multiprocessing
+import os
 import threading
+import traceback
 import warnings
 
 import jax
@@ -36,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from .envs import EnvState, StepResult
+from .envs import EnvState, StepResult, count_episodes
 
 GYM_PREFIX = "gym/"
 
@@ -77,12 +87,157 @@ def _route_mujoco_warnings() -> None:
         mujoco.set_mju_user_warning(_once_per_message)
 
 
-def _make_gym(env_id: str, max_steps: int | None):
-    """One gymnasium env, with the episode limit as its TimeLimit (its registered one if None)."""
+def _make_gym(env_id, max_steps: int | None):
+    """One gymnasium env (``env_id``: an id or an ``EnvSpec``), with the episode limit as its TimeLimit
+    (its registered one if None)."""
     import gymnasium as gym
 
     _route_mujoco_warnings()
     return gym.make(env_id, **({} if max_steps is None else {"max_episode_steps": max_steps}))
+
+
+HOST_VECTOR_MODES = ("auto", "sync", "async")
+
+
+def usable_cores() -> int:
+    """CPU cores this process may run on (its affinity mask, not the machine's count)."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def vector_mode(mode: str) -> str:
+    """'auto' → 'async' when more than one core is usable, else 'sync'."""
+    if mode not in HOST_VECTOR_MODES:
+        raise ValueError(f"host_vector={mode!r} is not valid; choose one of: {', '.join(HOST_VECTOR_MODES)}")
+    return ("async" if usable_cores() > 1 else "sync") if mode == "auto" else mode
+
+
+def _set_time_limit_counters(vec, offsets) -> None:
+    """Set the TimeLimit step counter of each instance of a ``SyncVectorEnv`` (staggered starts)."""
+    from gymnasium.wrappers import TimeLimit
+
+    for env, offset in zip(vec.envs, offsets):
+        e = env
+        while not isinstance(e, TimeLimit):
+            e = getattr(e, "env", None)
+            if e is None:
+                raise RuntimeError("staggered starts need a TimeLimit wrapper on every host instance")
+        e._elapsed_steps = int(offset)
+
+
+class _SyncVector:
+    """``n`` instances in one gymnasium ``SyncVectorEnv`` (same-step autoreset), in this process."""
+
+    def __init__(self, make, n: int):
+        from gymnasium.vector import AutoresetMode, SyncVectorEnv
+
+        self.vec = SyncVectorEnv([make] * n, copy=False, autoreset_mode=AutoresetMode.SAME_STEP)
+
+    def reset(self, seeds: list[int]) -> np.ndarray:
+        obs, _ = self.vec.reset(seed=seeds)
+        return np.array(obs, np.float32)  # a copy: with copy=False the vector env reuses its buffer
+
+    def step(self, actions: np.ndarray):
+        """(obs, final_obs, reward, terminated, truncated): ``final_obs`` is the true s_{t+1}, also where
+        gymnasium has already reset the instance (its ``info['final_obs']``)."""
+        obs, reward, terminated, truncated, info = self.vec.step(actions)
+        obs = np.array(obs, np.float32)  # a copy (see reset)
+        final_obs = obs.copy()
+        if "_final_obs" in info:
+            ended = info["_final_obs"]
+            final_obs[ended] = np.stack([np.asarray(o, np.float32) for o in info["final_obs"][ended]])
+        return obs, final_obs, np.asarray(reward, np.float32), np.asarray(terminated, bool), np.asarray(truncated, bool)
+
+    def set_time_limit_counters(self, offsets) -> None:
+        _set_time_limit_counters(self.vec, offsets)
+
+    def close(self) -> None:
+        self.vec.close()
+
+
+def _pool_worker(conn, make, n: int) -> None:
+    """A worker process of ``_PoolVector``: ``n`` instances in a ``_SyncVector``, driven by (command, arg)
+    messages; answers ('ok', result) or ('error', traceback)."""
+    try:
+        vec = _SyncVector(make, n)
+        conn.send(("ok", None))
+    except BaseException:  # noqa: BLE001 - reported to the parent
+        conn.send(("error", traceback.format_exc()))
+        return
+    while True:
+        try:
+            cmd, arg = conn.recv()
+        except EOFError:  # the parent went away
+            break
+        if cmd == "close":
+            vec.close()
+            conn.send(("ok", None))
+            break
+        try:
+            conn.send(("ok", getattr(vec, cmd)(arg)))
+        except BaseException:  # noqa: BLE001
+            conn.send(("error", traceback.format_exc()))
+
+
+class _PoolVector:
+    """``n`` instances spread over ``workers`` processes (contiguous slices, one ``SyncVectorEnv`` each):
+    every call sends each worker its slice, then waits for all, so results come back in instance order and
+    equal ``_SyncVector``'s. Workers start from a fork server (never a fork of this multi-threaded process)."""
+
+    def __init__(self, make, n: int, workers: int):
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload(["gedisc_jax.host_envs"])  # imported once in the server, not per worker
+        workers = max(1, min(workers, n))
+        self.bounds = [n * w // workers for w in range(workers + 1)]
+        self.conns, self.procs = [], []
+        for w in range(workers):
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_pool_worker, args=(child, make, self.bounds[w + 1] - self.bounds[w]),
+                               daemon=True, name=f"gedisc-host-env-{w}")
+            proc.start()
+            child.close()
+            self.conns.append(parent)
+            self.procs.append(proc)
+        self._gather()  # every worker has built its instances (or the first error is raised)
+
+    def _gather(self) -> list:
+        replies = []
+        for conn in self.conns:
+            try:
+                replies.append(conn.recv())
+            except EOFError:
+                replies.append(("error", "the worker process died"))
+        for status, value in replies:
+            if status != "ok":
+                raise RuntimeError(f"host env worker failed:\n{value}")
+        return [value for _, value in replies]
+
+    def _call(self, cmd: str, per_instance) -> list:
+        for w, conn in enumerate(self.conns):
+            conn.send((cmd, per_instance[self.bounds[w]:self.bounds[w + 1]]))
+        return self._gather()
+
+    def reset(self, seeds: list[int]) -> np.ndarray:
+        return np.concatenate(self._call("reset", list(seeds)))
+
+    def step(self, actions: np.ndarray):
+        parts = self._call("step", np.asarray(actions))
+        return tuple(np.concatenate([p[i] for p in parts]) for i in range(5))
+
+    def set_time_limit_counters(self, offsets) -> None:
+        self._call("set_time_limit_counters", list(offsets))
+
+    def close(self) -> None:
+        for conn in self.conns:
+            try:
+                conn.send(("close", None))
+                conn.recv()
+            except (OSError, EOFError):
+                pass
+        for proc in self.procs:
+            proc.join(timeout=5)
 
 
 def seeds_from_keys(key_data: np.ndarray) -> list[int]:
@@ -101,14 +256,18 @@ def instance_keys(key: jax.Array, num_envs: int) -> jax.Array:
 
 
 class HostSet:
-    """The gymnasium instances behind one (task, episode limit, role, batch size), stepped together.
+    """The gymnasium instances behind one (task, episode limit, role, batch size, vector mode), stepped
+    together: in this process (``mode='sync'``) or over a pool of worker processes (``'async'``).
 
     ``strict`` (train role) checks the ticks of every step against the host's counters. Evaluation
     is not strict: the ``vmap`` of its ``while_loop`` keeps stepping finished (seed, point) groups
     and then discards their results, so their device ticks legitimately fall behind."""
 
-    def __init__(self, env_id: str, max_steps: int | None, n: int, strict: bool):
+    def __init__(self, env_id: str, max_steps: int | None, n: int, strict: bool, mode: str = "sync",
+                 workers: int | None = None):
         self.env_id, self.max_steps, self.n, self.strict = env_id, max_steps, n, strict
+        self.mode = vector_mode(mode)
+        self.workers = workers or usable_cores()
         self.lock = threading.Lock()
         self.vec = None  # created at the first reset
         self.ticks: np.ndarray | None = None  # None until reset
@@ -117,55 +276,62 @@ class HostSet:
 
     def _vector_env(self):
         if self.vec is None:
-            from gymnasium.vector import AutoresetMode, SyncVectorEnv
+            import gymnasium as gym
 
-            make = functools.partial(_make_gym, self.env_id, self.max_steps)
-            self.vec = SyncVectorEnv([make] * self.n, copy=False, autoreset_mode=AutoresetMode.SAME_STEP)
+            # the spec, not the id, goes to the workers: an env registered in this process (not at import
+            # of its module) is then made there too, as long as its entry point can be imported
+            make = functools.partial(_make_gym, gym.spec(self.env_id), self.max_steps)
+            self.vec = _PoolVector(make, self.n, self.workers) if self.mode == "async" else _SyncVector(make, self.n)
         return self.vec
+
+    def _check(self, ticks: np.ndarray) -> None:
+        if self.ticks is None:
+            raise RuntimeError(f"host env {self.env_id}: stepped before any reset")
+        if self.strict and not np.array_equal(ticks, self.ticks):
+            bad = int(np.flatnonzero(ticks != self.ticks)[0])
+            raise RuntimeError(f"host env {self.env_id}: instance {bad} was handed tick {int(ticks[bad])} but "
+                               f"has taken {int(self.ticks[bad])} steps (a step was skipped, repeated or "
+                               f"reordered, or another run reset these instances)")
 
     def reset(self, key_data: np.ndarray) -> np.ndarray:
         """Reset every instance with its own seed; returns obs [n, ...] float32."""
         with self.lock:
-            obs, _ = self._vector_env().reset(seed=seeds_from_keys(key_data))
+            obs = self._vector_env().reset(seeds_from_keys(key_data))
             self.ticks = np.zeros(self.n, np.int64)
             self.resets += 1
-            return np.array(obs, np.float32)  # a copy: with copy=False the vector env reuses its buffer
+            return obs
+
+    def set_time_limit_counters(self, ticks: np.ndarray, offsets: np.ndarray) -> np.ndarray:
+        """Start the current episodes at step ``offsets`` [n] of their TimeLimit (staggered starts); takes
+        and returns the step tokens like a step, so it runs after the reset and before the first step."""
+        with self.lock:
+            self._check(ticks)
+            self.vec.set_time_limit_counters([int(o) for o in offsets])
+            return self.ticks.astype(np.int32)
 
     def step(self, ticks: np.ndarray, actions: np.ndarray):
         """One step of every instance (same-step autoreset); returns (obs, final_obs, reward,
         terminated, truncated, new ticks)."""
         with self.lock:
-            if self.ticks is None:
-                raise RuntimeError(f"host env {self.env_id}: stepped before any reset")
-            if self.strict and not np.array_equal(ticks, self.ticks):
-                bad = int(np.flatnonzero(ticks != self.ticks)[0])
-                raise RuntimeError(f"host env {self.env_id}: instance {bad} was handed tick {int(ticks[bad])} but "
-                                   f"has taken {int(self.ticks[bad])} steps (a step was skipped, repeated or "
-                                   f"reordered, or another run reset these instances)")
-            obs, reward, terminated, truncated, info = self.vec.step(actions)
-            obs = np.array(obs, np.float32)  # a copy (see reset)
-            final_obs = obs.copy()
-            if "_final_obs" in info:
-                ended = info["_final_obs"]
-                final_obs[ended] = np.stack([np.asarray(o, np.float32) for o in info["final_obs"][ended]])
+            self._check(ticks)
+            out = self.vec.step(actions)
             self.ticks = self.ticks + 1
             self.steps += 1
-            return (obs, final_obs, np.asarray(reward, np.float32), np.asarray(terminated, bool),
-                    np.asarray(truncated, bool), self.ticks.astype(np.int32))
+            return (*out, self.ticks.astype(np.int32))
 
 
 _SETS: dict[tuple, HostSet] = {}
 _SETS_LOCK = threading.Lock()
 
 
-def host_set(env_id: str, max_steps: int | None, role: str, n: int) -> HostSet:
-    """The registry: one set of instances per (task, limit, role, total batch size) in this process.
-    Programs of the same shape share them, so runs of one shape must not interleave (a strict set
+def host_set(env_id: str, max_steps: int | None, role: str, n: int, mode: str = "sync") -> HostSet:
+    """The registry: one set of instances per (task, limit, role, total batch size, vector mode) in this
+    process. Programs of the same shape share them, so runs of one shape must not interleave (a strict set
     detects it)."""
-    key = (env_id, max_steps, role, n)
+    key = (env_id, max_steps, role, n, vector_mode(mode))
     with _SETS_LOCK:
         if key not in _SETS:
-            _SETS[key] = HostSet(env_id, max_steps, n, strict=(role == "train"))
+            _SETS[key] = HostSet(env_id, max_steps, n, strict=(role == "train"), mode=key[-1])
         return _SETS[key]
 
 
@@ -181,11 +347,12 @@ class HostEnv:
     Continuous actions are clipped to the action space's bounds (as SB3 and CleanRL do for the
     published PPO numbers); discrete action spaces give a categorical policy."""
 
-    def __init__(self, name: str, episode_length: int | None = None):
+    def __init__(self, name: str, episode_length: int | None = None, host_vector: str = "auto"):
         import gymnasium as gym
 
         self.name = name
         self.env_id = gym_id(name)
+        self.host_vector = vector_mode(host_vector)  # 'sync' or 'async' (see the module docstring)
         self._max_steps = episode_length  # None: the task's registered TimeLimit
         probe = _make_gym(self.env_id, episode_length)
         limit = episode_length or (probe.spec.max_episode_steps if probe.spec else None)
@@ -207,7 +374,7 @@ class HostEnv:
             self._high = np.asarray(act_space.high, np.float32).reshape(-1)
 
     def host_set(self, role: str, n: int) -> HostSet:
-        return host_set(self.env_id, self._max_steps, role, n)
+        return host_set(self.env_id, self._max_steps, role, n, self.host_vector)
 
     # -- host side (numpy; leading vmap axes, then E) ------------------------------------------
     # pure_callback hands over jax Arrays on the CPU: np.asarray views them without a copy, and keeps
@@ -216,6 +383,11 @@ class HostEnv:
         flat, lead = _flat(np.asarray(key_data), 1)
         obs = self.host_set(role, flat.shape[0]).reset(flat)
         return obs.reshape(lead + self.obs_shape), np.zeros(lead, np.int32)
+
+    def _host_offsets(self, role: str, ticks, offsets):
+        flat_ticks, lead = _flat(np.asarray(ticks), 0)
+        flat_offsets = np.asarray(offsets).reshape(-1)
+        return self.host_set(role, flat_ticks.shape[0]).set_time_limit_counters(flat_ticks, flat_offsets).reshape(lead)
 
     def _host_step(self, role: str, ticks, actions):
         flat_ticks, lead = _flat(np.asarray(ticks), 0)
@@ -246,6 +418,15 @@ class HostEnv:
         """No-op: gymnasium resets ended instances itself (same-step autoreset)."""
         return state
 
+    def offset_step_counts(self, state: EnvState, offsets: jax.Array) -> EnvState:
+        """Start the current episodes at step ``offsets`` [E]: the host sets each instance's TimeLimit
+        counter (gymnasium's TimeLimit decides truncation here), the device's step count follows."""
+        phys = state.physics
+        tick = jax.pure_callback(functools.partial(self._host_offsets, phys.role),
+                                 jax.ShapeDtypeStruct(phys.tick.shape, jnp.int32), phys.tick, offsets,
+                                 vmap_method="broadcast_all")
+        return state.replace(physics=phys.replace(tick=tick), step_count=offsets)
+
     def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult]:
         """Step every instance on the host with ``action`` clipped to the action bounds; the episode
         bookkeeping (step count, return) follows gymnasium's flags."""
@@ -271,6 +452,7 @@ def _account(state: EnvState, physics: HostPhysics, final_obs, reward, terminati
     episode_return = state.episode_return + reward
     result = StepResult(obs=physics.obs, final_obs=final_obs, reward=reward, termination=termination,
                         truncation=truncation, finished_return=jnp.where(done, episode_return, 0.0))
+    result, uncounted = count_episodes(state, result, done)
     new_state = state.replace(physics=physics, step_count=jnp.where(done, 0, state.step_count + 1),
-                              episode_return=jnp.where(done, 0.0, episode_return))
+                              episode_return=jnp.where(done, 0.0, episode_return), uncounted=uncounted)
     return new_state, result

@@ -17,7 +17,7 @@ from .advantage import vtrace_gae
 from .batch_filter import BATCH_FILTERS, FILTER_INPUT
 from .buffer import ReplayBuffer, add_batch, init_buffer, time_ordered
 from .config import Hyperparams, TrainConfig
-from .envs import BraxEnv, EnvState, make_env
+from .envs import BraxEnv, EnvState, make_env, stagger_starts
 from .evaluation import evaluate
 from .networks import Networks, choose_network, make_networks
 from .normalization import Normalizer, normalize_obs, scale_reward
@@ -69,7 +69,7 @@ class Trainer:
 
     def __init__(self, cfg: TrainConfig, env: BraxEnv | None = None):
         self.cfg = cfg
-        self.env = env or make_env(cfg.env, cfg.episode_length)
+        self.env = env or make_env(cfg.env, cfg.episode_length, cfg.host_vector)
         self.networks: Networks = make_networks(self.env.action_size, cfg.hidden, self.env.discrete,
                                                 len(self.env.obs_shape), choose_network(self.env.obs_shape, cfg.network),
                                                 cfg.policy_head_gain)
@@ -82,6 +82,8 @@ class Trainer:
         k_net, k_env, k_warm, key = jax.random.split(key, 4)
         params = self.networks.init(k_net, self.env.obs_shape)
         env_state = self.env.reset(k_env, cfg.num_envs)
+        if cfg.stagger_starts:  # env i's first episode begins at step ⌊i·L/E⌋ (envs.stagger_starts)
+            env_state = stagger_starts(self.env, env_state)
         normalizer = Normalizer.create(self.env.obs_shape, cfg.num_envs, cfg.obs_norm, cfg.reward_scale)
         env_state, normalizer, warm_batch, _ = collect_rollout(
             self.env, self.networks, params, env_state, normalizer, k_warm, cfg.num_steps, hp.gamma,

@@ -51,7 +51,7 @@ gym.register("GedsicTest/Counter-v0", entry_point=Counter, max_episode_steps=4)
 
 
 def test_each_instance_steps_once_per_step_in_order():
-    env = HostEnv("gym/GedsicTest/Counter-v0")
+    env = HostEnv("gym/GedsicTest/Counter-v0", host_vector="sync")  # CALLS is this process's log
     steps = 6
     CALLS.clear()
     keys = jax.random.split(jax.random.PRNGKey(0), SEEDS)
@@ -78,7 +78,7 @@ def test_each_instance_steps_once_per_step_in_order():
 def test_stale_state_is_rejected():
     """A train-role step with tokens the host has already consumed fails instead of silently
     stepping the wrong episode."""
-    env = HostEnv("gym/GedsicTest/Counter-v0")
+    env = HostEnv("gym/GedsicTest/Counter-v0", host_vector="sync")
     reset = jax.jit(lambda k: env.reset(k, 5))
     step = jax.jit(env.step)
     state = reset(jax.random.PRNGKey(1))
@@ -87,9 +87,11 @@ def test_stale_state_is_rejected():
         jax.block_until_ready(step(state, jnp.zeros((5, 1))))
 
 
-def test_matches_plain_gymnasium_loop():
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_matches_plain_gymnasium_loop(mode):
+    """In this process (sync) and over worker processes (async): the same trajectories as gymnasium."""
     limit, steps = 12, 30
-    env = HostEnv("gym/InvertedPendulum-v5", episode_length=limit)
+    env = HostEnv("gym/InvertedPendulum-v5", episode_length=limit, host_vector=mode)
     keys = jax.random.split(jax.random.PRNGKey(3), SEEDS)
     # env 0 holds still (time limit), envs 1, 2 push hard (the pole falls: termination); beyond the bounds
     noise = jax.random.normal(jax.random.PRNGKey(4), (SEEDS, steps, ENVS, 1)) * 4.0
@@ -117,6 +119,54 @@ def test_matches_plain_gymnasium_loop():
                 saw_term |= term
                 saw_trunc |= trunc and not term
     assert saw_term and saw_trunc
+
+
+def test_async_equals_sync_with_staggered_starts():
+    """gym/CartPole-v1 pushed left, right, …: no termination in 30 steps, so every episode ends at the
+    12-step limit. Staggered starts set each instance's TimeLimit on the host: env i truncates at steps
+    12 − ⌊i·12/4⌋, then every 12; the worker pool gives the very same arrays as the in-process vector env
+    (and two workers really step disjoint slices of the 8 instances)."""
+    from gedisc_jax.envs import stagger_starts
+    from test_stagger import _balanced_actions, _trunc_steps, expected_truncations
+
+    limit, steps, envs = 12, 30, 4
+    keys = jax.random.split(jax.random.PRNGKey(5), SEEDS)
+    actions = jnp.broadcast_to(_balanced_actions(steps, envs), (SEEDS, steps, envs))
+    out = {}
+    for mode in ("sync", "async"):
+        env = HostEnv("gym/CartPole-v1", episode_length=limit, host_vector=mode)
+
+        def one_seed(key, acts):
+            state = stagger_starts(env, env.reset(key, envs))
+            return jax.lax.scan(env.step, state, acts)
+
+        state, res = jax.jit(jax.vmap(one_seed))(keys, actions)
+        out[mode] = jax.tree_util.tree_map(np.asarray, (state, res))
+        host = env.host_set("train", SEEDS * envs)
+        assert host.mode == mode and host.steps == steps
+    pool = HostEnv("gym/CartPole-v1", limit, "async").host_set("train", SEEDS * envs).vec
+    assert len(pool.procs) == 2 and pool.bounds == [0, 4, 8] and all(p.is_alive() for p in pool.procs)
+    jax.tree_util.tree_map(np.testing.assert_array_equal, out["sync"], out["async"])
+    state, res = out["async"]
+    assert not res.termination.any()
+    for s in range(SEEDS):
+        assert _trunc_steps(res.truncation[s]) == expected_truncations([0, 3, 6, 9], limit, steps)
+        counted = [list(np.flatnonzero(res.episode_end[s, :, e]) + 1) for e in range(envs)]
+        assert counted == [[12, 24], [21], [18, 30], [15, 27]]  # the shortened first episodes are not counted
+        np.testing.assert_array_equal(res.finished_return[s][res.episode_end[s]], 12.0)
+    np.testing.assert_array_equal(state.physics.tick, steps)
+
+
+def test_host_vector_auto_and_validation(monkeypatch):
+    from gedisc_jax import ConfigError, preset
+    from gedisc_jax import host_envs
+
+    monkeypatch.setattr(host_envs, "usable_cores", lambda: 1)
+    assert host_envs.vector_mode("auto") == "sync"
+    monkeypatch.setattr(host_envs, "usable_cores", lambda: 16)
+    assert host_envs.vector_mode("auto") == "async" and host_envs.vector_mode("sync") == "sync"
+    with pytest.raises(ConfigError, match="host_vector='pool' is not valid; choose one of: auto, sync, async"):
+        preset("ppo", env="gym/Hopper-v5", host_vector="pool")
 
 
 def test_registered_names_and_spaces():
