@@ -7,7 +7,7 @@
 
 Every (env, algorithm) pair, or (env, variant) of an ablation, is one program over all seeds, trained by
 experiments.run's code into a sub-directory of one new directory <out>/compare_<timestamp>/ (out=runs by
-default). Then curves.png, reuse.png, results.csv and results.md are written there (gedisc_jax.report;
+default). Then curves.png, reuse.png, diagnostics.png (Fig 3), results.csv and results.md are written there (gedisc_jax.report;
 `python -m experiments.plot DIR` regenerates them). Any other key=value of experiments.run applies to
 every program. Every program's config is checked before anything compiles.
 

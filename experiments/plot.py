@@ -5,8 +5,8 @@
     python -m experiments.plot RUN_DIR [RUN_DIR ...] --out report/
 
 Each RUN_DIR is a comparison directory (experiments.compare) or a run directory (experiments.run); the
-files read are config.yaml, eval.csv, metrics.csv and summary.json. curves.png, reuse.png, results.csv and
-results.md (the same functions as experiments.compare: gedisc_jax.report) go into the comparison
+files read are config.yaml, eval.csv, metrics.csv and summary.json. curves.png, reuse.png, diagnostics.png
+(Fig 3), results.csv and results.md (the same functions as experiments.compare: gedisc_jax.report) go into the comparison
 directory when there is exactly one, else into --out, else into a new report_<timestamp>/ beside the first run directory (inside it if it is a folder of runs).
 """
 from __future__ import annotations

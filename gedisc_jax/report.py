@@ -8,8 +8,10 @@ from the same files): both call ``load_runs`` on directories and ``write_report`
 
 writes ``curves.png`` (eval return, mean ± std over seeds, one panel per env, as the paper's Fig 4),
 ``reuse.png`` (reused batches n_act per iteration, mean over seeds, for runs that filter batches for
-reuse: GeDISC, DISC; as Fig 2), ``results.csv`` and ``results.md`` (with Table I's training-episode
-returns and games-won counts when the runs recorded them).
+reuse: GeDISC, DISC; as Fig 2), ``diagnostics.png`` (Fig 3: max and min IS weight, inner and outer clip
+fractions, mean ρ′ per iteration, mean ± std over seeds; a row per metric, a column per env),
+``results.csv`` and ``results.md`` (with Table I's training-episode returns and games-won counts when the
+runs recorded them).
 """
 from __future__ import annotations
 
@@ -18,6 +20,7 @@ import dataclasses
 import json
 import math
 import os
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +41,16 @@ RESULT_COLUMNS = [
 ]
 
 
+# Fig 3's per-iteration diagnostics (metrics.csv columns) -> the y-axis label of their row in diagnostics.png
+DIAGNOSTICS = {
+    "max_is_weight": "max IS weight π_θ/μ (Fig 3a)",
+    "min_is_weight": "min IS weight π_θ/μ (Fig 3a)",
+    "inner_clip_frac": "inner clip fraction (Fig 3c)",
+    "outer_clip_frac": "outer clip fraction (Fig 3c)",
+    "mean_rho_prime": "mean ρ′ of the used batches (Fig 3d)",
+}
+
+
 class ReportError(ValueError):
     """A path that is not a run or comparison directory (one-line message)."""
 
@@ -56,6 +69,8 @@ class RunData:
     metric_steps: np.ndarray | None  # [iterations]
     n_act: np.ndarray | None  # [seeds, iterations]
     summary: dict | None
+    # metrics.csv columns read for the figures (n_act and the DIAGNOSTICS present): name -> [seeds, iterations]
+    metrics: dict = dataclasses.field(default_factory=dict)
 
     @property
     def seeds(self) -> int:
@@ -106,18 +121,23 @@ def load_run(run_dir: str | os.PathLike, label: str | None = None) -> RunData:
     eval_steps, eval_returns = _pivot([int(r[0]) for r in rows], [int(r[1]) for r in rows],
                                       [float(r[2]) for r in rows])
     metric_steps = n_act = None
+    metrics = {}
     if (d / "metrics.csv").is_file():
         header, rows = _read_csv(d / "metrics.csv")
-        if "n_act" in header and rows:
-            i_seed, i_step, i_n = header.index("seed"), header.index("env_steps"), header.index("n_act")
-            metric_steps, n_act = _pivot([int(r[i_seed]) for r in rows], [int(r[i_step]) for r in rows],
-                                         [float(r[i_n]) for r in rows])
+        if rows and "seed" in header and "env_steps" in header:
+            seed_col = [int(r[header.index("seed")]) for r in rows]
+            step_col = [int(r[header.index("env_steps")]) for r in rows]
+            for name in ("n_act", *DIAGNOSTICS):
+                if name in header:
+                    i = header.index(name)
+                    metric_steps, metrics[name] = _pivot(seed_col, step_col, [float(r[i]) for r in rows])
+            n_act = metrics.get("n_act")
     summary = json.loads((d / "summary.json").read_text()) if (d / "summary.json").is_file() else None
     algo = str(config.get("algo", "?"))
     label = label or (summary or {}).get("label") or algo
     return RunData(dir=d, env=str(config.get("env", "?")), algo=algo, label=str(label), config=config,
                    eval_steps=eval_steps, eval_returns=eval_returns, metric_steps=metric_steps, n_act=n_act,
-                   summary=summary)
+                   summary=summary, metrics=metrics)
 
 
 def _is_run_dir(d: Path) -> bool:
@@ -373,15 +393,76 @@ def plot_reuse(path: str | os.PathLike, runs: list[RunData]) -> bool:
     return True
 
 
+def diagnostic_series(runs: list[RunData]) -> dict:
+    """Fig 3's series: {(metric, env, label): (env steps, mean over seeds, std over seeds)} for every
+    DIAGNOSTICS metric a run logged (NaN entries, e.g. an iteration with no valid sample, are skipped)."""
+    out = {}
+    for metric in DIAGNOSTICS:
+        for r in runs:
+            values = r.metrics.get(metric)
+            if values is None or r.metric_steps is None:
+                continue
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", RuntimeWarning)  # an all-NaN column gives NaN, quietly
+                mean, std = np.nanmean(values, axis=0), np.nanstd(values, axis=0)
+            out[(metric, r.env, r.label)] = (r.metric_steps, mean, std)
+    return out
+
+
+def plot_diagnostics(path: str | os.PathLike, runs: list[RunData]) -> dict:
+    """Fig 3 style: one row per DIAGNOSTICS metric, one column per env, one line per algorithm (mean over
+    seeds, ± std shaded), from metrics.csv. Returns what was drawn, read back from the axes:
+    {(metric, env, label): (x, y)} (empty, and nothing written, if no run logged these metrics)."""
+    series = diagnostic_series(runs)
+    if not series:
+        return {}
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    metrics = [m for m in DIAGNOSTICS if any(k[0] == m for k in series)]
+    envs = _ordered(r.env for r in runs if any(k[1] == r.env for k in series))
+    colors = _colors(runs)
+    fig, axes = plt.subplots(len(metrics), len(envs), figsize=(4.6 * len(envs), 2.6 * len(metrics)),
+                             squeeze=False, sharex="col")
+    drawn = {}
+    for i, metric in enumerate(metrics):
+        for j, env in enumerate(envs):
+            ax = axes[i, j]
+            for (m, e, label), (steps, mean, std) in series.items():
+                if (m, e) != (metric, env):
+                    continue
+                (line,) = ax.plot(steps, mean, color=colors[label], label=label, linewidth=1.2)
+                ax.fill_between(steps, mean - std, mean + std, color=colors[label], alpha=0.2, linewidth=0)
+                drawn[(metric, env, label)] = (np.asarray(line.get_xdata()), np.asarray(line.get_ydata()))
+            if metric in ("max_is_weight", "min_is_weight", "mean_rho_prime"):
+                ax.axhline(1.0, color="grey", linewidth=0.6, linestyle=":")
+            if i == 0:
+                ax.set_title(env)
+            if i == len(metrics) - 1:
+                ax.set_xlabel("env steps")
+            if j == 0:
+                ax.set_ylabel(DIAGNOSTICS[metric], fontsize="small")
+            ax.grid(alpha=0.3)
+    axes[0, 0].legend(fontsize="small")
+    fig.suptitle("IS-weight diagnostics per iteration, mean ± std over seeds (Fig 3)")
+    fig.tight_layout(rect=(0, 0, 1, 0.98))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return drawn
+
+
 def write_report(out_dir: str | os.PathLike, runs: list[RunData], reference: str | None = "gedisc",
                  row_name: str = "algorithm", title: str | None = None) -> str:
-    """Write curves.png, reuse.png (if any run reuses data), results.csv and results.md into
-    ``out_dir``; return results.md's text."""
+    """Write curves.png, reuse.png (if any run reuses data), diagnostics.png (if the runs logged Fig 3's
+    metrics), results.csv and results.md into ``out_dir``; return results.md's text."""
     out = Path(out_dir)
     if not runs:
         raise ReportError("no runs to report on")
     plot_curves(out / "curves.png", runs)
     plot_reuse(out / "reuse.png", runs)
+    plot_diagnostics(out / "diagnostics.png", runs)
     rows = result_rows(runs, reference)
     write_results_csv(out / "results.csv", rows)
     markdown = results_markdown(rows, reference, row_name, title)

@@ -81,7 +81,7 @@ def test_welch_t_test_by_hand_and_against_scipy():
 # programs compiled by the learning tests are reused here.
 TINY = ["envs=[inverted_pendulum]", "algos=[gedisc,ppo]", "seeds=2", "num_envs=16", "batch_size=512",
         "eval_every=2048", "total_steps=16384", "chunks=2", "progress=false"]
-REPORT_FILES = ("curves.png", "reuse.png", "results.csv", "results.md")
+REPORT_FILES = ("curves.png", "reuse.png", "diagnostics.png", "results.csv", "results.md")
 
 
 def _read_csv(path):
