@@ -1,7 +1,12 @@
 """Cost of the host round trip: env steps/s of a host env (gymnasium through ``jax.pure_callback``)
-inside compiled programs, against the same gymnasium vector env stepped in a plain Python loop.
+inside compiled programs, against the same gymnasium vector env stepped in a plain Python loop; and the
+speed-up of stepping the instances on every core (``host_vector=async``) over one core (``sync``).
 
     python benchmarks/host_env.py --envs gym/Hopper-v5:16,gym/Hopper-v5:64 --steps 1000 --out bench.json
+    python benchmarks/host_env.py --envs gym/Hopper-v5:64 --modes sync,async --out bench.json
+
+With ``--modes`` every row is measured once per mode (``sync``: one SyncVectorEnv in this process;
+``async``: the worker pool, one process per usable core) and ``async_over_sync`` gives the ratios.
 
 Rows, all with E × seeds instances and gymnasium's same-step autoreset:
 - ``python``: ``SyncVectorEnv.step`` in a Python loop with precomputed random actions (the floor the
@@ -21,16 +26,23 @@ import time
 import jax
 
 
-def python_loop_sps(env_id: str, n: int, steps: int, seed: int = 0) -> float:
-    """Env steps/s of the same vector env stepped from Python (no JAX involved)."""
-    from gymnasium.vector import AutoresetMode, SyncVectorEnv
+def python_loop_sps(env_id: str, n: int, steps: int, seed: int = 0, mode: str = "sync") -> float:
+    """Env steps/s of the host env's own vector env (``mode``: sync, or the async worker pool) stepped from
+    Python with precomputed random actions (no JAX involved)."""
+    import functools
 
-    from gedisc_jax.host_envs import _make_gym
+    import gymnasium as gym
+    import numpy as np
 
-    vec = SyncVectorEnv([lambda: _make_gym(env_id, None)] * n, copy=False, autoreset_mode=AutoresetMode.SAME_STEP)
-    vec.reset(seed=list(range(seed, seed + n)))
-    vec.action_space.seed(seed)
-    actions = [vec.action_space.sample() for _ in range(steps)]
+    from gedisc_jax.host_envs import _PoolVector, _SyncVector, _make_gym, usable_cores
+
+    make = functools.partial(_make_gym, gym.spec(env_id), None)
+    vec = _PoolVector(make, n, usable_cores()) if mode == "async" else _SyncVector(make, n)
+    vec.reset(list(range(seed, seed + n)))
+    probe = make()
+    probe.action_space.seed(seed)
+    actions = [np.stack([probe.action_space.sample() for _ in range(n)]) for _ in range(steps)]
+    probe.close()
     t = time.perf_counter()
     for a in actions:
         vec.step(a)
@@ -66,14 +78,14 @@ def scan_sps(env, num_envs: int, seeds: int, steps: int) -> float:
     return seeds * num_envs * steps / _timed(fn, keys)
 
 
-def rollout_sps(env_name: str, num_envs: int, seeds: int, steps: int) -> float:
+def rollout_sps(env_name: str, num_envs: int, seeds: int, steps: int, mode: str = "auto") -> float:
     """Env steps/s of the pipeline's ``collect_rollout`` (policy, sampling, normaliser) on the host env."""
     from gedisc_jax.config import preset
     from gedisc_jax.rollout import collect_rollout
     from gedisc_jax.train import make_train
 
     cfg, hp = preset("ppo", env=env_name, num_envs=num_envs, batch_size=num_envs * steps, total_steps=num_envs * steps,
-                     eval_every=num_envs * steps, minibatches=1)
+                     eval_every=num_envs * steps, minibatches=1, host_vector=mode)
     trainer = make_train(cfg)
     keys = jax.random.split(jax.random.PRNGKey(0), seeds)
     states = jax.jit(jax.vmap(trainer.init, in_axes=(0, None)))(keys, hp.as_arrays())
@@ -97,31 +109,42 @@ def main() -> None:
                         help="comma-separated name:E (instances per seed)")
     parser.add_argument("--seeds", type=int, default=2)
     parser.add_argument("--steps", type=int, default=500, help="steps per instance per timed call")
+    parser.add_argument("--modes", default="sync", help="comma-separated host_vector modes: sync, async")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
 
     import gymnasium
     import mujoco
 
-    from gedisc_jax.host_envs import HostEnv, gym_id
+    from gedisc_jax.host_envs import HostEnv, gym_id, usable_cores
 
     rows = []
+    modes = args.modes.split(",")
     for spec in args.envs.split(","):
         name, e = spec.rsplit(":", 1)
         num_envs = int(e)
         n = num_envs * args.seeds
-        env = HostEnv(name)
-        row = {"env": name, "envs_per_seed": num_envs, "seeds": args.seeds, "instances": n, "steps": args.steps,
-               "python_sps": python_loop_sps(gym_id(name), n, args.steps),
-               "scan_sps": scan_sps(env, num_envs, args.seeds, args.steps),
-               "rollout_sps": rollout_sps(name, num_envs, args.seeds, args.steps)}
-        row["scan_over_python"] = row["scan_sps"] / row["python_sps"]
-        row["rollout_over_python"] = row["rollout_sps"] / row["python_sps"]
-        rows.append(row)
-        print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in row.items()}), flush=True)
+        by_mode = {}
+        for mode in modes:
+            env = HostEnv(name, host_vector=mode)
+            row = {"env": name, "mode": mode, "envs_per_seed": num_envs, "seeds": args.seeds, "instances": n,
+                   "steps": args.steps,
+                   "python_sps": python_loop_sps(gym_id(name), n, args.steps, mode=mode),
+                   "scan_sps": scan_sps(env, num_envs, args.seeds, args.steps),
+                   "rollout_sps": rollout_sps(name, num_envs, args.seeds, args.steps, mode)}
+            row["scan_over_python"] = row["scan_sps"] / row["python_sps"]
+            row["rollout_over_python"] = row["rollout_sps"] / row["python_sps"]
+            by_mode[mode] = row
+            rows.append(row)
+            print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in row.items()}), flush=True)
+        if "sync" in by_mode and "async" in by_mode:
+            ratio = {k: by_mode["async"][k] / by_mode["sync"][k] for k in ("python_sps", "scan_sps", "rollout_sps")}
+            by_mode["async"]["async_over_sync"] = ratio
+            print(json.dumps({"env": name, "instances": n, "async_over_sync": {k: round(v, 3) for k, v in ratio.items()}}),
+                  flush=True)
     meta = {"python": platform.python_version(), "jax": jax.__version__, "gymnasium": gymnasium.__version__,
             "mujoco": mujoco.__version__, "backend": jax.default_backend(), "devices": len(jax.devices()),
-            "cpu": platform.processor() or platform.machine()}
+            "cpu": platform.processor() or platform.machine(), "usable_cores": usable_cores()}
     print(json.dumps(meta))
     if args.out:
         with open(args.out, "w") as f:

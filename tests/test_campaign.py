@@ -1,0 +1,147 @@
+"""experiments.campaign: finished programs are never re-run, programs whose estimate does not fit are not
+started, a running one is cut only at the reserve and recorded as unfinished, and the results are packed
+into one tarball without checkpoints. The programs here are stand-ins (a tiny script that writes what
+experiments.compare writes), so the logic is tested in seconds."""
+from __future__ import annotations
+
+import json
+import sys
+import tarfile
+import textwrap
+
+import pytest
+
+from experiments import campaign as C
+
+FAKE = textwrap.dedent('''
+    import json, sys, time
+    from pathlib import Path
+    opts = dict(a.split("=", 1) for a in sys.argv[1:])
+    out = Path(opts["out"])
+    d = out / "compare_20270101-000000"
+    (d / "run" / "checkpoints" / "3").mkdir(parents=True)
+    (d / "run" / "checkpoints" / "3" / "state").write_text("big")
+    (d / "run" / "eval.csv").write_text("seed,env_steps,return\\n0,0,1.0\\n")
+    (d / "comparison.json").write_text(json.dumps({"programs": [{}], "runs": []}))
+    print("started", flush=True)
+    time.sleep(float(opts.get("sleep", 0)))
+    if int(opts.get("rc", 0)):
+        print("error: something broke", file=sys.stderr)
+        raise SystemExit(int(opts["rc"]))
+    (d / "comparison.json").write_text(json.dumps({"programs": [{}], "runs": [{"dir": "run"}]}))
+    (d / "results.md").write_text("# results\\n")
+''')
+
+
+@pytest.fixture
+def fake(tmp_path, monkeypatch):
+    script = tmp_path / "fake_program.py"
+    script.write_text(FAKE)
+    monkeypatch.setattr(C.Program, "argv", lambda self, out: [sys.executable, str(script), *self.args, f"out={out}"])
+    return tmp_path
+
+
+def _plan(tmp_path, entries, name="plan.yaml"):
+    import yaml
+
+    path = tmp_path / name
+    path.write_text(yaml.safe_dump({"results": str(tmp_path / "results" / "2027-01-01-tiny"), "programs": entries}))
+    return path
+
+
+def _status(results):
+    state = json.loads((results / "campaign.json").read_text())
+    return {n: (r["status"], len(r["attempts"])) for n, r in state["programs"].items()}
+
+
+def test_skip_finish_cut_and_pack(fake, capsys):
+    results = fake / "results" / "2027-01-01-tiny"
+    entries = [{"name": "a", "args": ["sleep=0.1"], "estimate_s": 1},
+               {"name": "big", "args": ["sleep=0.1"], "estimate_s": 1000},  # never fits: never started
+               {"name": "c", "args": ["sleep=0.1"], "estimate_s": 1},
+               {"name": "bad", "args": ["rc=1"], "estimate_s": 1}]
+    plan = _plan(fake, entries)
+    out = C.main([str(plan), "budget_s=60", "reserve_s=5", "report=false", f"pack={fake / 'OUT'}"])
+    assert _status(results) == {"a": ("finished", 1), "big": ("pending", 0), "c": ("finished", 1), "bad": ("failed", 1)}
+    assert not (results / "big").exists()
+    assert json.loads((results / "a" / "DONE.json").read_text())["dir"] == "a/compare_20270101-000000"
+    state = json.loads((results / "campaign.json").read_text())
+    assert "something broke" in state["programs"]["bad"]["attempts"][0]["error"]
+    assert "| a | compare | `sleep=0.1` | finished |" in (results / "campaign.md").read_text()
+    # one tarball of the results dir, checkpoints left out
+    assert out["tarball"] == str(fake / "OUT" / "2027-01-01-tiny.tgz")
+    with tarfile.open(out["tarball"]) as tar:
+        names = tar.getnames()
+    assert "2027-01-01-tiny/a/compare_20270101-000000/run/eval.csv" in names
+    assert "2027-01-01-tiny/campaign.json" in names and "2027-01-01-tiny/c/DONE.json" in names
+    assert not [n for n in names if "checkpoints" in n]
+    assert "2/4 finished" in capsys.readouterr().out
+
+    # second call: the finished programs are not run again, the failed one is retried, big still does not fit
+    a_log = (results / "a" / "log.txt").stat().st_mtime_ns
+    C.main([str(plan), "budget_s=60", "reserve_s=5", "report=false", f"pack={fake / 'OUT'}"])
+    assert _status(results) == {"a": ("finished", 1), "big": ("pending", 0), "c": ("finished", 1), "bad": ("failed", 2)}
+    assert (results / "a" / "log.txt").stat().st_mtime_ns == a_log
+    assert (results / "_unfinished" / "bad_1" / "log.txt").is_file()  # the earlier attempt, moved aside
+    assert len(json.loads((results / "campaign.json").read_text())["sessions"]) == 2
+
+
+def test_a_program_that_overruns_is_cut_at_the_reserve_and_rerun_from_scratch(fake):
+    results = fake / "results" / "2027-01-01-tiny"
+    plan = _plan(fake, [{"name": "slow", "args": ["sleep=60"], "estimate_s": 1}])
+    C.main([str(plan), "budget_s=4", "reserve_s=1.5", "report=false", f"pack={fake / 'OUT'}"])
+    state = json.loads((results / "campaign.json").read_text())
+    (attempt,) = state["programs"]["slow"]["attempts"]
+    assert attempt["status"] == "cut" and 2.0 <= attempt["wall_s"] < 3.5  # cut at budget − reserve
+    assert not (results / "slow" / "DONE.json").exists()
+    assert (results / "slow" / "log.txt").read_text().startswith("started")  # the partial output is kept
+    # the next estimate is ≥ 1.25 × the time it ran: with 2.5 s left it is not started again
+    assert C.estimate(C.Program("slow", "compare", [], 1.0), state["programs"]["slow"]) >= 1.25 * 2.0
+    C.main([str(plan), "budget_s=4", "reserve_s=1.5", "report=false", f"pack={fake / 'OUT'}"])
+    assert _status(results)["slow"] == ("cut", 1)
+    # once it is quick (a changed plan, the same name), it runs from scratch; the cut attempt is moved aside
+    plan = _plan(fake, [{"name": "slow", "args": ["sleep=0"], "estimate_s": 1}])
+    C.main([str(plan), "budget_s=30", "reserve_s=1.5", "report=false", f"pack={fake / 'OUT'}"])
+    assert _status(results)["slow"] == ("finished", 2)
+    assert (results / "_unfinished" / "slow_1" / "log.txt").is_file()
+
+
+def test_dry_run_starts_nothing(fake, capsys):
+    results = fake / "results" / "2027-01-01-tiny"
+    plan = _plan(fake, [{"name": f"p{i}", "args": [], "estimate_s": 100} for i in range(4)])
+    out = C.main([str(plan), "budget_s=340", "reserve_s=30", "dry_run=true"])
+    assert out["state"]["sessions"][0]["ran"] == ["p0", "p1", "p2"] and out["state"]["sessions"][0]["skipped"] == ["p3"]
+    assert not any(results.glob("p*")) and not (results / "campaign.json").exists()
+
+
+@pytest.mark.parametrize("entries,message", [
+    ([{"name": "x", "args": ["env=hopper"]}], "estimate_s=None must be a positive number"),
+    ([{"name": "x", "module": "run", "estimate_s": 1}], "module='run' is not valid; choose one of: compare, sweep"),
+    ([{"name": "x", "estimate_s": 1}, {"name": "x", "estimate_s": 1}], "name='x' is used twice"),
+    ([{"name": "x", "args": ["out=/tmp"], "estimate_s": 1}], "args must not set out="),
+])
+def test_bad_plans_are_one_line_exit_2(tmp_path, capsys, entries, message):
+    with pytest.raises(SystemExit) as e:
+        C.main([str(_plan(tmp_path, entries)), "dry_run=true"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and message in err[0]
+
+
+def test_the_paper_plan_resolves():
+    """experiments/plans/paper-1M.yaml: 6 MJX tasks × 4 algorithms × 5 seeds × 1M, each a valid compare program."""
+    from pathlib import Path
+
+    from experiments.compare import plan as compare_plan
+
+    programs, results = C.load_plan(Path(C.__file__).parent / "plans" / "paper-1M.yaml")
+    assert results.startswith("docs/results/") and len(programs) == 24
+    pairs = set()
+    for p in programs:
+        q = compare_plan(p.args)
+        (prog,) = q.programs
+        assert (prog.cfg.total_steps, prog.run_opts["seeds"], prog.cfg.stagger_starts) == (1_000_000, 5, True)
+        assert prog.cfg.batch_size == (1024 if prog.algo == "geppo" else 2048)  # Table II
+        pairs.add((prog.env, prog.algo))
+    assert {e for e, _ in pairs} == {"humanoid", "humanoidstandup", "ant", "halfcheetah", "hopper", "walker2d"}
+    assert len(pairs) == 24
