@@ -18,8 +18,9 @@ invocation:
 Rules, so that one call of at most ``budget_s`` seconds (e.g. a 10-minute device command) can follow another:
 - a program with a finished result (RESULTS/<name>/DONE.json, written when it exited 0 with its complete
   output) is never run again;
-- programs run one at a time in plan order; one whose estimate does not fit the time left (minus
-  ``reserve_s`` for packing) is not started, and later, shorter ones may still be;
+- programs run in plan order, ``parallel`` at a time (default 1; on one GPU several small programs share the
+  card well, then give each the estimate it has when run that many at a time); one whose estimate does not
+  fit the time left (minus ``reserve_s`` for packing) is not started, and later, shorter ones may still be;
 - a running program is cut (SIGTERM to its process group, SIGKILL 10 s later) only when it reaches the
   reserve, as a last resort; it is recorded as unfinished, its partial directory kept for its curves and
   moved aside (RESULTS/_unfinished/<name>_<n>/) when the program is next started, from scratch; the next
@@ -51,7 +52,7 @@ STATE = "campaign.json"
 RESERVE_S = 30.0  # kept free for packing at the end
 CUT_GRACE_S = 10.0  # SIGTERM → SIGKILL
 USAGE = ("usage: python -m experiments.campaign PLAN.yaml [budget_s=540] [results=DIR] [pack=DIR] [reserve_s=30] "
-         "[dry_run=false] [report=true]")
+         "[parallel=1] [dry_run=false] [report=true]")
 
 
 @dataclasses.dataclass
@@ -170,38 +171,50 @@ def estimate(program: Program, record: dict) -> float:
 
 # --- one program -----------------------------------------------------------------------------------
 
-def run_program(program: Program, results: Path, deadline: float, log=print) -> dict:
-    """Run ``program`` with its results in RESULTS/<name>/ until it ends or ``deadline`` (time.monotonic)
-    passes; returns the attempt record (status finished | failed | cut)."""
+@dataclasses.dataclass
+class Running:
+    program: Program
+    proc: subprocess.Popen
+    argv: list[str]
+    out: Path
+    moved: str | None
+    t0: float
+    logf: object
+
+
+def start_program(program: Program, results: Path) -> Running:
+    """Start ``program`` with its results in RESULTS/<name>/ (an earlier partial attempt moved aside)."""
     moved = _move_aside(results, program.name)
     out = results / program.name
     out.mkdir(parents=True)
     argv = program.argv(out)
-    t0 = time.monotonic()
-    with open(out / "log.txt", "w") as logf:
-        proc = subprocess.Popen(argv, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
-                                start_new_session=True)  # its own process group: a cut ends its children too
-        try:
-            rc = proc.wait(timeout=max(0.0, deadline - time.monotonic()))
-            cut = False
-        except subprocess.TimeoutExpired:
-            cut = True
-            _end_group(proc)
-            rc = proc.returncode
-    wall = time.monotonic() - t0
-    attempt = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "wall_s": round(wall, 1), "rc": rc,
-               "command": argv[1:], "moved_aside": moved}
-    output = None if cut else complete_output(program.module, out)
+    logf = open(out / "log.txt", "w")
+    proc = subprocess.Popen(argv, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                            start_new_session=True)  # its own process group: a cut ends its children too
+    return Running(program, proc, argv, out, moved, time.monotonic(), logf)
+
+
+def finish_program(r: Running, cut: bool, log=print) -> dict:
+    """The attempt record of a program that ended (or, ``cut``, is to be ended now): finished | failed | cut."""
+    if cut:
+        _end_group(r.proc)
+    rc = r.proc.wait()
+    r.logf.close()
+    wall = time.monotonic() - r.t0
+    program = r.program
+    attempt = {"started": time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(time.time() - wall)),
+               "wall_s": round(wall, 1), "rc": rc, "command": r.argv[1:], "moved_aside": r.moved}
+    output = None if cut else complete_output(program.module, r.out)
     if cut:
         attempt["status"] = "cut"
     elif rc == 0 and output:
         attempt["status"] = "finished"
         attempt["dir"] = f"{program.name}/{output}"
-        (out / DONE).write_text(json.dumps({"name": program.name, "wall_s": attempt["wall_s"], "dir": attempt["dir"],
-                                            "command": argv[1:]}, indent=2) + "\n")
+        (r.out / DONE).write_text(json.dumps({"name": program.name, "wall_s": attempt["wall_s"],
+                                              "dir": attempt["dir"], "command": r.argv[1:]}, indent=2) + "\n")
     else:
         attempt["status"] = "failed"
-        attempt["error"] = _tail(out / "log.txt")
+        attempt["error"] = _tail(r.out / "log.txt")
     log(f"[campaign] {program.name}: {attempt['status']} after {wall:.0f} s" + (f" (rc {rc})" if rc else ""))
     return attempt
 
@@ -229,43 +242,65 @@ def _tail(path: Path, lines: int = 3) -> str:
 # --- the campaign ----------------------------------------------------------------------------------
 
 def campaign(programs: list[Program], results: Path, budget_s: float, reserve_s: float = RESERVE_S,
-             dry_run: bool = False, log=print, clock=time.monotonic) -> dict:
-    """Run the unfinished programs that fit into ``budget_s`` (from now, ``reserve_s`` kept for packing);
-    returns the state written to RESULTS/campaign.json."""
-    start = clock()
+             dry_run: bool = False, parallel: int = 1, log=print, poll_s: float = 0.2) -> dict:
+    """Run the unfinished programs that fit into ``budget_s`` (from now, ``reserve_s`` kept for packing), at
+    most ``parallel`` at a time, in plan order; returns the state written to RESULTS/campaign.json."""
+    start = time.monotonic()
     deadline = start + budget_s - reserve_s
     results.mkdir(parents=True, exist_ok=True)
     state = _load_state(results)
     records = state.setdefault("programs", {})
-    session = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "budget_s": budget_s, "ran": [], "skipped": []}
+    session = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "budget_s": budget_s, "parallel": parallel,
+               "ran": [], "skipped": []}
+    queue = []
     for p in programs:
         rec = records.setdefault(p.name, {"attempts": []})
         rec.update(module=p.module, args=p.args, estimate_s=p.estimate_s)
         done = finished(results, p.name)
         if done is not None:
             rec.update(status="finished", dir=done.get("dir"), wall_s=done.get("wall_s"))
-            continue
-        need = estimate(p, rec)
-        left = deadline - clock()
-        if need > left:
-            log(f"[campaign] {p.name}: not started (estimate {need:.0f} s, {max(left, 0):.0f} s left)")
+        else:
             rec["status"] = rec.get("status") if rec.get("status") in ("cut", "failed") else "pending"
-            session["skipped"].append(p.name)
-            continue
-        if dry_run:
-            log(f"[campaign] {p.name}: would start (estimate {need:.0f} s, {left:.0f} s left)")
-            session["ran"].append(p.name)
-            deadline -= need  # as if it had taken its estimate
-            continue
-        log(f"[campaign] {p.name}: starting (estimate {need:.0f} s, {left:.0f} s left)")
-        attempt = run_program(p, results, deadline, log)
+            queue.append(p)
+    running: list[Running] = []
+    planned_end = [start] * parallel  # dry run: when each slot would be free again
+
+    def record(attempt, name):
+        rec = records[name]
         rec["attempts"].append(attempt)
         rec["status"] = attempt["status"]
         if attempt["status"] == "finished":
             rec.update(dir=attempt["dir"], wall_s=attempt["wall_s"])
-        session["ran"].append(p.name)
         _save_state(results, state)
-    state.setdefault("sessions", []).append({**session, "wall_s": round(clock() - start, 1)})
+
+    while queue or running:
+        now = time.monotonic()
+        for p in list(queue):  # start what fits while a slot is free; what does not fit now never will
+            slot_free = (min(planned_end) if dry_run else now) if (dry_run or len(running) < parallel) else None
+            if slot_free is None:
+                break
+            need, left = estimate(p, records[p.name]), deadline - slot_free
+            queue.remove(p)
+            if need > left:
+                log(f"[campaign] {p.name}: not started (estimate {need:.0f} s, {max(left, 0):.0f} s left)")
+                session["skipped"].append(p.name)
+                continue
+            session["ran"].append(p.name)
+            if dry_run:
+                log(f"[campaign] {p.name}: would start (estimate {need:.0f} s, {left:.0f} s left)")
+                planned_end[planned_end.index(slot_free)] = slot_free + need
+                continue
+            log(f"[campaign] {p.name}: starting (estimate {need:.0f} s, {left:.0f} s left)")
+            running.append(start_program(p, results))
+        if not running:
+            continue
+        time.sleep(poll_s)
+        past = time.monotonic() >= deadline  # the reserve is reached: cut what still runs (last resort)
+        for r in list(running):
+            if past or r.proc.poll() is not None:
+                running.remove(r)
+                record(finish_program(r, cut=past and r.proc.poll() is None, log=log), r.program.name)
+    state.setdefault("sessions", []).append({**session, "wall_s": round(time.monotonic() - start, 1)})
     if not dry_run:
         _save_state(results, state)
         (results / "campaign.md").write_text(campaign_markdown(programs, state))
@@ -331,7 +366,8 @@ def pack(results: Path, dest: Path) -> Path:
 def _parse(argv: list[str]) -> tuple[str, dict]:
     if not argv or "=" in argv[0]:
         fail("give the plan file first. " + USAGE)
-    opts = {"budget_s": 540.0, "results": None, "pack": None, "reserve_s": RESERVE_S, "dry_run": False, "report": True}
+    opts = {"budget_s": 540.0, "results": None, "pack": None, "reserve_s": RESERVE_S, "dry_run": False, "report": True,
+            "parallel": 1}
     for a in argv[1:]:
         key, sep, value = a.partition("=")
         if not sep or key not in opts:
@@ -343,6 +379,10 @@ def _parse(argv: list[str]) -> tuple[str, dict]:
                 fail(f"{key}={value!r} must be a number of seconds")
             if opts[key] < 0 or (key == "budget_s" and opts[key] == 0):
                 fail(f"{key}={value!r} must be positive")
+        elif key == "parallel":
+            if not value.isdigit() or int(value) < 1:
+                fail(f"parallel={value!r} must be a positive integer")
+            opts[key] = int(value)
         elif key in ("dry_run", "report"):
             if value.lower() not in ("true", "false"):
                 fail(f"{key}={value!r} must be true or false")
@@ -366,7 +406,7 @@ def main(argv: list[str] | None = None) -> dict:
     results = Path(results)
     # the budget counts from the start of this command: what parsing took is already spent
     budget = opts["budget_s"] - (time.monotonic() - t0)
-    state = campaign(programs, results, budget, opts["reserve_s"], opts["dry_run"])
+    state = campaign(programs, results, budget, opts["reserve_s"], opts["dry_run"], opts["parallel"])
     out = {"results": str(results), "state": state}
     if opts["dry_run"]:
         return out

@@ -114,6 +114,18 @@ def test_dry_run_starts_nothing(fake, capsys):
     assert not any(results.glob("p*")) and not (results / "campaign.json").exists()
 
 
+def test_parallel_programs_share_the_budget(fake):
+    results = fake / "results" / "2027-01-01-tiny"
+    plan = _plan(fake, [{"name": f"p{i}", "args": ["sleep=1.5"], "estimate_s": 2} for i in range(3)])
+    out = C.main([str(plan), "budget_s=30", "reserve_s=1", "parallel=3", "report=false", f"pack={fake / 'OUT'}"])
+    assert _status(results) == {f"p{i}": ("finished", 1) for i in range(3)}
+    assert out["state"]["sessions"][0]["wall_s"] < 4.0  # side by side, not 3 × 1.5 s one after another
+    # dry runs plan the slots: 4 programs of 100 s in 310 s fit two at a time, not one at a time
+    plan = _plan(fake, [{"name": f"q{i}", "args": [], "estimate_s": 100} for i in range(4)], "plan2.yaml")
+    two = C.main([str(plan), "budget_s=340", "dry_run=true", "parallel=2"])["state"]["sessions"][-1]
+    assert two["ran"] == ["q0", "q1", "q2", "q3"] and two["skipped"] == []
+
+
 @pytest.mark.parametrize("entries,message", [
     ([{"name": "x", "args": ["env=hopper"]}], "estimate_s=None must be a positive number"),
     ([{"name": "x", "module": "run", "estimate_s": 1}], "module='run' is not valid; choose one of: compare, sweep"),
