@@ -11,13 +11,13 @@ Design:
   called once with the whole batch (leading batch axes, then E), never once per seed. Under a seed
   sharding XLA runs it once, on the full logical value.
 - The instances live on the host, in one set per (task, role, total batch size, vector mode), created
-  lazily at the first reset: ``host_vector='async'`` spreads them over a pool of worker processes (one per
-  CPU core, each stepping a contiguous slice of the instances in its own gymnasium ``SyncVectorEnv``), so
-  a step takes the time of one slice; ``'sync'`` steps them all in one ``SyncVectorEnv`` in this process;
+  lazily at the first reset: ``host_vector='async'`` spreads them over one slice per CPU core, each a
+  gymnasium ``SyncVectorEnv`` (the first stepped in this process, the others in worker processes), so a
+  step takes the time of one slice; ``'sync'`` steps them all in one ``SyncVectorEnv`` in this process;
   ``'auto'`` (default) is async when the process may use more than one core. Both give the same
   trajectories for the same seeds (every instance is seeded the same way, and each step waits for all
-  workers). role 'train' (``with_pool=True``) and role 'eval'
-  (``with_pool=False``), so evaluation runs on separate instances. The init program (which resets)
+  workers). There are two roles, 'train' (``with_pool=True``) and 'eval' (``with_pool=False``), so
+  evaluation runs on separate instances. The init program (which resets)
   and the chunk program (which steps) find the same instances through this registry.
 - Call order is forced by data dependence: ``HostPhysics.tick`` counts each instance's host steps;
   every step consumes the ticks of the previous call and returns new ones, so XLA can neither reorder
@@ -182,9 +182,11 @@ def _pool_worker(conn, make, n: int) -> None:
 
 
 class _PoolVector:
-    """``n`` instances spread over ``workers`` processes (contiguous slices, one ``SyncVectorEnv`` each):
-    every call sends each worker its slice, then waits for all, so results come back in instance order and
-    equal ``_SyncVector``'s. Workers start from a fork server (never a fork of this multi-threaded process)."""
+    """``n`` instances in ``workers`` contiguous slices, each in its own ``SyncVectorEnv``: the first slice in
+    this process, the others in worker processes. Every call hands each worker its slice, steps the local
+    slice meanwhile (this process would otherwise sit waiting), then waits for all, so results come back in
+    instance order and equal ``_SyncVector``'s. Workers start from a fork server (never a fork of this
+    multi-threaded process)."""
 
     def __init__(self, make, n: int, workers: int):
         ctx = multiprocessing.get_context("forkserver")
@@ -192,7 +194,7 @@ class _PoolVector:
         workers = max(1, min(workers, n))
         self.bounds = [n * w // workers for w in range(workers + 1)]
         self.conns, self.procs = [], []
-        for w in range(workers):
+        for w in range(1, workers):
             parent, child = ctx.Pipe()
             proc = ctx.Process(target=_pool_worker, args=(child, make, self.bounds[w + 1] - self.bounds[w]),
                                daemon=True, name=f"gedisc-host-env-{w}")
@@ -200,6 +202,7 @@ class _PoolVector:
             child.close()
             self.conns.append(parent)
             self.procs.append(proc)
+        self.local = _SyncVector(make, self.bounds[1])  # slice 0, built while the workers build theirs
         self._gather()  # every worker has built its instances (or the first error is raised)
 
     def _gather(self) -> list:
@@ -215,9 +218,10 @@ class _PoolVector:
         return [value for _, value in replies]
 
     def _call(self, cmd: str, per_instance) -> list:
-        for w, conn in enumerate(self.conns):
+        for w, conn in enumerate(self.conns, 1):
             conn.send((cmd, per_instance[self.bounds[w]:self.bounds[w + 1]]))
-        return self._gather()
+        local = getattr(self.local, cmd)(per_instance[:self.bounds[1]])
+        return [local] + self._gather()
 
     def reset(self, seeds: list[int]) -> np.ndarray:
         return np.concatenate(self._call("reset", list(seeds)))
@@ -238,6 +242,7 @@ class _PoolVector:
                 pass
         for proc in self.procs:
             proc.join(timeout=5)
+        self.local.close()
 
 
 def seeds_from_keys(key_data: np.ndarray) -> list[int]:

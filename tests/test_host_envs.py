@@ -125,8 +125,9 @@ def test_async_equals_sync_with_staggered_starts():
     """gym/CartPole-v1 pushed left, right, …: no termination in 30 steps, so every episode ends at the
     12-step limit. Staggered starts set each instance's TimeLimit on the host: env i truncates at steps
     12 − ⌊i·12/4⌋, then every 12; the worker pool gives the very same arrays as the in-process vector env
-    (and two workers really step disjoint slices of the 8 instances)."""
+    (and the two slices of the 8 instances really are stepped in two processes)."""
     from gedisc_jax.envs import stagger_starts
+    from gedisc_jax.host_envs import usable_cores
     from test_stagger import _balanced_actions, _trunc_steps, expected_truncations
 
     limit, steps, envs = 12, 30, 4
@@ -145,7 +146,9 @@ def test_async_equals_sync_with_staggered_starts():
         host = env.host_set("train", SEEDS * envs)
         assert host.mode == mode and host.steps == steps
     pool = HostEnv("gym/CartPole-v1", limit, "async").host_set("train", SEEDS * envs).vec
-    assert len(pool.procs) == 2 and pool.bounds == [0, 4, 8] and all(p.is_alive() for p in pool.procs)
+    w = min(usable_cores(), SEEDS * envs)  # one slice per core: slice 0 here, the others in workers
+    assert len(pool.procs) == w - 1 and pool.bounds == [SEEDS * envs * i // w for i in range(w + 1)]
+    assert all(p.is_alive() for p in pool.procs)
     jax.tree_util.tree_map(np.testing.assert_array_equal, out["sync"], out["async"])
     state, res = out["async"]
     assert not res.termination.any()
