@@ -60,17 +60,18 @@ def test_cut_schedule_matches_numpy_loop_and_the_full_runs_first_iterations():
 
 
 def test_a_cut_run_trains_exactly_like_the_start_of_the_full_run():
-    """A run of 2048 steps with lr_horizon_steps=8192 logs the lr, and reaches the evaluations, of the first
-    8 iterations of the 8192-step run (same seeds, same programs otherwise)."""
+    """A run of 2048 steps with lr_horizon_steps=4096 logs the lr, and reaches the evaluations, of the first
+    8 iterations of the 4096-step run (same seed). One block per chunk in both, so the two runs' programs
+    are the same and the second compiles from the cache."""
     from gedisc_jax.runner import run
 
-    cfg_full, hp = preset("ppo", **{**CARTPOLE_TINY, "total_steps": 8192, "eval_every": 1024})
-    cfg_cut = dataclasses.replace(cfg_full, total_steps=2048, lr_horizon_steps=8192)
-    full = run(cfg_full, hp, seeds=1, chunks=1)
-    cut = run(cfg_cut, hp, seeds=1, chunks=1)
+    cfg_full, hp = preset("ppo", **{**CARTPOLE_TINY, "total_steps": 4096, "eval_every": 1024})
+    cfg_cut = dataclasses.replace(cfg_full, total_steps=2048, lr_horizon_steps=4096)
+    full = run(cfg_full, hp, seeds=1, chunks=4)
+    cut = run(cfg_cut, hp, seeds=1, chunks=2)
     k = cfg_cut.num_iterations
-    assert (k, cfg_full.num_iterations) == (8, 32)
-    np.testing.assert_allclose(cut.metrics["lr"][0], numpy_lr(3e-4, 1e-4, 8, 32), rtol=1e-6)
+    assert (k, cfg_full.num_iterations, cfg_cut.lr_iterations) == (8, 16, 16)
+    np.testing.assert_allclose(cut.metrics["lr"][0], numpy_lr(3e-4, 1e-4, 8, 16), rtol=1e-6)
     np.testing.assert_array_equal(cut.metrics["lr"][0], full.metrics["lr"][0, :k])
     np.testing.assert_array_equal(cut.metrics["policy_loss"][0], full.metrics["policy_loss"][0, :k])
     np.testing.assert_array_equal(cut.eval_returns[0], full.eval_returns[0, :3])
