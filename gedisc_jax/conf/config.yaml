@@ -28,7 +28,7 @@ eval_episodes: 5
 eval_policy: mode       # mode (deterministic: mean / most likely action) | sample (drawn from the policy; Atari)
 episode_length: null   # null: the env's own limit (MuJoCo 1000, CartPole 500)
 stagger_starts: true    # env i starts its first episode at step floor(i·L/E) (cut short, left out of the training-episode stats), so the E envs do not hit the time limit together; false: all start at 0
-host_vector: auto       # host envs (gym/<id>): async (a worker process per CPU core) | sync (one SyncVectorEnv in this process) | auto (async if > 1 core)
+host_vector: auto       # host envs (gym/<id>): async (one slice per CPU core: slice 0 in this process, the rest in worker processes) | sync (one SyncVectorEnv in this process) | auto (async if > 1 core)
 truncation: bootstrap   # bootstrap | terminal (the authors' code treats time limits as terminal)
 alpha_rule: code        # code (×2/÷2, clip [2^-10, 64]) | paper (eq. 7)
 hidden: [64, 64]
