@@ -28,6 +28,7 @@ OPTIMIZERS = ("joint", "split")
 LR_RULES = ("anneal", "tv")
 SAMPLE_WEIGHTS = ("uniform", "age")
 NETWORKS = ("auto", "mlp", "nature_cnn", "minatar_cnn")  # see networks.choose_network
+HOST_VECTORS = ("auto", "sync", "async")  # host_envs.HOST_VECTOR_MODES
 
 
 class ConfigError(ValueError):
@@ -75,11 +76,14 @@ class TrainConfig:
     minibatches: int = 32  # gradient steps per epoch
     minibatch_buckets: int = 4  # static minibatch widths M, M/2, …: the epochs run at the smallest ≥ n_act (1: always M)
     total_steps: int = 1_000_000
+    lr_horizon_steps: int | None = None  # the lr schedule anneals over a run of this many steps (None: total_steps)
     eval_every: int = 4096
     eval_episodes: int = 5
     eval_batch: int = 128  # evaluation points (per run) evaluated side by side in one call
     eval_policy: str = "mode"  # 'mode': deterministic (the paper's MuJoCo protocol); 'sample': stochastic (Atari)
     episode_length: int | None = None  # None: the env's own limit (MuJoCo 1000, CartPole 500, ...)
+    stagger_starts: bool = True  # env i's first episode starts at step ⌊i·L/E⌋ (its shortened return is not logged)
+    host_vector: str = "auto"  # host envs (gym/<id>): 'async' worker processes on every core, 'sync' one core, auto
     truncation: str = "bootstrap"  # 'bootstrap': V(true final obs) at a time limit; 'terminal': the authors' code
     alpha_rule: str = "code"  # 'code': ×2/÷2 at 1.5·J_targ, clip [2^-10, 64]; 'paper': eq. (7)
     center: str = "behaviour"  # inner-clip centre ρ_k = π_k/μ ('behaviour') or 1 ('one', PPO)
@@ -115,6 +119,14 @@ class TrainConfig:
     @property
     def num_iterations(self) -> int:  # K
         return self.num_evals * self.iters_per_eval
+
+    @property
+    def lr_iterations(self) -> int:
+        """K_h, the iterations the lr schedule anneals over: those of a run of ``lr_horizon_steps`` env steps
+        with this config (``num_iterations`` when None), so that a run cut short follows the full run's lr."""
+        if self.lr_horizon_steps is None:
+            return self.num_iterations
+        return (self.lr_horizon_steps // self.eval_every) * self.iters_per_eval
 
     @property
     def env_steps(self) -> int:
@@ -165,6 +177,11 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
         raise ConfigError(f"eval_every={cfg.eval_every} must be a multiple of batch_size={cfg.batch_size}")
     if cfg.total_steps < cfg.eval_every:
         raise ConfigError(f"total_steps={cfg.total_steps} must be at least eval_every={cfg.eval_every}")
+    if cfg.lr_horizon_steps is not None:
+        _positive_int("lr_horizon_steps", cfg.lr_horizon_steps)
+        if cfg.lr_horizon_steps < cfg.eval_every:  # a horizon stands for a run's total_steps: one eval period at least
+            raise ConfigError(f"lr_horizon_steps={cfg.lr_horizon_steps} must be null (= total_steps) or at least "
+                              f"eval_every={cfg.eval_every} (it is the total_steps of the run whose lr schedule to follow)")
     _choice("eval_policy", cfg.eval_policy, EVAL_POLICIES)
     _choice("truncation", cfg.truncation, TRUNCATION_MODES)
     _choice("alpha_rule", cfg.alpha_rule, ALPHA_RULES)
@@ -189,7 +206,8 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
             raise ConfigError(f"network={cfg.network!r} shares its trunk between policy and value, so "
                               f"optimizer='split' (separate actor/critic Adam) is not defined; use optimizer=joint")
     _number("policy_head_gain", cfg.policy_head_gain, 0.0, math.inf, low_open=True, high_open=True)
-    for flag in ("obs_norm", "reward_scale"):
+    _choice("host_vector", cfg.host_vector, HOST_VECTORS)
+    for flag in ("obs_norm", "reward_scale", "stagger_starts"):
         if not isinstance(getattr(cfg, flag), bool):
             raise ConfigError(f"{flag}={getattr(cfg, flag)!r} must be true or false")
     _number("adam_eps", cfg.adam_eps, 0.0, math.inf, low_open=True, high_open=True)

@@ -17,7 +17,7 @@ from .advantage import vtrace_gae
 from .batch_filter import BATCH_FILTERS, FILTER_INPUT
 from .buffer import ReplayBuffer, add_batch, init_buffer, time_ordered
 from .config import Hyperparams, TrainConfig
-from .envs import BraxEnv, EnvState, make_env
+from .envs import BraxEnv, EnvState, make_env, stagger_starts
 from .evaluation import evaluate
 from .networks import Networks, choose_network, make_networks
 from .normalization import Normalizer, normalize_obs, scale_reward
@@ -72,7 +72,7 @@ class Trainer:
         runner does); the update then picks one minibatch width for all runs (``update.run_epochs``)."""
         self.cfg = cfg
         self.run_axis = run_axis
-        self.env = env or make_env(cfg.env, cfg.episode_length)
+        self.env = env or make_env(cfg.env, cfg.episode_length, cfg.host_vector)
         self.networks: Networks = make_networks(self.env.action_size, cfg.hidden, self.env.discrete,
                                                 len(self.env.obs_shape), choose_network(self.env.obs_shape, cfg.network),
                                                 cfg.policy_head_gain)
@@ -85,6 +85,8 @@ class Trainer:
         k_net, k_env, k_warm, key = jax.random.split(key, 4)
         params = self.networks.init(k_net, self.env.obs_shape)
         env_state = self.env.reset(k_env, cfg.num_envs)
+        if cfg.stagger_starts:  # env i's first episode begins at step ⌊i·L/E⌋ (envs.stagger_starts)
+            env_state = stagger_starts(self.env, env_state)
         normalizer = Normalizer.create(self.env.obs_shape, cfg.num_envs, cfg.obs_norm, cfg.reward_scale)
         env_state, normalizer, warm_batch, _ = collect_rollout(
             self.env, self.networks, params, env_state, normalizer, k_warm, cfg.num_steps, hp.gamma,
@@ -158,7 +160,7 @@ class Trainer:
         if cfg.lr_rule == "tv":
             lr = state.actor_lr
         else:
-            lr = learning_rate(hp, k.astype(jnp.float32), cfg.num_iterations)
+            lr = learning_rate(hp, k.astype(jnp.float32), cfg.lr_iterations)  # K_h: lr_horizon_steps
         critic_lr = hp.lr_critic if cfg.optimizer == "split" else lr
         lr, critic_lr = lr * hp.lr_scale, critic_lr * hp.lr_scale
         params, opt_state, step_metrics = run_epochs(

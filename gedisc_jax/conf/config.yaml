@@ -25,11 +25,14 @@ epochs: 10
 minibatches: 32
 minibatch_buckets: 4 # static minibatch widths M, M/2, M/4, M/8 batches: each iteration's epochs run at the smallest that holds its n_act reused batches (same draws, same loss; 1 = always the full width)
 total_steps: 1000000
+lr_horizon_steps: null  # null: the lr anneals over total_steps; N: over a run of N steps (a cut run keeps the full run's schedule)
 eval_every: 4096
 eval_episodes: 5
 eval_batch: 128     # evaluation points per run evaluated side by side in one call (every few chunks and at the end)
 eval_policy: mode       # mode (deterministic: mean / most likely action) | sample (drawn from the policy; Atari)
 episode_length: null   # null: the env's own limit (MuJoCo 1000, CartPole 500)
+stagger_starts: true    # env i starts its first episode at step floor(i·L/E) (cut short, left out of the training-episode stats), so the E envs do not hit the time limit together; false: all start at 0
+host_vector: auto       # host envs (gym/<id>): async (one slice per CPU core: slice 0 in this process, the rest in worker processes) | sync (one SyncVectorEnv in this process) | auto (async if > 1 core)
 truncation: bootstrap   # bootstrap | terminal (the authors' code treats time limits as terminal)
 alpha_rule: code        # code (×2/÷2, clip [2^-10, 64]) | paper (eq. 7)
 hidden: [64, 64]
