@@ -18,7 +18,7 @@ from .batch_filter import BATCH_FILTERS, FILTER_INPUT
 from .buffer import ReplayBuffer, add_batch, init_buffer, time_ordered
 from .config import Hyperparams, TrainConfig
 from .envs import BraxEnv, EnvState, make_env, stagger_starts
-from .evaluation import evaluate
+from .evaluation import evaluate, evaluate_points
 from .networks import Networks, choose_network, make_networks
 from .normalization import Normalizer, normalize_obs, scale_reward
 from .rollout import EpisodeLog, collect_rollout
@@ -214,7 +214,10 @@ class Trainer:
     def evaluate_points(self, points: EvalPoint) -> jax.Array:
         """Evaluations of a stack of points [P, ...] run side by side: P·episodes envs in one
         ``while_loop`` instead of P loops one after another (each up to 1000 sequential steps)."""
-        return jax.vmap(self.evaluate_point)(points)
+        if getattr(self.env, "host_stepped", False):  # host instances are keyed by the vmapped shapes
+            return jax.vmap(self.evaluate_point)(points)
+        return evaluate_points(self.env, self.networks, points.params, points.obs_rms, points.key,
+                               self.cfg.eval_episodes, self.cfg.eval_policy)
 
     def block(self, state: TrainState, hp: Hyperparams):
         """``eval_every`` env steps of training; returns the point to evaluate at its end."""

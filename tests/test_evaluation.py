@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from gedisc_jax.envs import make_env
-from gedisc_jax.evaluation import evaluate
+from gedisc_jax.evaluation import evaluate, evaluate_points
 from gedisc_jax.networks import make_networks
 from gedisc_jax.normalization import RunningMeanStd, normalize_obs
 
@@ -59,3 +59,31 @@ def test_sample_and_mode_differ():
     mode = _loop_returns(env, networks, params, rms, key, "mode")
     sample = _loop_returns(env, networks, params, rms, key, "sample")
     assert not np.array_equal(mode, sample)
+
+
+@pytest.mark.parametrize("env_name,policy", [("cartpole", "sample"), ("inverted_pendulum", "mode")])
+def test_evaluate_points_is_one_batch_with_the_per_point_results(env_name, policy):
+    """P points as one batch of P·episodes envs: each point's returns equal ``evaluate`` of that point
+    alone (its own params, statistics and key), computed here point by point with the Python loop."""
+    env = make_env(env_name)
+    discrete = env.discrete
+    networks = make_networks(env.action_size, (16,), discrete=discrete)
+    P = 3
+    params = jax.vmap(lambda k: networks.init(k, env.obs_shape))(jax.random.split(jax.random.PRNGKey(5), P))
+    rng = np.random.default_rng(7)
+    rms = RunningMeanStd.create(env.obs_shape)
+    rms = jax.tree_util.tree_map(lambda x: np.stack([np.asarray(x)] * P), rms)
+    rms = rms.replace(mean=rng.normal(0, 0.1, rms.mean.shape).astype(np.float32))  # different statistics per point
+    keys = jax.random.split(jax.random.PRNGKey(13), P)
+    got = np.asarray(jax.jit(evaluate_points, static_argnums=(0, 1, 5, 6))(env, networks, params, rms, keys,
+                                                                           EPISODES, policy))
+    assert got.shape == (P,)
+    for p in range(P):
+        one = lambda tree: jax.tree_util.tree_map(lambda x: x[p], tree)
+        if discrete:
+            expected = _loop_returns(env, networks, one(params), one(rms), keys[p], policy).mean()
+        else:  # continuous: the compiled single-point evaluation is the reference
+            expected = float(jax.jit(evaluate, static_argnums=(0, 1, 5, 6))(env, networks, one(params), one(rms),
+                                                                            keys[p], EPISODES, policy))
+        np.testing.assert_allclose(got[p], expected, rtol=1e-5, err_msg=str(p))
+    assert len(np.unique(got)) == P  # the points differ, so a mix-up between them would show
