@@ -19,3 +19,4 @@ eval_policy: sample   # a greedy policy that never presses FIRE stalls Breakout 
 network: nature_cnn
 obs_norm: false       # pixels: /255 in the network
 reward_scale: false   # rewards are clipped to {-1, 0, 1} by the env wrapper
+minibatch_buckets: 1  # one update width: each width is another copy of the CNN update for XLA to compile and autotune, and the update is a small share of an Atari iteration (docs/BENCHMARKS.md, session 7)
