@@ -29,27 +29,39 @@ def test_final_and_mean_return_per_seed():
         final_return(np.zeros(3))
 
 
+def _normal_ci(v, ci):
+    """The normal approximation a percentile bootstrap must not be mistaken for."""
+    z = scipy.stats.norm.ppf((1 + ci) / 2)
+    se = v.std() / math.sqrt(v.size)
+    return v.mean() - z * se, v.mean() + z * se
+
+
 def test_bootstrap_ci_matches_the_exact_bootstrap_distribution():
-    # 5 seeds: all 5^5 equally likely resamples enumerated, their means' 2.5% and 97.5% quantiles
-    v = np.array([812.3, 954.1, 1000.0, 731.5, 905.2])
-    means = np.array([v[list(i)].mean() for i in itertools.product(range(5), repeat=5)])
+    # 6 seeds, one failed run: all 6^6 equally likely resamples enumerated, their means' 2.5% and 97.5%
+    # quantiles. The distribution is skewed, so the normal approximation is off by ~30 and ~55.
+    v = np.array([812.3, 954.1, 1000.0, 731.5, 905.2, 120.0])
+    means = np.array([v[list(i)].mean() for i in itertools.product(range(6), repeat=6)])
     exact = np.quantile(means, [0.025, 0.975])
-    low, high = bootstrap_ci(v)
-    tol = 0.04 * (v.max() - v.min())  # Monte-Carlo error of 10,000 resamples of a discrete distribution
-    assert low == pytest.approx(exact[0], abs=tol) and high == pytest.approx(exact[1], abs=tol)
+    low, high = bootstrap_ci(v, n_boot=200_000)
+    # 200,000 resamples of a distribution with atoms: the quantiles land on the exact atoms
+    assert low == pytest.approx(exact[0], abs=1.0) and high == pytest.approx(exact[1], abs=1.0)
+    normal = _normal_ci(v, 0.95)
+    assert abs(normal[0] - exact[0]) > 20 and abs(normal[1] - exact[1]) > 20  # the bar excludes it
     assert bootstrap_ci(v) == bootstrap_ci(v)  # deterministic for a seed
-    narrow = bootstrap_ci(v, ci=0.5)
-    assert low < narrow[0] < v.mean() < narrow[1] < high
+    narrow = bootstrap_ci(v, n_boot=200_000, ci=0.5)
+    np.testing.assert_allclose(narrow, np.quantile(means, [0.25, 0.75]), atol=5.0)  # denser atoms here
 
 
 def test_bootstrap_ci_matches_scipy_percentile_bootstrap():
     rng = np.random.default_rng(3)
-    v = rng.normal(1500.0, 300.0, size=12)
+    v = rng.lognormal(7.0, 0.8, size=12)  # skewed: the percentile CI is far from mean ± z·se
     ref = scipy.stats.bootstrap((v,), np.mean, method="percentile", n_resamples=200_000, confidence_level=0.9,
                                 rng=np.random.default_rng(0)).confidence_interval
-    low, high = bootstrap_ci(v, n_boot=20_000, ci=0.9, seed=1)
-    se = v.std(ddof=1) / math.sqrt(v.size)  # ~ 87; quantiles of 20,000 resamples agree to ~ 0.05 se
-    assert low == pytest.approx(ref.low, abs=0.1 * se) and high == pytest.approx(ref.high, abs=0.1 * se)
+    low, high = bootstrap_ci(v, n_boot=200_000, ci=0.9, seed=1)
+    se = v.std(ddof=1) / math.sqrt(v.size)  # ~ 1270; quantiles of 200,000 resamples agree to ~ 0.003 se
+    assert low == pytest.approx(ref.low, abs=0.01 * se) and high == pytest.approx(ref.high, abs=0.01 * se)
+    normal = _normal_ci(v, 0.9)
+    assert abs(normal[0] - ref.low) > 0.1 * se and abs(normal[1] - ref.high) > 0.1 * se
     assert bootstrap_ci([7.0, 7.0, 7.0]) == (7.0, 7.0)
     assert bootstrap_ci([3.5]) == (3.5, 3.5)
 
