@@ -109,33 +109,96 @@ def _samples(key, params, networks, B=64, obs_size=5, act=2):
                    behaviour_log_prob_per_dim=behaviour_per_dim, weight=jnp.ones(B))
 
 
-def test_geppo_with_one_batch_and_eps_02_is_ppo_policy_loss():
+def _np_logp(params, networks, mb):
+    mean, log_std = (np.asarray(x, np.float64) for x in networks.policy(params, mb.obs))
+    a = np.asarray(mb.action, np.float64)
+    per_dim = -0.5 * ((a - mean) / np.exp(log_std)) ** 2 - log_std - 0.5 * np.log(2 * np.pi)
+    return per_dim.sum(-1), per_dim
+
+
+def _np_normalise(adv, weight, mask):
+    """Spec §8.6 by hand: centre Σ w·A / Σ w, scale the std of the product w·A, over the masked samples."""
+    sel = mask > 0
+    centre = np.sum(weight[sel] * adv[sel]) / np.sum(weight[sel])
+    scale = np.std((weight * adv)[sel])
+    return (adv - centre) / (scale + 1e-8)
+
+
+@pytest.mark.parametrize("adv_norm", ["weighted", "untruncated", "truncated"])
+def test_geppo_minibatch_loss_matches_numpy_loop(adv_norm):
+    """GePPO's loss with ρ_k ≠ 1 and age weights ≠ 1: the generalized clip around ρ_k, the weighted
+    value MSE, and the advantage normalisation weighted by ρ_k·w, ρ_k or min(1, ρ_k); the IS penalty
+    on the newest batch's samples only (half of this minibatch), added as α·J_IS."""
     networks = make_networks(2)
     params = networks.init(jax.random.PRNGKey(0), 5)
+    params = jax.tree_util.tree_map(lambda p: p + 0.05 * jnp.sign(p + 1e-3), params)
     mb = _samples(jax.random.PRNGKey(1), params, networks)
-    mask = jnp.ones(64)
-    _, ppo_hp = preset("ppo")
-    g_cfg, g_hp = preset("geppo", eps1=0.2, num_batches=1, policy_weights=[1.0])
-    _, g_aux = minibatch_loss(params, networks, mb, mask, g_hp, 0.0, g_cfg.is_penalty, g_cfg.objective,
-                              g_cfg.adv_norm)
-    _, p_aux = minibatch_loss(params, networks, mb, mask, ppo_hp, 0.0, False)
-    np.testing.assert_allclose(g_aux["policy_loss"], p_aux["policy_loss"], rtol=1e-6)
-    assert float(p_aux["inner_clip_frac"]) > 0.05
+    ks = jax.random.split(jax.random.PRNGKey(2), 3)
+    mb = mb.replace(log_rho=0.3 * jax.random.normal(ks[0], (64,)), weight=jax.random.uniform(ks[1], (64,), minval=0.3,
+                                                                                           maxval=1.7),
+                    on_policy=(jnp.arange(64) >= 32).astype(jnp.float32), advantage=mb.advantage * 2 + 0.7)
+    mask = (jnp.arange(64) % 7 != 3).astype(jnp.float32)
+    cfg, hp = preset("geppo", adv_norm=adv_norm)
+    alpha = 0.7
+    loss, aux = minibatch_loss(params, networks, mb, mask, hp, alpha, True, cfg.objective, cfg.adv_norm)
+    m = np.asarray(mask)
+    sel = m > 0
+    logp, _ = _np_logp(params, networks, mb)
+    mu = np.asarray(mb.behaviour_log_prob, np.float64)
+    ratio, centre, w = np.exp(logp - mu), np.exp(np.asarray(mb.log_rho, np.float64)), np.asarray(mb.weight)
+    norm_w = {"weighted": centre * w, "untruncated": centre, "truncated": np.minimum(1.0, centre)}[adv_norm]
+    adv = _np_normalise(np.asarray(mb.advantage, np.float64), norm_w, m)
+    eps = hp.eps1
+    assert eps == 0.1 and hp.eps2 == np.inf
+    pol = np.mean([w[i] * max(-adv[i] * ratio[i], -adv[i] * min(max(ratio[i], centre[i] - eps), centre[i] + eps))
+                   for i in np.flatnonzero(sel)])
+    v = np.asarray(networks.value(params, mb.obs), np.float64)
+    val = 0.5 * np.mean((w * (v - np.asarray(mb.target)) ** 2)[sel])
+    on = sel & (np.asarray(mb.on_policy) > 0)
+    j_is = 0.5 * np.mean(((logp - mu) ** 2)[on])
+    np.testing.assert_allclose(float(aux["policy_loss"]), pol, rtol=2e-5, atol=1e-6)
+    np.testing.assert_allclose(float(aux["value_loss"]), val, rtol=2e-5)
+    np.testing.assert_allclose(float(aux["j_is"]), j_is, rtol=2e-5)
+    ent = float(aux["entropy"])
+    np.testing.assert_allclose(float(loss), pol + hp.vf_coef * val - hp.ent_coef * ent + alpha * j_is, rtol=2e-5)
+    # over all samples J_IS would differ (the test would see a J_IS of the wrong samples)
+    assert abs(0.5 * np.mean(((logp - mu) ** 2)[sel]) - j_is) > 0.02 * j_is
+    assert 0.05 < float(aux["inner_clip_frac"]) < 0.95
 
 
 def test_disc_loss_uses_per_dimension_ratios():
+    """DISC inside minibatch_loss against a loop: per-dimension Gaussian ratios from the formula, the
+    advantage normalised with c = min(1, ρ_k), the sign rule and self-normalisation written out."""
     networks = make_networks(2)
     params = networks.init(jax.random.PRNGKey(0), 5)
+    params = jax.tree_util.tree_map(lambda p: p + 0.05 * jnp.sign(p + 1e-3), params)
     mb = _samples(jax.random.PRNGKey(1), params, networks)
+    mb = mb.replace(log_rho=0.3 * jax.random.normal(jax.random.PRNGKey(4), (64,)))
     cfg, hp = preset("disc")
-    loss, aux = minibatch_loss(params, networks, mb, jnp.ones(64), hp, 1.0, True, cfg.objective, cfg.adv_norm)
-    mean, log_std = networks.policy(params, mb.obs)
-    per_dim = jax.scipy.stats.norm.logpdf(mb.action, mean, jnp.exp(log_std))
-    ratio = jnp.exp(per_dim - mb.behaviour_log_prob_per_dim)
-    from gedisc_jax.objectives import normalize_advantages
-    adv = normalize_advantages(mb.advantage, jnp.ones(64), jnp.ones(64))
-    expected, _, _ = disc_policy_loss(ratio, adv, 0.4, jnp.ones(64))
-    np.testing.assert_allclose(aux["policy_loss"], expected, rtol=1e-5)
+    mask = (jnp.arange(64) % 5 != 2).astype(jnp.float32)
+    _, aux = minibatch_loss(params, networks, mb, mask, hp, 1.0, True, cfg.objective, cfg.adv_norm)
+    m = np.asarray(mask)
+    _, per_dim = _np_logp(params, networks, mb)
+    ratio = np.exp(per_dim - np.asarray(mb.behaviour_log_prob_per_dim, np.float64))  # [B, D]
+    c = np.minimum(1.0, np.exp(np.asarray(mb.log_rho, np.float64)))
+    adv = _np_normalise(np.asarray(mb.advantage, np.float64), c, m)
+    eps = hp.eps1
+    r = np.zeros(64)
+    for i in range(64):
+        prod = 1.0
+        for d in range(2):
+            cl = min(max(ratio[i, d], 1 - eps), 1 + eps)
+            prod *= min(ratio[i, d], cl) if adv[i] > 0 else max(ratio[i, d], cl)
+        r[i] = prod
+    sel = m > 0
+    expected = np.mean(-r[sel] * adv[sel]) / np.mean(r[sel])
+    np.testing.assert_allclose(float(aux["policy_loss"]), expected, rtol=2e-5)
+    clipped = (ratio < 1 - eps) | (ratio > 1 + eps)
+    np.testing.assert_allclose(float(aux["inner_clip_frac"]), clipped[sel].mean(), rtol=1e-5)
+    assert 0 < clipped[sel].mean() < 1
+    # the joint ratio in every dimension would give another loss
+    joint = np.prod(ratio, -1)
+    assert not np.allclose(joint, r)
 
 
 def test_total_variation_matches_numpy():
