@@ -5,6 +5,7 @@ The PPO reference below is written independently (the PPO2 recipe: ratio to the 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from gedisc_jax.config import preset
 from gedisc_jax.networks import make_networks
@@ -67,18 +68,44 @@ def test_gedisc_m1_no_second_clip_no_penalty_is_ppo():
         np.testing.assert_allclose(a, c, rtol=2e-4, atol=1e-6)
 
 
-def test_second_clip_and_centre_change_the_loss():
-    """The reduction is not trivial: with ε₂ < ∞ or a centre ≠ 1 the GeDISC loss differs from PPO's."""
+def double_clip_reference_loss(params, networks, mb, mask, eps1, eps2):
+    """The double-clip surrogate (eq. 5-6) by hand in NumPy: ratio to μ, centre ρ_k = exp(log_rho),
+    inner clip around ρ_k, outer clip around 1 inside the clipped branch only, advantages normalised
+    with c = min(1, ρ_k)."""
+    mean, log_std = (np.asarray(x, np.float64) for x in networks.policy(params, mb.obs))
+    a = np.asarray(mb.action, np.float64)
+    logp = np.sum(-0.5 * ((a - mean) / np.exp(log_std)) ** 2 - log_std - 0.5 * np.log(2 * np.pi), -1)
+    ratio = np.exp(logp - np.asarray(mb.behaviour_log_prob, np.float64))
+    centre = np.exp(np.asarray(mb.log_rho, np.float64))
+    c = np.minimum(1.0, centre)
+    sel = np.asarray(mask) > 0
+    adv = np.asarray(mb.advantage, np.float64)
+    adv = (adv - np.sum((c * adv)[sel]) / np.sum(c[sel])) / (np.std((c * adv)[sel]) + 1e-8)
+    terms = []
+    for i in np.flatnonzero(sel):
+        inner = min(max(ratio[i], centre[i] - eps1), centre[i] + eps1)
+        outer = min(max(inner, 1 - eps2), 1 + eps2)
+        terms.append(min(ratio[i] * adv[i], outer * adv[i]))
+    return -np.mean(terms), ratio
+
+
+@pytest.mark.parametrize("eps2,centred", [(0.1, False), (np.inf, True), (0.25, True)])
+def test_second_clip_and_centre_change_the_loss(eps2, centred):
+    """With ε₂ < ∞ or a centre ≠ 1 the GeDISC policy loss equals the hand-written double clip, and is
+    not PPO's (by more than the comparison's tolerance)."""
     networks = make_networks(ACT)
     params = networks.init(jax.random.PRNGKey(0), OBS)
     params = jax.tree_util.tree_map(lambda p: p + 0.05 * jnp.sign(p + 1e-3), params)
-    mask = jnp.ones(B)
+    mask = (jnp.arange(B) % 9 != 4).astype(jnp.float32)
     _, ppo_hp = preset("ppo")
-    _, g_hp = preset("gedisc", eps1=0.2, eps2=0.1, value_clip=0.2)
+    _, g_hp = preset("gedisc", eps1=0.2, eps2=eps2, value_clip=0.2)
     mb = _minibatch(jax.random.PRNGKey(1), params, networks)
-    base = minibatch_loss(params, networks, mb, mask, ppo_hp, 0.0, False)[0]
-    outer = minibatch_loss(params, networks, mb, mask, g_hp, 0.0, False)[0]
-    mb_c = _minibatch(jax.random.PRNGKey(1), params, networks, log_rho_zero=False)
-    centred = minibatch_loss(params, networks, mb_c, mask, ppo_hp, 0.0, False)[0]
-    assert abs(float(outer - base)) > 1e-4
-    assert abs(float(centred - base)) > 1e-4
+    if centred:  # a stale batch: π_k/μ well away from 1
+        mb = mb.replace(log_rho=0.4 * jax.random.normal(jax.random.PRNGKey(2), (B,)))
+    _, aux = minibatch_loss(params, networks, mb, mask, g_hp, 0.0, False)
+    want, ratio = double_clip_reference_loss(params, networks, mb, mask, 0.2, eps2)
+    np.testing.assert_allclose(float(aux["policy_loss"]), want, rtol=1e-5, atol=1e-7)
+    ppo, _ = double_clip_reference_loss(params, networks, mb.replace(log_rho=jnp.zeros(B)), mask, 0.2, np.inf)
+    assert abs(want - ppo) > 1e-3
+    if np.isfinite(eps2):  # the outer clip binds on some samples
+        assert float(aux["outer_clip_frac"]) > 0.02
