@@ -49,13 +49,17 @@ def test_evaluate_matches_python_loop(policy):
 
 
 def test_sample_and_mode_differ():
-    # a near-uniform untrained policy: the greedy one pushes one way and falls in ~10 steps; sampled
-    # actions balance the pole longer on average
+    """evaluate() follows its policy flag: a near-uniform untrained policy, whose greedy version pushes one
+    way and falls in ~10 steps, while sampled actions balance the pole longer. Each compiled evaluation
+    equals its own loop, and the two differ by far more than rounding."""
     env = make_env("cartpole")
     networks = make_networks(env.action_size, (16,), discrete=True)
     params = networks.init(jax.random.PRNGKey(3), env.obs_shape)
     rms = RunningMeanStd.create(env.obs_shape)
     key = jax.random.PRNGKey(11)
-    mode = _loop_returns(env, networks, params, rms, key, "mode")
-    sample = _loop_returns(env, networks, params, rms, key, "sample")
-    assert not np.array_equal(mode, sample)
+    run = jax.jit(evaluate, static_argnums=(0, 1, 5, 6))
+    got = {p: float(run(env, networks, params, rms, key, EPISODES, p)) for p in ("mode", "sample")}
+    loops = {p: _loop_returns(env, networks, params, rms, key, p) for p in ("mode", "sample")}
+    for p in got:
+        np.testing.assert_allclose(got[p], loops[p].mean(), rtol=1e-6, err_msg=p)
+    assert got["sample"] > got["mode"] + 3.0
