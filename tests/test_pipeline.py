@@ -162,3 +162,40 @@ def test_pre_update_matches_numpy_loop_over_time_ordered_rows(case):
     # the case exercises what it claims: log ρ of both signs, traces across slot boundaries
     if center == "behaviour":
         assert (ref["log_rho"] > 0.05).any() and (ref["log_rho"] < -0.05).any()
+
+
+def test_seed_keys_are_distinct_and_do_not_depend_on_the_number_of_seeds():
+    from gedisc_jax.runner import seed_keys
+
+    k3, k2 = np.asarray(seed_keys(5, 3)), np.asarray(seed_keys(5, 2))
+    np.testing.assert_array_equal(k3[:2], k2)
+    assert len({tuple(k) for k in k3}) == 3
+    np.testing.assert_array_equal(k3[2], np.asarray(jax.random.fold_in(jax.random.PRNGKey(5), 2)))
+
+
+def test_iteration_split_optimizer_alpha_and_discarded_warmup():
+    """One Trainer.iteration on tiny CartPole with GePPO's split optimiser and the IS penalty on. The same
+    compiled program runs twice: (A) the critic's lr ~ 0 and J_targ tiny: only the actor moves and α
+    doubles (J_IS > 1.5·J_targ); (B) the actor's lr ~ 0 and J_targ huge: only the critic moves, α halves.
+    The warm-up batch fed the normaliser and is not in the buffer."""
+    from tests.helpers import CARTPOLE_TINY
+
+    cfg = TrainConfig(**{**CARTPOLE_TINY, "hidden": (8,)}, optimizer="split", is_penalty=True, center="behaviour")
+    trainer = Trainer(cfg)
+    base = dict(value_clip=0.2, lr_floor=0.0, alpha_init=0.5, max_grad_norm=1e9)
+    hp_a = Hyperparams(**base, lr_init=3e-3, lr_critic=1e-30, j_target=1e-12).as_arrays()
+    hp_b = Hyperparams(**base, lr_init=1e-30, lr_critic=3e-3, j_target=1e9).as_arrays()
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(0), hp_a)
+    assert not np.asarray(state.buffer.slot_valid).any()  # the warm-up batch was discarded
+    np.testing.assert_allclose(float(state.normalizer.obs_rms.count), 1e-4 + cfg.batch_size, rtol=1e-6)
+    step = jax.jit(trainer.iteration)
+    moved = lambda new, group: max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for a, b in zip(
+        jax.tree_util.tree_leaves(new.params[group]), jax.tree_util.tree_leaves(state.params[group])))
+    new_a, m_a = step(state, hp_a)
+    new_b, m_b = step(state, hp_b)
+    np.testing.assert_array_equal(np.asarray(new_a.buffer.slot_valid), [True, False, False, False])
+    assert int(new_a.iteration) == 1
+    assert moved(new_a, "actor") > 1e-4 and moved(new_a, "critic") < 1e-20  # lr 1e-30 × Adam steps ≤ ~1
+    assert moved(new_b, "critic") > 1e-4 and moved(new_b, "actor") < 1e-20
+    assert float(m_a["alpha_is"]) == 0.5 and float(m_a["j_is"]) > 1e-9
+    assert float(new_a.alpha) == 1.0 and float(new_b.alpha) == 0.25

@@ -1,0 +1,235 @@
+"""Mutation check of the core: hand-written mutants, each applied as a text patch to a temporary copy
+of the package, each run against a fast test subset. A mutant is *killed* when the subset fails.
+
+    python benchmarks/mutation.py                 # every mutant
+    python benchmarks/mutation.py adv_sign c_rho  # the named ones
+    python benchmarks/mutation.py --list          # names and descriptions
+    python benchmarks/mutation.py --budget 1800   # stop starting new mutants after 1800 s
+
+Each mutant replaces one exact snippet (it must occur exactly once in its file, so a refactor that
+moves the code makes the script fail loudly instead of silently testing the original). The copy is
+<tmp>/gedisc_jax + <tmp>/tests + pyproject.toml, and pytest runs with <tmp> as its working directory,
+so the mutated package is the one imported (checked before the tests run). Results go to stdout as a
+Markdown table row per mutant (docs/TESTING.md keeps the last full table).
+"""
+from __future__ import annotations
+
+import argparse
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+# the fast subset: pure functions against NumPy loops, the update against its plain loop, pre_update
+FAST_TESTS = ["tests/test_units.py", "tests/test_baselines.py", "tests/test_reduction.py",
+              "tests/test_pipeline.py", "tests/test_update.py"]
+TIMEOUT_S = 240
+
+# (name, file, old snippet, new snippet, what the mutant breaks)
+MUTANTS = [
+    ("adv_sign", "update.py",
+     "norm_adv = normalize_advantages(mb.advantage, norm_weight, mask)",
+     "norm_adv = -normalize_advantages(mb.advantage, norm_weight, mask)",
+     "sign of the advantage in the policy loss"),
+    ("centre_one", "update.py",
+     "center = jnp.exp(mb.log_rho)",
+     "center = jnp.ones_like(mb.log_rho)",
+     "clip centre ρ_k replaced by 1"),
+    ("eps_swap", "update.py",
+     "clipped_policy_loss(ratio, center, norm_adv, hp.eps1, hp.eps2,",
+     "clipped_policy_loss(ratio, center, norm_adv, hp.eps2, hp.eps1,",
+     "ε₁ ↔ ε₂"),
+    ("trace_cut_slots", "train.py",
+     "dones = data.termination | data.truncation",
+     "dones = data.termination | data.truncation | (jnp.arange(rows) % cfg.num_steps == cfg.num_steps - 1)[:, None]",
+     "V-trace cut at every slot (batch) boundary"),
+    ("c_rho", "advantage.py",
+     "c = jnp.minimum(1.0, jnp.exp(log_rhos))",
+     "c = jnp.exp(log_rhos)",
+     "trace weight c = min(1, ρ) → ρ"),
+    ("filter_flip", "batch_filter.py",
+     "return m <= 1.0 + eps_b if inclusive else m < 1.0 + eps_b",
+     "return m >= 1.0 + eps_b if inclusive else m > 1.0 + eps_b",
+     "batch-filter comparison flipped"),
+    ("newest_not_forced", "batch_filter.py",
+     "return included.at[-1].set(True)",
+     "return included",
+     "newest batch not forced into the update"),
+    ("slot_order_reversed", "buffer.py",
+     "return (buffer.write_ptr + jnp.arange(buffer.num_slots)) % buffer.num_slots",
+     "return (buffer.write_ptr - 1 - jnp.arange(buffer.num_slots)) % buffer.num_slots",
+     "ring-buffer slots read newest → oldest"),
+    ("behaviour_is_current_loss", "update.py",
+     "log_ratio = logp - mb.behaviour_log_prob  # log ρ_θ = log π_θ/μ",
+     "log_ratio = logp - jax.lax.stop_gradient(logp)",
+     "behaviour log-prob replaced by the current one in the loss (ratio ≡ 1)"),
+    ("behaviour_is_current_pre", "train.py",
+     "log_rho = jnp.where(row_valid, logp_k - data.behaviour_log_prob, 0.0)",
+     "log_rho = jnp.where(row_valid, logp_k - logp_k, 0.0)",
+     "behaviour log-prob replaced by π_k in pre_update (log ρ_k ≡ 0)"),
+    ("alpha_flip", "update.py",
+     "alpha = jnp.where(mean_j_is > 1.5 * j_target, alpha * 2.0,\n"
+     "                          jnp.where(mean_j_is < j_target / 1.5, alpha / 2.0, alpha))",
+     "alpha = jnp.where(mean_j_is > 1.5 * j_target, alpha / 2.0,\n"
+     "                          jnp.where(mean_j_is < j_target / 1.5, alpha * 2.0, alpha))",
+     "α_IS update direction flipped"),
+    ("jis_all_samples", "update.py",
+     "on_mask = mask * mb.on_policy",
+     "on_mask = mask",
+     "J_IS over all samples, not the newest batch's"),
+    ("value_clip_centre", "objectives.py",
+     "clipped = old_values + jnp.clip(values - old_values, -value_clip, value_clip)",
+     "clipped = targets + jnp.clip(values - targets, -value_clip, value_clip)",
+     "value clip centred on the target instead of V_old"),
+    ("obs_norm_frozen", "normalization.py",
+     "return RunningMeanStd(mean, m2 / total, total, self.enabled)",
+     "return self",
+     "observation/return statistics never updated"),
+    ("truncation_as_termination", "train.py",
+     "terminations = data.termination\n        else:",
+     "terminations = data.termination | data.truncation\n        else:",
+     "truncation treated as termination in bootstrap mode"),
+    ("age_weights_reversed", "update.py",
+     "w = jnp.where(slot_valid, jnp.asarray(pol_weights, jnp.float32), 0.0)",
+     "w = jnp.where(slot_valid, jnp.asarray(pol_weights, jnp.float32)[::-1], 0.0)",
+     "GePPO age weights reversed (oldest gets the newest's weight)"),
+    ("disc_sign_dropped", "objectives.py",
+     "r = jnp.prod(sgn * jnp.minimum(sgn * ratio_per_dim, sgn * clipped), axis=-1)",
+     "r = jnp.prod(jnp.minimum(ratio_per_dim, clipped), axis=-1)",
+     "DISC sign rule dropped (min for every sign of Â)"),
+    ("seed_keys_shared", "runner.py",
+     "jax.random.fold_in(base, i) for i in range(seeds)",
+     "jax.random.fold_in(base, 0) for i in range(seeds)",
+     "every seed gets the same key"),
+    ("invalid_log_rho_kept", "train.py",
+     "log_rho = jnp.where(row_valid, logp_k - data.behaviour_log_prob, 0.0)",
+     "log_rho = logp_k - data.behaviour_log_prob",
+     "log ρ not zeroed on never-written slots"),
+    ("on_policy_oldest", "train.py",
+     ".at[-1].set(1.0)",
+     ".at[0].set(1.0)",
+     "on-policy mask on the oldest slot instead of the newest"),
+    ("target_without_c", "advantage.py",
+     "return advantages, values + c * advantages",
+     "return advantages, values + advantages",
+     "V-trace target V + A instead of V + c·A"),
+    ("bootstrap_cut_by_done", "advantage.py",
+     "deltas = rewards + gamma * (1.0 - terminations) * next_values - values",
+     "deltas = rewards + gamma * (1.0 - dones) * next_values - values",
+     "no bootstrap at truncations inside vtrace_gae"),
+    ("adv_norm_untruncated", "update.py",
+     '"truncated": jnp.minimum(1.0, center)',
+     '"truncated": center',
+     "GeDISC's advantage normalisation with ρ_k instead of min(1, ρ_k)"),
+    ("split_clip_critic", "update.py",
+     'jnp.full(p.shape, g == "actor", p.dtype)',
+     'jnp.full(p.shape, g == "critic", p.dtype)',
+     "GePPO's split optimiser clips the critic's gradient instead of the actor's"),
+    ("critic_lr_ignored", "train.py",
+     'critic_lr = hp.lr_critic if cfg.optimizer == "split" else lr',
+     "critic_lr = lr",
+     "GePPO's lr_critic ignored (the critic follows the actor's lr)"),
+    ("sampler_newest_is_oldest", "update.py",
+     "newest_start = (num_slots - 1) * batch_size",
+     "newest_start = 0",
+     "sampler's on-policy columns drawn from the oldest slot"),
+    ("ev_over_pred", "train.py",
+     "return 1.0 - mvar(target - pred) / jnp.maximum(mvar(target), 1e-12)",
+     "return 1.0 - mvar(target - pred) / jnp.maximum(mvar(pred), 1e-12)",
+     "explained variance divided by Var(V) instead of Var(target)"),
+    ("alpha_not_adapted", "train.py",
+     'alpha = adapt_alpha(state.alpha, step_metrics["j_is"], hp.j_target, cfg.alpha_rule)',
+     "alpha = state.alpha + 0.0 * adapt_alpha(state.alpha, step_metrics[\"j_is\"], hp.j_target, cfg.alpha_rule)",
+     "α_IS never adapted in the iteration"),
+]
+
+
+def make_copy(tmp: Path) -> None:
+    shutil.copytree(ROOT / "gedisc_jax", tmp / "gedisc_jax", ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(ROOT / "tests", tmp / "tests", ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copy(ROOT / "pyproject.toml", tmp / "pyproject.toml")
+    if (ROOT / "experiments").exists():
+        shutil.copytree(ROOT / "experiments", tmp / "experiments", ignore=shutil.ignore_patterns("__pycache__"))
+
+
+def apply(tmp: Path, file: str, old: str, new: str) -> None:
+    path = tmp / "gedisc_jax" / file
+    text = path.read_text()
+    n = text.count(old)
+    if n != 1:
+        raise SystemExit(f"mutant snippet occurs {n} times in {file} (want exactly 1): {old!r}")
+    path.write_text(text.replace(old, new))
+
+
+def run_one(name, file, old, new, tests) -> tuple[str, float, str]:
+    with tempfile.TemporaryDirectory(prefix=f"mutant_{name}_") as d:
+        tmp = Path(d)
+        make_copy(tmp)
+        if old is not None:
+            apply(tmp, file, old, new)
+        where = subprocess.run([sys.executable, "-c", "import gedisc_jax; print(gedisc_jax.__file__)"], cwd=tmp,
+                               capture_output=True, text=True).stdout.strip()
+        if not where.startswith(str(tmp)):
+            raise SystemExit(f"the copy is not the package imported ({where})")
+        start = time.time()
+        try:
+            res = subprocess.run([sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider", *tests],
+                                 cwd=tmp, capture_output=True, text=True, timeout=TIMEOUT_S)
+            elapsed = time.time() - start
+            if res.returncode == 0:
+                return "survived", elapsed, ""
+            failed = [ln.split(" ")[1] for ln in res.stdout.splitlines() if ln.startswith(("FAILED", "ERROR"))]
+            return "killed", elapsed, failed[0] if failed else f"rc {res.returncode}"
+        except subprocess.TimeoutExpired:
+            return "killed (timeout)", time.time() - start, f"> {TIMEOUT_S} s"
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("names", nargs="*", help="mutants to run (default: all)")
+    ap.add_argument("--list", action="store_true")
+    ap.add_argument("--budget", type=float, default=float("inf"), help="seconds; no new mutant starts after it")
+    ap.add_argument("--tests", nargs="*", default=FAST_TESTS)
+    ap.add_argument("--check", action="store_true", help="only check that every snippet applies once")
+    ap.add_argument("--no-baseline", action="store_true", help="skip the unmutated run")
+    args = ap.parse_args(argv)
+    chosen = [m for m in MUTANTS if not args.names or m[0] in args.names]
+    unknown = set(args.names) - {m[0] for m in MUTANTS}
+    if unknown:
+        raise SystemExit(f"unknown mutants: {', '.join(sorted(unknown))}")
+    if args.list:
+        for name, file, *_, what in chosen:
+            print(f"{name:28s} {file:18s} {what}")
+        return 0
+    if args.check:
+        for name, file, old, new, _ in chosen:
+            n = (ROOT / "gedisc_jax" / file).read_text().count(old)
+            if n != 1:
+                raise SystemExit(f"{name}: snippet occurs {n} times in {file}")
+        print(f"{len(chosen)} mutants apply")
+        return 0
+    t0 = time.time()
+    print("| mutant | file | what it breaks | result | first failing test | s |")
+    print("|---|---|---|---|---|---|")
+    if not args.no_baseline:  # the unmutated copy must pass, or every mutant would look killed
+        result, elapsed, first = run_one("baseline", "", None, None, args.tests)
+        print(f"| (none) | | unmutated copy | {'passes' if result == 'survived' else 'FAILS: ' + first} | | "
+              f"{elapsed:.0f} |", flush=True)
+        if result != "survived":
+            return 2
+    survivors = 0
+    for name, file, old, new, what in chosen:
+        if time.time() - t0 > args.budget:
+            print(f"| {name} | {file} | {what} | not run (budget) | | |", flush=True)
+            continue
+        result, elapsed, first = run_one(name, file, old, new, args.tests)
+        survivors += result == "survived"
+        print(f"| {name} | {file} | {what} | {result} | {first} | {elapsed:.0f} |", flush=True)
+    return 1 if survivors else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
