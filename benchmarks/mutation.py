@@ -25,7 +25,7 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 # the fast subset: pure functions against NumPy loops, the update against its plain loop, pre_update
 FAST_TESTS = ["tests/test_units.py", "tests/test_baselines.py", "tests/test_reduction.py",
-              "tests/test_pipeline.py", "tests/test_update.py"]
+              "tests/test_pipeline.py", "tests/test_update.py", "tests/test_rollout.py", "tests/test_chunks.py"]
 TIMEOUT_S = 240
 
 # (name, file, old snippet, new snippet, what the mutant breaks)
@@ -144,12 +144,35 @@ MUTANTS = [
      'alpha = adapt_alpha(state.alpha, step_metrics["j_is"], hp.j_target, cfg.alpha_rule)',
      "alpha = state.alpha + 0.0 * adapt_alpha(state.alpha, step_metrics[\"j_is\"], hp.j_target, cfg.alpha_rule)",
      "α_IS never adapted in the iteration"),
+    ("rollout_stores_reset_obs", "rollout.py",
+     "Transition(raw_obs, res.final_obs, action,",
+     "Transition(raw_obs, res.obs, action,",
+     "rollout stores the reset obs as next_obs at episode ends"),
+    ("rollout_stores_clipped_action", "rollout.py",
+     "Transition(raw_obs, res.final_obs, action,",
+     "Transition(raw_obs, res.final_obs, jnp.clip(action, -1.0, 1.0),",
+     "rollout stores the clipped action (the log-probs refer to the unclipped one)"),
+    ("rollout_norm_with_current_obs", "rollout.py",
+     "normalizer = normalizer.observe(res.obs, res.reward",
+     "normalizer = normalizer.observe(raw_obs, res.reward",
+     "normaliser updated with the obs just acted on instead of the next one"),
+    ("checkpoint_due_exact_multiple", "checkpoint.py",
+     "return done // self.every > before // self.every",
+     "return done % self.every == 0",
+     "checkpoint only when a chunk ends exactly on a multiple of checkpoint_every"),
+    ("blocks_floor", "runner.py",
+     "target = max(1, -(-num_evals // max(chunks, 1)))",
+     "target = max(1, num_evals // max(chunks, 1))",
+     "blocks per chunk from ⌊evals/chunks⌋ instead of ⌈·⌉"),
 ]
+
+
+TESTS_DIR = ROOT / "tests"
 
 
 def make_copy(tmp: Path) -> None:
     shutil.copytree(ROOT / "gedisc_jax", tmp / "gedisc_jax", ignore=shutil.ignore_patterns("__pycache__"))
-    shutil.copytree(ROOT / "tests", tmp / "tests", ignore=shutil.ignore_patterns("__pycache__"))
+    shutil.copytree(TESTS_DIR, tmp / "tests", ignore=shutil.ignore_patterns("__pycache__"))
     shutil.copy(ROOT / "pyproject.toml", tmp / "pyproject.toml")
     if (ROOT / "experiments").exists():
         shutil.copytree(ROOT / "experiments", tmp / "experiments", ignore=shutil.ignore_patterns("__pycache__"))
@@ -193,9 +216,15 @@ def main(argv=None):
     ap.add_argument("--list", action="store_true")
     ap.add_argument("--budget", type=float, default=float("inf"), help="seconds; no new mutant starts after it")
     ap.add_argument("--tests", nargs="*", default=FAST_TESTS)
+    ap.add_argument("--tests-dir", type=Path, default=None,
+                    help="copy the tests from here instead (e.g. an older revision's, to compare suites)")
     ap.add_argument("--check", action="store_true", help="only check that every snippet applies once")
     ap.add_argument("--no-baseline", action="store_true", help="skip the unmutated run")
     args = ap.parse_args(argv)
+    global TESTS_DIR
+    if args.tests_dir is not None:
+        TESTS_DIR = args.tests_dir.resolve()
+        args.tests = [t for t in args.tests if (TESTS_DIR / Path(t).name).exists()]
     chosen = [m for m in MUTANTS if not args.names or m[0] in args.names]
     unknown = set(args.names) - {m[0] for m in MUTANTS}
     if unknown:
