@@ -37,8 +37,19 @@ def test_gedisc_diagnostics_are_sane(gedisc_two_seeds):
     assert m["n_act"].max() > 1 and m["n_act"].max() <= gedisc_two_seeds.cfg.num_batches
     assert (m["mean_rho_prime"] >= 1.0).all()
     assert (m["alpha_is"] >= 2.0 ** -10).all() and (m["alpha_is"] <= 64).all()
-    np.testing.assert_allclose(m["lr"][0, 0], 3e-4, rtol=1e-6)
     assert (m["min_is_weight"] <= 1.0).all() and (m["max_is_weight"] >= 1.0).all()
+    # the schedule, iteration by iteration: max(lr_floor, lr_init·(1 − (k−1)/K))
+    hp = gedisc_two_seeds.hp
+    k = np.arange(1, iters + 1)
+    np.testing.assert_allclose(m["lr"], np.broadcast_to(np.maximum(hp.lr_floor, hp.lr_init * (1 - (k - 1) / iters)),
+                                                        (2, iters)), rtol=1e-5)
+    # α_IS follows the code's rule from each iteration's mean J_IS (×2 above 1.5·J_targ, ÷2 below J_targ/1.5)
+    a, j = m["alpha_is"].astype(np.float64), m["j_is"].astype(np.float64)
+    want = np.clip(np.where(j[:, :-1] > 1.5 * hp.j_target, a[:, :-1] * 2,
+                            np.where(j[:, :-1] < hp.j_target / 1.5, a[:, :-1] / 2, a[:, :-1])), 2.0 ** -10, 64)
+    np.testing.assert_allclose(a[:, 1:], want, rtol=1e-6)
+    np.testing.assert_allclose(a[:, 0], hp.alpha_init, rtol=1e-6)
+    assert len(np.unique(a)) > 2  # α moved both ways or several times: the check is not of a constant
 
 
 def test_same_seed_twice_is_identical(gedisc_two_seeds):
