@@ -164,6 +164,14 @@ MUTANTS = [
      "target = max(1, -(-num_evals // max(chunks, 1)))",
      "target = max(1, num_evals // max(chunks, 1))",
      "blocks per chunk from ⌊evals/chunks⌋ instead of ⌈·⌉"),
+    ("weighted_norm_drops_w", "update.py",
+     '"weighted": center * weight}',
+     '"weighted": center}',
+     "GePPO's weighted advantage normalisation without the age weights"),
+    ("outer_clip_both_branches", "objectives.py",
+     "loss = -masked_mean(weight * jnp.minimum(ratio * norm_adv, clipped * norm_adv), mask)",
+     "loss = -masked_mean(weight * jnp.minimum(jnp.clip(ratio, 1.0 - eps2, 1.0 + eps2) * norm_adv, clipped * norm_adv), mask)",
+     "outer clip applied to the unclipped branch too"),
 ]
 
 
