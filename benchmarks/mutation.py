@@ -172,6 +172,10 @@ MUTANTS = [
      "loss = -masked_mean(weight * jnp.minimum(ratio * norm_adv, clipped * norm_adv), mask)",
      "loss = -masked_mean(weight * jnp.minimum(jnp.clip(ratio, 1.0 - eps2, 1.0 + eps2) * norm_adv, clipped * norm_adv), mask)",
      "outer clip applied to the unclipped branch too"),
+    ("disc_filter_joint_ratios", "train.py",
+     'filter_input = log_rho_per_dim if FILTER_INPUT[cfg.batch_filter] == "per_dim" else log_rho',
+     "filter_input = log_rho",
+     "DISC's per-dimension filter fed the joint log-ratios"),
 ]
 
 

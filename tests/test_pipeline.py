@@ -54,7 +54,7 @@ def _np_gauss_logp(mean, log_std, action):
     return per_dim.sum(-1), per_dim
 
 
-def _reference(trainer, params, batches, truncation, center, eps_b, policy_weights):
+def _reference(trainer, params, batches, truncation, center, eps_b, policy_weights, per_dim=False):
     """The loop: rows of the valid batches in time order, A = 0 past the newest row."""
     d = {k: np.concatenate([b[k] for b in batches], axis=0) for k in batches[0]}
     norm = lambda o: np.clip((o - OBS_MEAN) / np.sqrt(OBS_VAR + 1e-8), -10, 10)
@@ -85,7 +85,8 @@ def _reference(trainer, params, batches, truncation, center, eps_b, policy_weigh
             a_next = a
     # batch filter (joint): mean over the slot of |ρ − 1| + 1, the newest always kept
     n = len(batches)
-    m = [np.mean(np.abs(np.exp(log_rho[i * T:(i + 1) * T]) - 1.0) + 1.0) for i in range(n)]
+    x = log_rho_dim if per_dim else log_rho  # DISC: per-dimension ratios [rows, E, D]
+    m = [np.mean(np.abs(np.exp(x[i * T:(i + 1) * T]) - 1.0) + 1.0) for i in range(n)]
     inc = [x <= 1.0 + eps_b for x in m]
     inc[-1] = True
     w = np.asarray(policy_weights[M - n:], np.float64)
@@ -97,20 +98,24 @@ def _reference(trainer, params, batches, truncation, center, eps_b, policy_weigh
 
 CASES = {
     # 2 of 3 slots written (the oldest slot invalid, zeros), bootstrap at time limits
-    "partial_bootstrap": (2, "bootstrap", "behaviour"),
+    "partial_bootstrap": (2, "bootstrap", "behaviour", "joint"),
     # 4 batches into 3 slots (wrapped: time order is slots 1, 2, 0), a time limit ends the return
-    "wrapped_terminal": (4, "terminal", "behaviour"),
+    "wrapped_terminal": (4, "terminal", "behaviour", "joint"),
+    # DISC: the per-dimension filter on log ρ_k,d, 5 batches into 3 slots
+    "wrapped_disc_per_dim": (5, "bootstrap", "behaviour", "per_dim"),
     # PPO: centre 1, no V-trace (c = 1)
-    "wrapped_ppo": (4, "bootstrap", "one"),
+    "wrapped_ppo": (4, "bootstrap", "one", "joint"),
 }
 
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_pre_update_matches_numpy_loop_over_time_ordered_rows(case):
-    n_added, truncation, center = CASES[case]
+    n_added, truncation, center, batch_filter = CASES[case]
+    per_dim = batch_filter == "per_dim"
     weights = (1.0, 2.0, 4.0)
     cfg = TrainConfig(num_envs=E, batch_size=T * E, num_batches=M, hidden=(8,), truncation=truncation,
-                      center=center, batch_filter="joint", sample_weights="age", policy_weights=weights)
+                      center=center, batch_filter=batch_filter,
+                      objective="disc" if per_dim else "clip", sample_weights="age", policy_weights=weights)
     env = types.SimpleNamespace(action_size=ACT, discrete=False, obs_shape=(OBS,))
     trainer = Trainer(cfg, env=env)
     params = trainer.networks.init(jax.random.PRNGKey(0), (OBS,))
@@ -125,10 +130,10 @@ def test_pre_update_matches_numpy_loop_over_time_ordered_rows(case):
     # ε_b between the slots' mean ρ' so that the filter keeps some old slots and drops others
     hp = Hyperparams(gamma=GAMMA, lam=LAM, eps_b=0.0, value_clip=0.2).as_arrays()
     kept = batches[-M:]
-    ref0 = _reference(trainer, params, kept, truncation, center, 0.0, weights)
+    ref0 = _reference(trainer, params, kept, truncation, center, 0.0, weights, per_dim)
     eps_b = float(np.median(ref0["m"][:-1])) - 1.0 if center == "behaviour" else 0.0
     hp = hp.replace(eps_b=jnp.float32(eps_b))
-    ref = _reference(trainer, params, kept, truncation, center, eps_b, weights)
+    ref = _reference(trainer, params, kept, truncation, center, eps_b, weights, per_dim)
     pre = jax.jit(trainer.pre_update)(params, normalizer, buf, hp)
     s = pre.samples
     n_invalid = M - len(kept)
@@ -145,6 +150,9 @@ def test_pre_update_matches_numpy_loop_over_time_ordered_rows(case):
     np.testing.assert_array_equal(shape(s.behaviour_log_prob),
                                   np.concatenate([b["behaviour_log_prob"] for b in kept]))
     np.testing.assert_array_equal(shape(s.action), np.concatenate([b["action"] for b in kept]))
+    if per_dim:  # DISC's behaviour log-probs per dimension travel with the samples
+        np.testing.assert_array_equal(shape(s.behaviour_log_prob_per_dim),
+                                      np.concatenate([b["behaviour_log_prob_per_dim"] for b in kept]))
     # invalid rows: log ρ exactly 0 (their zero log μ would give a huge ratio otherwise)
     np.testing.assert_array_equal(np.asarray(s.log_rho)[:lo], 0.0)
     # on-policy = the newest slot's samples, the last T·E
