@@ -79,7 +79,7 @@ class TrainConfig:
     lr_horizon_steps: int | None = None  # the lr schedule anneals over a run of this many steps (None: total_steps)
     eval_every: int = 4096
     eval_episodes: int = 5
-    eval_batch: int = 128  # evaluation points (per run) evaluated side by side in one call
+    eval_batch: int = 64  # evaluation points (per run) evaluated side by side in one call
     eval_policy: str = "mode"  # 'mode': deterministic (the paper's MuJoCo protocol); 'sample': stochastic (Atari)
     episode_length: int | None = None  # None: the env's own limit (MuJoCo 1000, CartPole 500, ...)
     stagger_starts: bool = True  # env i's first episode starts at step ⌊i·L/E⌋ (its shortened return is not logged)

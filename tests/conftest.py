@@ -24,3 +24,24 @@ def pytest_collection_modifyitems(items):
         return MODULE_ORDER.index(name) + 1 if name in MODULE_ORDER else 0
 
     items.sort(key=rank)  # stable: the order within a module is kept
+
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _release_programs_of_unlisted_modules(request):
+    """After a module outside MODULE_ORDER (nothing later reuses its programs in this process), drop its
+    compiled programs: the runner's in-process cache holds up to 32 runs' programs and jax's caches more,
+    and the suite's process otherwise grows by every program it ever compiled (gigabytes on XLA:CPU)."""
+    yield
+    if request.module.__name__.rpartition(".")[2] not in MODULE_ORDER:
+        import gc
+
+        import jax
+
+        from gedisc_jax import runner
+
+        runner._COMPILED.clear()
+        jax.clear_caches()
+        gc.collect()
