@@ -54,6 +54,16 @@ def _assert_same_run(run_dir: Path, reference: Path):
         np.testing.assert_array_equal(state[k], ref_state[k], err_msg=k)
 
 
+def _failed_run(main, tmp_path, capsys):
+    """Run ARGS into tmp_path expecting a fault: exit 1; (the run directory, the stderr lines)."""
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        main(ARGS + [f"out={tmp_path}"])
+    assert e.value.code == 1
+    (run_dir,) = tmp_path.iterdir()
+    return run_dir, capsys.readouterr().err.splitlines()
+
+
 def _data_files(step_dir: Path) -> list[Path]:
     return sorted((step_dir / "state").rglob("d/*"), key=lambda p: -p.stat().st_size)
 
@@ -164,12 +174,7 @@ def test_a_write_that_fails_is_one_line_exit_1_and_the_last_checkpoint_stays(ref
 
     monkeypatch.setenv(faults.INJECT_ENV, site)
     faults.reset_injection()
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as e:
-        main(ARGS + [f"out={tmp_path}"])
-    assert e.value.code == 1
-    (run_dir,) = tmp_path.iterdir()
-    err = capsys.readouterr().err.splitlines()
+    run_dir, err = _failed_run(main, tmp_path, capsys)
     assert len(err) == 1, err
     name = site.split(":")[0]
     assert err[0].startswith(f"error: writing {run_dir}") and name.replace("tb", "tb/seed_") in err[0]
@@ -212,12 +217,7 @@ def test_a_checkpoint_write_refused_by_the_os_is_one_line(reference, tmp_path, c
             signal.signal(signal.SIGXFSZ, old_handler)
 
     monkeypatch.setattr(Checkpoints, "save", limited_save)
-    capsys.readouterr()
-    with pytest.raises(SystemExit) as e:
-        main(ARGS + [f"out={tmp_path}"])
-    assert e.value.code == 1
-    (run_dir,) = tmp_path.iterdir()
-    err = capsys.readouterr().err.splitlines()
+    run_dir, err = _failed_run(main, tmp_path, capsys)
     assert err == [f"error: writing {run_dir / CHECKPOINT_DIR / '1'} failed: File too large [Errno 27]; the last good "
                    f"checkpoint is {run_dir / CHECKPOINT_DIR / '0'} (iteration 16), left intact; fix the cause, then "
                    f"continue with: python -m experiments.run resume={run_dir}"]
