@@ -345,15 +345,19 @@ def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None
             _, reader, args = in_flight.pop(0)
             reader(*args)
 
+    def dispatch_evals(c):  # the waiting points, side by side in one evaluate call
+        if waiting:
+            in_flight.append((c, read_evals, (waiting[0][0] * blocks, len(waiting) * blocks,
+                                              compiled.evaluate([p for _, p in waiting]))))
+            waiting.clear()
+
     for c in range(start, compiled.num_chunks):
         state, (m, eval_points) = compiled.chunk(state, hp_dev)
         in_flight.append((c, read_metrics, (c, m)))
         waiting.append((c, eval_points))
         save = checkpoints is not None and (checkpoints.due(c) or c == compiled.num_chunks - 1)
         if len(waiting) == compiled.eval_group or c == compiled.num_chunks - 1 or save:
-            in_flight.append((c, read_evals, (waiting[0][0] * blocks, len(waiting) * blocks,
-                                              compiled.evaluate([p for _, p in waiting]))))
-            waiting.clear()
+            dispatch_evals(c)
         read_until(c)
         if save:
             # the next chunk donates this state's buffers, so save before dispatching it
@@ -361,10 +365,7 @@ def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None
             checkpoints.save(c, state, evals, metrics)
         if c < compiled.num_chunks - 1 and faults.stop_requested():  # faults: SIGINT/SIGTERM after this chunk
             # evaluate what waits and read everything, so that the checkpoint holds the logs up to chunk c
-            if waiting:
-                in_flight.append((c, read_evals, (waiting[0][0] * blocks, len(waiting) * blocks,
-                                                  compiled.evaluate([p for _, p in waiting]))))
-                waiting.clear()
+            dispatch_evals(c)
             read_until(None)
             raise faults.interrupt(c, (c + 1) * per_chunk_iters, checkpoints, state, evals, metrics)
     read_until(None)
