@@ -1,12 +1,12 @@
 """Atari under the GPU backend: does ale-py's XLA FFI step run inside a GPU-jitted program, and what
-does the project's host-call adapter (gedisc_jax.atari) cost there?
+does the project's host-call adapter (gedisc_jax.envs.atari) cost there?
 
     python benchmarks/atari_xla.py --games Breakout,Pong --num-envs 8,64 --steps 2000 --out atari.json
 
 Rows (agent steps/s over all instances, compile excluded, best of 2 runs of --steps steps):
   python  ale-py AtariVectorEnv.step in a plain Python loop (same-step auto-reset; the ceiling)
   ffi     AtariVectorEnv.xla() step in jit(lax.scan) on the default backend (next-step auto-reset)
-  host    gedisc_jax.atari.AtariEnv.step (jax.pure_callback) in jit(lax.scan) on the default backend,
+  host    gedisc_jax.envs.atari.AtariEnv.step (jax.pure_callback) in jit(lax.scan) on the default backend,
           random actions drawn on the device: what the training rollout pays per env step
 An error in one row is recorded (type and first line) and the others still run. Not part of the suite.
 """
@@ -25,7 +25,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from gedisc_jax.atari import AtariEnv, rom_name  # noqa: E402
+from gedisc_jax.envs.atari import AtariEnv, rom_name  # noqa: E402
 
 ENGINE = dict(noop_max=30, frameskip=4, maxpool=True, stack_num=4, img_height=84, img_width=84, grayscale=True,
               repeat_action_probability=0.0, use_fire_reset=True)

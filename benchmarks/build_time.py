@@ -23,8 +23,8 @@ import jax.numpy as jnp  # noqa: E402
 
 from gedisc_jax import preset  # noqa: E402
 from gedisc_jax.config import HYPERPARAM_KEYS, Hyperparams  # noqa: E402
-from gedisc_jax.envs import make_env  # noqa: E402
-from gedisc_jax.train import Trainer  # noqa: E402
+from gedisc_jax.envs.registry import make_env  # noqa: E402
+from gedisc_jax.core.train import Trainer  # noqa: E402
 
 
 def main():

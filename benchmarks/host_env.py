@@ -34,7 +34,7 @@ def python_loop_sps(env_id: str, n: int, steps: int, seed: int = 0, mode: str = 
     import gymnasium as gym
     import numpy as np
 
-    from gedisc_jax.host_envs import _PoolVector, _SyncVector, _make_gym, usable_cores
+    from gedisc_jax.envs.host import _PoolVector, _SyncVector, _make_gym, usable_cores
 
     make = functools.partial(_make_gym, gym.spec(env_id), None)
     vec = _PoolVector(make, n, usable_cores()) if mode == "async" else _SyncVector(make, n)
@@ -81,8 +81,8 @@ def scan_sps(env, num_envs: int, seeds: int, steps: int) -> float:
 def rollout_sps(env_name: str, num_envs: int, seeds: int, steps: int, mode: str = "auto") -> float:
     """Env steps/s of the pipeline's ``collect_rollout`` (policy, sampling, normaliser) on the host env."""
     from gedisc_jax.config import preset
-    from gedisc_jax.rollout import collect_rollout
-    from gedisc_jax.train import make_train
+    from gedisc_jax.core.rollout import collect_rollout
+    from gedisc_jax.core.train import make_train
 
     cfg, hp = preset("ppo", env=env_name, num_envs=num_envs, batch_size=num_envs * steps, total_steps=num_envs * steps,
                      eval_every=num_envs * steps, minibatches=1, host_vector=mode)
@@ -116,7 +116,7 @@ def main() -> None:
     import gymnasium
     import mujoco
 
-    from gedisc_jax.host_envs import HostEnv, gym_id, usable_cores
+    from gedisc_jax.envs.host import HostEnv, gym_id, usable_cores
 
     rows = []
     modes = args.modes.split(",")

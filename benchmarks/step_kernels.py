@@ -24,8 +24,8 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 
 from gedisc_jax import preset  # noqa: E402
-from gedisc_jax.networks import make_networks  # noqa: E402
-from gedisc_jax.update import Samples, run_epochs  # noqa: E402
+from gedisc_jax.core.networks import make_networks  # noqa: E402
+from gedisc_jax.core.update import Samples, run_epochs  # noqa: E402
 
 SKIP = {"parameter", "tuple", "get-tuple-element", "constant", "bitcast", "copy-start", "copy-done"}
 

@@ -36,9 +36,9 @@ import numpy as np  # noqa: E402
 
 from gedisc_jax import preset  # noqa: E402
 from gedisc_jax.config import load_defaults  # noqa: E402
-from gedisc_jax.envs import make_env  # noqa: E402
-from gedisc_jax.runner import run  # noqa: E402
-from gedisc_jax.sweep import grid_points, sweep  # noqa: E402
+from gedisc_jax.envs.registry import make_env  # noqa: E402
+from gedisc_jax.host.runner import run  # noqa: E402
+from gedisc_jax.host.sweep import grid_points, sweep  # noqa: E402
 
 
 def floats(text: str) -> list[float]:

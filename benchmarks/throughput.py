@@ -21,8 +21,8 @@ import experiments  # noqa: F401,E402  (sets the XLA:CPU flag before jax is impo
 import jax  # noqa: E402
 
 from gedisc_jax import preset  # noqa: E402
-from gedisc_jax.envs import make_env  # noqa: E402
-from gedisc_jax.runner import run  # noqa: E402
+from gedisc_jax.envs.registry import make_env  # noqa: E402
+from gedisc_jax.host.runner import run  # noqa: E402
 
 
 def raw_physics_sps(env_name: str, num_envs: int, steps: int = 200, repeats: int = 3) -> dict:

@@ -7,7 +7,7 @@
 
 Every (env, algorithm) pair, or (env, variant) of an ablation, is one program over all seeds, trained by
 experiments.run's code into a sub-directory of one new directory <out>/compare_<timestamp>/ (out=runs by
-default). Then curves.png, reuse.png, diagnostics.png (Fig 3), results.csv and results.md are written there (gedisc_jax.report;
+default). Then curves.png, reuse.png, diagnostics.png (Fig 3), results.csv and results.md are written there (gedisc_jax.reporting.report;
 `python -m experiments.plot DIR` regenerates them). Any other key=value of experiments.run applies to
 every program. Every program's config is checked before anything compiles.
 
@@ -28,7 +28,7 @@ from pathlib import Path
 from experiments.run import fail, join_processes, resolve, resume_dir_arg, train_and_write
 from gedisc_jax import faults
 from gedisc_jax.config import ALGOS, CONF_DIR
-from gedisc_jax.envs import ENV_LISTS, ENV_NAMES
+from gedisc_jax.envs.registry import ENV_LISTS, ENV_NAMES
 
 USAGE = ("usage: python -m experiments.compare [envs=[a,b]] [algos=[gedisc,ppo] | ablation=NAME] "
          "[key=value ...]")
@@ -153,7 +153,7 @@ def plan(argv: list[str]) -> Plan:
 def _resume_plan(argv: list[str]) -> tuple[Path, dict, list[str]]:
     """``resume=COMPARE_DIR`` (alone, or with progress=): the comparison's directory, its manifest and
     the original arguments (re-planned exactly as the first time). One-line error, exit 2, otherwise."""
-    from gedisc_jax.report import MANIFEST
+    from gedisc_jax.reporting.report import MANIFEST
 
     cmp_dir, progress = resume_dir_arg(argv, "comparison", MANIFEST)
 
@@ -205,7 +205,7 @@ def _program_state(cmp_dir: Path | None, manifest: dict | None, i: int, q: Progr
     name = manifest.get("started", {}).get(str(i))
     if name is None:
         return "fresh", None
-    from gedisc_jax.checkpoint import CHECKPOINT_DIR
+    from gedisc_jax.host.checkpoint import CHECKPOINT_DIR
 
     run_dir = cmp_dir / name
     if (summary := _finished(run_dir)) is not None:
@@ -216,7 +216,7 @@ def _program_state(cmp_dir: Path | None, manifest: dict | None, i: int, q: Progr
 def _follow(p: Plan, cmp_dir: Path | None, manifest: dict | None) -> None:
     """A non-lead process: its share of each program process 0 trains (train_and_write's follower path,
     no files), making the same choices from the same files and asking for a stop at the same points."""
-    from gedisc_jax.checkpoint import NoUsableCheckpoint
+    from gedisc_jax.host.checkpoint import NoUsableCheckpoint
 
     for i, q in enumerate(p.programs, 1):
         kind, where = _program_state(cmp_dir, manifest, i, q)
@@ -235,9 +235,9 @@ def _follow(p: Plan, cmp_dir: Path | None, manifest: dict | None) -> None:
 
 
 def _compare(p: Plan, argv: list[str], cmp_dir: Path | None, manifest: dict | None) -> dict:
-    from gedisc_jax.checkpoint import NoUsableCheckpoint
-    from gedisc_jax.report import MANIFEST, load_runs, write_report
-    from gedisc_jax.results import new_run_dir
+    from gedisc_jax.host.checkpoint import NoUsableCheckpoint
+    from gedisc_jax.reporting.report import MANIFEST, load_runs, write_report
+    from gedisc_jax.reporting.results import new_run_dir
 
     if cmp_dir is None:
         out = p.programs[0].run_opts["out"]

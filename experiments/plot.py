@@ -6,7 +6,7 @@
 
 Each RUN_DIR is a comparison directory (experiments.compare) or a run directory (experiments.run); the
 files read are config.yaml, eval.csv, metrics.csv and summary.json. curves.png, reuse.png, diagnostics.png
-(Fig 3), results.csv and results.md (the same functions as experiments.compare: gedisc_jax.report) go into the comparison
+(Fig 3), results.csv and results.md (the same functions as experiments.compare: gedisc_jax.reporting.report) go into the comparison
 directory when there is exactly one, else into --out, else into a new report_<timestamp>/ beside the first run directory (inside it if it is a folder of runs).
 """
 from __future__ import annotations
@@ -26,8 +26,8 @@ def main(argv: list[str] | None = None) -> str:
     parser.add_argument("--out", default=None, help="folder for the figures and tables")
     args = parser.parse_args(argv)
 
-    from gedisc_jax.report import MANIFEST, ReportError, load_runs, write_report
-    from gedisc_jax.results import new_run_dir
+    from gedisc_jax.reporting.report import MANIFEST, ReportError, load_runs, write_report
+    from gedisc_jax.reporting.results import new_run_dir
 
     try:
         runs, info = load_runs(args.run_dirs)

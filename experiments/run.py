@@ -13,8 +13,8 @@ import time
 from typing import NoReturn
 
 from gedisc_jax import faults
-from gedisc_jax.config import (ALGOS, CONF_DIR, RUN_KEYS, ConfigError, split_config, suite_overlay,
-                               validate, validate_run_options)
+from gedisc_jax.config import (ALGOS, CONF_DIR, RUN_KEYS, ConfigError, split_config, suite_overlay, validate,
+                               validate_run_options)
 
 USAGE = "usage: python -m experiments.run [key=value ...]   (e.g. env=humanoid seeds=5 algo=ppo)"
 
@@ -225,8 +225,8 @@ def autotune_note(cfg, backend: str, xla_flags: str) -> str | None:
 
     if backend != "gpu" or not re.search(r"--xla_gpu_autotune_level=0(?!\d)", xla_flags):
         return None
-    from gedisc_jax.envs import make_env
-    from gedisc_jax.networks import TRUNKS, choose_network
+    from gedisc_jax.envs.registry import make_env
+    from gedisc_jax.core.networks import TRUNKS, choose_network
 
     if choose_network(make_env(cfg.env).obs_shape, cfg.network) not in TRUNKS:  # TRUNKS: the conv trunks
         return None
@@ -241,7 +241,7 @@ def join_processes(run_opts: dict) -> bool:
     only process, writes results and prints progress, the others train their share."""
     import jax
 
-    from gedisc_jax.runner import _cache_dir_in_use, enable_compile_cache, initialize_distributed
+    from gedisc_jax.host.runner import _cache_dir_in_use, enable_compile_cache, initialize_distributed
 
     first = not _cache_dir_in_use
     cache = enable_compile_cache(run_opts.get("compile_cache"))
@@ -256,8 +256,8 @@ def join_processes(run_opts: dict) -> bool:
 def run_follower(cfg, hp, run_opts: dict, checkpoints=None, resume: bool = False) -> dict:
     """A non-lead process of a distributed run: the same compiled program over its devices, no files of
     its own (it takes part in every checkpoint save and restore, which are collective)."""
-    from gedisc_jax.results import summarize
-    from gedisc_jax.runner import run
+    from gedisc_jax.reporting.results import summarize
+    from gedisc_jax.host.runner import run
 
     try:
         result = run(cfg, hp, seeds=run_opts["seeds"], seed=run_opts["seed"], chunks=run_opts["chunks"],
@@ -303,9 +303,10 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
     # Heavy imports only once the input is known to be good.
     from omegaconf import OmegaConf
 
-    from gedisc_jax.checkpoint import CheckpointError, Checkpoints, NoUsableCheckpoint
-    from gedisc_jax.results import RunWriter, eval_axis_label, new_run_dir, plot_curve, summarize, write_summary
-    from gedisc_jax.runner import NonFiniteError, blocks_per_chunk, run
+    from gedisc_jax.host.checkpoint import CheckpointError, Checkpoints, NoUsableCheckpoint
+    from gedisc_jax.reporting.results import (RunWriter, eval_axis_label, new_run_dir, plot_curve, summarize,
+                                              write_summary)
+    from gedisc_jax.host.runner import NonFiniteError, blocks_per_chunk, run
 
     lead = join_processes(run_opts)
     if resume_dir is None:
@@ -425,7 +426,7 @@ def kept_message(run_dir, per_chunk: int, resume_cmd: str, error) -> str:
     """After a failed write: the last good checkpoint (left as it was) and how to continue."""
     import errno
 
-    from gedisc_jax.checkpoint import CHECKPOINT_DIR, MANIFEST
+    from gedisc_jax.host.checkpoint import CHECKPOINT_DIR, MANIFEST
 
     ckpt_dir = run_dir / CHECKPOINT_DIR
     good = sorted((int(p.name) for p in ckpt_dir.iterdir() if p.name.isdigit() and (p / MANIFEST).is_file()),

@@ -73,11 +73,11 @@ def write_sweep(sweep_dir, result, run_opts: dict, flat: dict) -> list[dict]:
     """sweep.csv, sweep.md, curves.png, returns.png and a run directory per point. Returns the rows."""
     from omegaconf import OmegaConf
 
-    from gedisc_jax.report import load_run, plot_curves
-    from gedisc_jax.results import RunWriter, eval_axis_label, plot_curve, summarize, write_summary
-    from gedisc_jax.runner import RunResult
-    from gedisc_jax.stats import bootstrap_ci
-    from gedisc_jax.sweep import point_label
+    from gedisc_jax.reporting.report import load_run, plot_curves
+    from gedisc_jax.reporting.results import RunWriter, eval_axis_label, plot_curve, summarize, write_summary
+    from gedisc_jax.host.runner import RunResult
+    from gedisc_jax.reporting.stats import bootstrap_ci
+    from gedisc_jax.host.sweep import point_label
 
     rows, point_dirs = [], []
     for i, (point, hp) in enumerate(zip(result.points, result.hps)):
@@ -234,7 +234,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
 def _sweep(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, sweep_dir, manifest) -> list[dict]:
     follows = flat.get("value_clip") is None and "value_clip" not in grid
     from gedisc_jax.config import ConfigError, validate
-    from gedisc_jax.sweep import grid_points
+    from gedisc_jax.host.sweep import grid_points
 
     try:
         for p in grid_points(grid):  # every point is checked before anything compiles
@@ -243,8 +243,8 @@ def _sweep(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, sweep_dir, mani
         fail(str(e))
     from omegaconf import OmegaConf
 
-    from gedisc_jax.results import new_run_dir
-    from gedisc_jax.sweep import sweep
+    from gedisc_jax.reporting.results import new_run_dir
+    from gedisc_jax.host.sweep import sweep
 
     memory_bytes = None if memory_gb is None else int(memory_gb * 1024 ** 3)
     sweep_args = dict(seeds=run_opts["seeds"], seed=run_opts["seed"], chunks=run_opts["chunks"],

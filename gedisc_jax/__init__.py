@@ -5,7 +5,7 @@ Pipeline, in the order data flows (one module per stage):
   objectives → update → evaluation;  train composes them; config holds the knobs.
 """
 from .config import ConfigError, Hyperparams, TrainConfig, preset, split_config, validate
-from .train import Trainer, TrainState, make_train
+from gedisc_jax.core.train import Trainer, TrainState, make_train
 
 __all__ = ["ConfigError", "Hyperparams", "TrainConfig", "Trainer", "TrainState", "make_train", "preset",
            "split_config", "validate"]

@@ -13,7 +13,8 @@ from typing import Any, Mapping
 import jax.numpy as jnp
 from flax import struct
 
-from .envs import ENV_NAMES, GYMNAX_ENVS
+from gedisc_jax.envs.registry import ENV_NAMES
+from gedisc_jax.envs.gymnax import GYMNAX_ENVS
 
 ALGOS = ("gedisc", "ppo", "disc", "geppo")
 TRUNCATION_MODES = ("bootstrap", "terminal")
@@ -28,7 +29,7 @@ OPTIMIZERS = ("joint", "split")
 LR_RULES = ("anneal", "tv")
 SAMPLE_WEIGHTS = ("uniform", "age")
 NETWORKS = ("auto", "mlp", "nature_cnn", "minatar_cnn")  # see networks.choose_network
-HOST_VECTORS = ("auto", "sync", "async")  # host_envs.HOST_VECTOR_MODES
+HOST_VECTORS = ("auto", "sync", "async")  # envs.host.HOST_VECTOR_MODES
 
 
 class ConfigError(ValueError):

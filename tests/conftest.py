@@ -40,7 +40,7 @@ def _release_programs_of_unlisted_modules(request):
 
         import jax
 
-        from gedisc_jax import runner
+        from gedisc_jax.host import runner
 
         runner._COMPILED.clear()
         jax.clear_caches()

@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gedisc_jax.envs import ATARI_ENVS, make_env
+from gedisc_jax.envs.registry import ATARI_ENVS, make_env
 
 E, T = 3, 200
 
@@ -26,8 +26,8 @@ def _compiled_rollout(env, keys, actions):
 def test_compiled_rollout_matches_a_plain_ale_loop():
     from ale_py.vector_env import AtariVectorEnv
 
-    from gedisc_jax.atari import rom_name
-    from gedisc_jax.host_envs import instance_keys, seeds_from_keys
+    from gedisc_jax.envs.atari import rom_name
+    from gedisc_jax.envs.host import instance_keys, seeds_from_keys
 
     env = make_env("atari/Breakout")
     assert (env.obs_shape, env.action_size, env.discrete) == ((84, 84, 4), 4, True)
@@ -76,9 +76,9 @@ def test_atari_names_and_presets():
 
 
 def test_nature_cnn_policy_acts_on_frames_in_a_rollout():
-    from gedisc_jax.networks import make_networks
-    from gedisc_jax.normalization import Normalizer
-    from gedisc_jax.rollout import EpisodeLog, collect_rollout
+    from gedisc_jax.core.networks import make_networks
+    from gedisc_jax.core.normalization import Normalizer
+    from gedisc_jax.core.rollout import EpisodeLog, collect_rollout
 
     env = make_env("atari/Breakout")
     nets = make_networks(env.action_size, discrete=True, obs_ndim=3, network="nature_cnn")

@@ -4,11 +4,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gedisc_jax.batch_filter import per_dim_batch_filter
+from gedisc_jax.core.batch_filter import per_dim_batch_filter
 from gedisc_jax.config import preset
-from gedisc_jax.networks import make_networks
-from gedisc_jax.objectives import clipped_policy_loss, disc_policy_loss
-from gedisc_jax.update import Samples, adapt_actor_lr, age_weights, minibatch_loss, total_variation
+from gedisc_jax.core.networks import make_networks
+from gedisc_jax.core.objectives import clipped_policy_loss, disc_policy_loss
+from gedisc_jax.core.update import Samples, adapt_actor_lr, age_weights, minibatch_loss, total_variation
 
 rng = np.random.default_rng(0)
 
@@ -225,7 +225,7 @@ def test_presets_follow_table_ii():
 
 def test_filter_comparison_flag_at_the_boundary():
     """mean ρ' exactly 1 + ε_b: kept with the code's <=, dropped with the paper's <."""
-    from gedisc_jax.batch_filter import joint_batch_filter
+    from gedisc_jax.core.batch_filter import joint_batch_filter
 
     log_rho = jnp.zeros((3, 4))  # ρ = 1 everywhere: mean ρ' = 1 = 1 + ε_b for ε_b = 0
     valid = jnp.array([True, True, True])

@@ -81,7 +81,7 @@ def test_resume_refuses_finished_runs_and_other_overrides(tmp_path):
 
 
 def test_nan_stops_the_run_naming_iteration_and_seed():
-    from gedisc_jax.runner import NonFiniteError, run
+    from gedisc_jax.host.runner import NonFiniteError, run
 
     from gedisc_jax import preset
 

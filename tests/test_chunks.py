@@ -3,8 +3,8 @@ from __future__ import annotations
 
 import pytest
 
-from gedisc_jax.checkpoint import Checkpoints
-from gedisc_jax.runner import blocks_per_chunk
+from gedisc_jax.host.checkpoint import Checkpoints
+from gedisc_jax.host.runner import blocks_per_chunk
 
 
 def test_blocks_per_chunk_is_the_largest_divisor_within_the_target():

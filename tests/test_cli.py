@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from gedisc_jax.results import new_run_dir
+from gedisc_jax.reporting.results import new_run_dir
 from helpers import GEDISC_SMALL
 
 ROOT = Path(__file__).resolve().parents[1]

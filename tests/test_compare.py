@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import scipy.stats
 
-from gedisc_jax.stats import bootstrap_ci, final_return, mean_return, welch_t_test
+from gedisc_jax.reporting.stats import bootstrap_ci, final_return, mean_return, welch_t_test
 
 # --- statistics ----------------------------------------------------------------------------------
 
@@ -249,7 +249,7 @@ def test_bad_input_is_one_line_exit_2_before_compiling(tmp_path, capsys, args, n
 
 
 def test_table1_games_won_counts_the_highest_mean_per_game(tmp_path):
-    from gedisc_jax.report import RunData, games_won, table1_markdown
+    from gedisc_jax.reporting.report import RunData, games_won, table1_markdown
 
     def fake(env, label, all_returns, last_returns):
         per_seed = [{"seed": i, "train_return_all": a, "train_return_last100": b}
@@ -272,7 +272,7 @@ def test_table1_games_won_counts_the_highest_mean_per_game(tmp_path):
 
 def test_curve_axis_names_each_envs_eval_protocol(tmp_path):
     """The eval-curve y-axis comes from the runs' configs (episodes, eval_policy), per env panel."""
-    from gedisc_jax.report import RunData, _eval_label
+    from gedisc_jax.reporting.report import RunData, _eval_label
 
     def run(env, config):
         return RunData(tmp_path, env, "gedisc", "gedisc", config, np.arange(2), np.zeros((1, 2)), None, None, None)

@@ -51,7 +51,7 @@ def _mean_std(per_seed):
 
 def test_diagnostics_png_plots_the_per_iteration_mean_and_std_over_seeds(tmp_path, capsys):
     from experiments.plot import main
-    from gedisc_jax.report import diagnostic_series, load_runs, plot_diagnostics
+    from gedisc_jax.reporting.report import diagnostic_series, load_runs, plot_diagnostics
 
     rng = np.random.default_rng(0)
     written = {}
@@ -75,7 +75,7 @@ def test_diagnostics_png_plots_the_per_iteration_mean_and_std_over_seeds(tmp_pat
 
 
 def test_compare_report_writes_diagnostics_only_when_metrics_exist(tmp_path):
-    from gedisc_jax.report import load_runs, write_report
+    from gedisc_jax.reporting.report import load_runs, write_report
 
     rng = np.random.default_rng(1)
     _write_run(tmp_path / "runs" / "hopper_gedisc", "hopper", "gedisc", 2, rng)

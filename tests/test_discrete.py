@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from gedisc_jax.config import ConfigError, preset
-from gedisc_jax.envs import make_env
-from gedisc_jax.networks import make_networks
-from gedisc_jax.runner import run
+from gedisc_jax.envs.registry import make_env
+from gedisc_jax.core.networks import make_networks
+from gedisc_jax.host.runner import run
 
 
 def test_categorical_log_prob_and_is_weight_match_numpy():
@@ -119,7 +119,7 @@ def test_nature_cnn_shapes_scaling_and_first_layer_match_numpy():
 
 
 def test_minatar_cnn_and_network_choice():
-    from gedisc_jax.networks import choose_network
+    from gedisc_jax.core.networks import choose_network
 
     nets = make_networks(3, discrete=True, obs_ndim=3, network="minatar_cnn")
     params = nets.init(jax.random.PRNGKey(0), (10, 10, 4))
@@ -160,7 +160,7 @@ def test_atari_presets_follow_table_iii():
 
 
 def test_disabled_normalisation_passes_values_through():
-    from gedisc_jax.normalization import Normalizer, normalize_obs, scale_reward
+    from gedisc_jax.core.normalization import Normalizer, normalize_obs, scale_reward
 
     norm = Normalizer.create((84, 84, 4), 3, obs_norm=False, reward_scale=False)
     assert norm.obs_rms.mean.shape == ()  # no per-pixel statistics are kept
@@ -171,7 +171,7 @@ def test_disabled_normalisation_passes_values_through():
 
 
 def test_episode_log_matches_a_numpy_record_of_finished_episodes():
-    from gedisc_jax.rollout import LAST_EPISODES, EpisodeLog, RolloutStats
+    from gedisc_jax.core.rollout import LAST_EPISODES, EpisodeLog, RolloutStats
 
     rng = np.random.default_rng(3)
     log, history = EpisodeLog.create(), []

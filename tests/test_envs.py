@@ -5,7 +5,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gedisc_jax.envs import BRAX_ENVS, BraxEnv, make_env
+from gedisc_jax.envs.brax import BRAX_ENVS, BraxEnv
+from gedisc_jax.envs.registry import make_env
 
 
 @pytest.fixture(scope="module")

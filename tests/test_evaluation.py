@@ -6,10 +6,10 @@ import jax
 import numpy as np
 import pytest
 
-from gedisc_jax.envs import make_env
-from gedisc_jax.evaluation import evaluate, evaluate_points
-from gedisc_jax.networks import make_networks
-from gedisc_jax.normalization import RunningMeanStd, normalize_obs
+from gedisc_jax.envs.registry import make_env
+from gedisc_jax.core.evaluation import evaluate, evaluate_points
+from gedisc_jax.core.networks import make_networks
+from gedisc_jax.core.normalization import RunningMeanStd, normalize_obs
 
 EPISODES = 4
 

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from gedisc_jax import faults
-from gedisc_jax.checkpoint import CHECKPOINT_DIR, DAMAGED_DIR, MANIFEST, verify, write_manifest
+from gedisc_jax.host.checkpoint import CHECKPOINT_DIR, DAMAGED_DIR, MANIFEST, verify, write_manifest
 from test_checkpoint import ARGS, _final_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -200,7 +200,7 @@ def test_a_checkpoint_write_refused_by_the_os_is_one_line(reference, tmp_path, c
     """A real OS failure inside orbax's and tensorstore's threads (a file-size limit: EFBIG, as a full disk
     fails them with ENOSPC): one line, the earlier checkpoint intact, nothing left of the failed one."""
     from experiments.run import main
-    from gedisc_jax.checkpoint import Checkpoints
+    from gedisc_jax.host.checkpoint import Checkpoints
 
     save = Checkpoints.save
 
@@ -228,7 +228,7 @@ def test_a_checkpoint_write_refused_by_the_os_is_one_line(reference, tmp_path, c
 def test_sigint_saves_a_checkpoint_exits_130_and_the_resumed_run_is_bit_identical(reference, tmp_path, capsys,
                                                                                  monkeypatch):
     from experiments.run import main
-    from gedisc_jax.results import RunWriter
+    from gedisc_jax.reporting.results import RunWriter
 
     write_chunk = RunWriter.write_chunk
     calls = []
@@ -315,7 +315,7 @@ def test_a_second_ctrl_c_stops_at_once_and_the_saved_checkpoints_stay(tmp_path):
 
 def test_compare_interrupted_in_its_second_program_resumes_only_that_one(reference, tmp_path, capsys, monkeypatch):
     import experiments.compare as compare
-    from gedisc_jax.results import RunWriter
+    from gedisc_jax.reporting.results import RunWriter
 
     # two variants of one program (eps_b is traced): the compiled program of the reference, whose config
     # (eps_b=0.45, GeDISC's default) is the second variant's

@@ -10,7 +10,7 @@ import pytest
 
 from gedisc_jax import ConfigError, preset
 from gedisc_jax.config import Hyperparams
-from gedisc_jax.update import learning_rate
+from gedisc_jax.core.update import learning_rate
 from helpers import CARTPOLE_TINY
 
 
@@ -63,7 +63,7 @@ def test_a_cut_run_trains_exactly_like_the_start_of_the_full_run():
     """A run of 2048 steps with lr_horizon_steps=4096 logs the lr, and reaches the evaluations, of the first
     8 iterations of the 4096-step run (same seed). One block per chunk in both, so the two runs' programs
     are the same and the second compiles from the cache."""
-    from gedisc_jax.runner import run
+    from gedisc_jax.host.runner import run
 
     cfg_full, hp = preset("ppo", **{**CARTPOLE_TINY, "total_steps": 4096, "eval_every": 1024})
     cfg_cut = dataclasses.replace(cfg_full, total_steps=2048, lr_horizon_steps=4096)

@@ -10,11 +10,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gedisc_jax.buffer import add_batch, init_buffer
+from gedisc_jax.core.buffer import add_batch, init_buffer
 from gedisc_jax.config import Hyperparams, TrainConfig
-from gedisc_jax.normalization import Normalizer, RunningMeanStd
-from gedisc_jax.rollout import Transition
-from gedisc_jax.train import Trainer
+from gedisc_jax.core.normalization import Normalizer, RunningMeanStd
+from gedisc_jax.core.rollout import Transition
+from gedisc_jax.core.train import Trainer
 
 M, T, E, OBS, ACT = 3, 4, 2, 3, 2
 GAMMA, LAM = 0.9, 0.8
@@ -173,7 +173,7 @@ def test_pre_update_matches_numpy_loop_over_time_ordered_rows(case):
 
 
 def test_seed_keys_are_distinct_and_do_not_depend_on_the_number_of_seeds():
-    from gedisc_jax.runner import seed_keys
+    from gedisc_jax.host.runner import seed_keys
 
     k3, k2 = np.asarray(seed_keys(5, 3)), np.asarray(seed_keys(5, 2))
     np.testing.assert_array_equal(k3[:2], k2)

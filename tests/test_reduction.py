@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from gedisc_jax.config import preset
-from gedisc_jax.networks import make_networks
-from gedisc_jax.update import Samples, minibatch_loss
+from gedisc_jax.core.networks import make_networks
+from gedisc_jax.core.update import Samples, minibatch_loss
 
 OBS, ACT, B = 5, 3, 64
 

@@ -9,10 +9,10 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from gedisc_jax.envs import StepResult
-from gedisc_jax.networks import make_networks
-from gedisc_jax.normalization import Normalizer
-from gedisc_jax.rollout import collect_rollout
+from gedisc_jax.envs.base import StepResult
+from gedisc_jax.core.networks import make_networks
+from gedisc_jax.core.normalization import Normalizer
+from gedisc_jax.core.rollout import collect_rollout
 
 E, T, OBS = 2, 7, 2
 RESET = np.array([[50.0, -20.0], [-30.0, 40.0]], np.float32)  # far from any reachable obs

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 
 from gedisc_jax import preset
-from gedisc_jax.runner import compiled_run, eval_group_chunks, run
+from gedisc_jax.host.runner import compiled_run, eval_group_chunks, run
 
 from helpers import CARTPOLE_TINY
 

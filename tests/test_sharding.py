@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from gedisc_jax import preset
-from gedisc_jax.runner import padded_runs, run, seed_sharding
+from gedisc_jax.host.runner import padded_runs, run, seed_sharding
 from helpers import CARTPOLE_TINY
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -30,7 +30,7 @@ ONE_DEVICE = textwrap.dedent("""
     import json, sys
     import jax, numpy as np
     from gedisc_jax import preset
-    from gedisc_jax.runner import run
+    from gedisc_jax.host.runner import run
     assert jax.device_count() == 1, jax.devices()
     cfg, hp = preset("gedisc", **json.loads(sys.argv[1]))
     r = run(cfg, hp, seeds=int(sys.argv[2]), chunks=2)
@@ -147,7 +147,7 @@ def test_distributed_sweep_equals_the_in_process_sweep(tmp_path):
     """``experiments.sweep distributed=true``: 2 points × 3 seeds = 6 runs over the 2 processes (3 per
     device, the layout of the two-device in-process sweep); process 0 writes the one sweep directory,
     whose per-point curves equal the in-process sweep's."""
-    from gedisc_jax.sweep import sweep
+    from gedisc_jax.host.sweep import sweep
 
     cfg, hp = preset("gedisc", **CONFIG)
     ref = sweep(cfg, hp, {"eps1": [0.2, 0.4]}, seeds=3, chunks=2, on_plan=None, value_clip_follows_eps1=True)

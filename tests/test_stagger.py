@@ -12,8 +12,9 @@ import numpy as np
 import pytest
 
 from gedisc_jax import make_train, preset
-from gedisc_jax.envs import GymnaxEnv, start_offsets, stagger_starts
-from gedisc_jax.rollout import collect_rollout
+from gedisc_jax.envs.gymnax import GymnaxEnv
+from gedisc_jax.envs.base import start_offsets, stagger_starts
+from gedisc_jax.core.rollout import collect_rollout
 from helpers import CARTPOLE_TINY
 
 L, E, T = 12, 4, 30
@@ -83,12 +84,12 @@ def test_staggered_truncation_steps_and_uncounted_first_episodes():
 
 def test_rollout_statistics_leave_out_the_shortened_episodes():
     """Through collect_rollout and EpisodeLog (what summary.json's train_return_* read)."""
-    from gedisc_jax.rollout import EpisodeLog
+    from gedisc_jax.core.rollout import EpisodeLog
 
     cfg, hp = preset("ppo", **{**CARTPOLE_TINY, "episode_length": 20})
     tr = make_train(cfg)
     params = tr.networks.init(jax.random.PRNGKey(1), tr.env.obs_shape)
-    from gedisc_jax.normalization import Normalizer
+    from gedisc_jax.core.normalization import Normalizer
 
     norm = Normalizer.create(tr.env.obs_shape, cfg.num_envs, cfg.obs_norm, cfg.reward_scale)
     state = stagger_starts(tr.env, tr.env.reset(jax.random.PRNGKey(2), cfg.num_envs))

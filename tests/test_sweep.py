@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from gedisc_jax.config import ConfigError
-from gedisc_jax.sweep import estimate_run_bytes, grid_points, plan_sweep, sweep
+from gedisc_jax.host.sweep import estimate_run_bytes, grid_points, plan_sweep, sweep
 from helpers import GEDISC_SMALL, config_from_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -61,7 +61,7 @@ def small_sweep():
 def test_sweep_point_equals_a_separate_run(small_sweep):
     """Point g, seed i of the sweep is the same computation as a plain run with that point's values (to
     float32 rounding: the programs differ in batch size), and the two points differ."""
-    from gedisc_jax.runner import run
+    from gedisc_jax.host.runner import run
 
     cfg, hp, result = small_sweep
     assert result.eval_returns.shape == (2, SEEDS, cfg.num_evals + 1)

@@ -2,7 +2,7 @@
 import numpy as np
 import pytest
 
-from gedisc_jax.runner import run
+from gedisc_jax.host.runner import run
 from helpers import DISC_SMALL, GEDISC_SMALL, GEPPO_SMALL, PPO_SMALL, config_from_overrides
 
 

@@ -14,18 +14,17 @@ import pytest
 
 jax.config.update("jax_enable_x64", False)
 
-from gedisc_jax.advantage import vtrace_gae  # noqa: E402
-from gedisc_jax.batch_filter import joint_batch_filter, no_batch_filter  # noqa: E402
-from gedisc_jax.buffer import add_batch, init_buffer, slot_order, time_ordered  # noqa: E402
+from gedisc_jax.core.advantage import vtrace_gae  # noqa: E402
+from gedisc_jax.core.batch_filter import joint_batch_filter, no_batch_filter  # noqa: E402
+from gedisc_jax.core.buffer import add_batch, init_buffer, slot_order, time_ordered  # noqa: E402
 from gedisc_jax.config import Hyperparams  # noqa: E402
-from gedisc_jax.networks import log_prob, make_networks, orthogonal  # noqa: E402
-from gedisc_jax.normalization import (Normalizer, RunningMeanStd, normalize_obs,  # noqa: E402
-                                      scale_reward)
-from gedisc_jax.objectives import (clipped_policy_loss, clipped_value_loss, double_clip,  # noqa: E402
-                                   is_penalty, masked_mean, normalize_advantages)
-from gedisc_jax.rollout import Transition  # noqa: E402
-from gedisc_jax.update import (adapt_alpha, clip_by_global_norm, learning_rate,  # noqa: E402
-                               sample_shuffled, sample_with_replacement)
+from gedisc_jax.core.networks import log_prob, make_networks, orthogonal  # noqa: E402
+from gedisc_jax.core.normalization import Normalizer, RunningMeanStd, normalize_obs, scale_reward  # noqa: E402
+from gedisc_jax.core.objectives import (clipped_policy_loss, clipped_value_loss, double_clip,  # noqa: E402
+                                        is_penalty, masked_mean, normalize_advantages)
+from gedisc_jax.core.rollout import Transition  # noqa: E402
+from gedisc_jax.core.update import (adapt_alpha, clip_by_global_norm, learning_rate,  # noqa: E402
+                                    sample_shuffled, sample_with_replacement)
 
 RTOL = 1e-5
 ATOL = 1e-6

@@ -13,9 +13,9 @@ import optax
 import pytest
 
 from gedisc_jax.config import Hyperparams, TrainConfig
-from gedisc_jax.networks import make_networks
-from gedisc_jax.update import (EPOCH_METRICS, SAMPLERS, STEP_METRICS, Samples, minibatch_loss, minibatch_widths,
-                               pack_samples, run_epochs, width_index)
+from gedisc_jax.core.networks import make_networks
+from gedisc_jax.core.update import (EPOCH_METRICS, SAMPLERS, STEP_METRICS, Samples, minibatch_loss, minibatch_widths,
+                                    pack_samples, run_epochs, width_index)
 
 OBS, ACT, N, S = 3, 2, 32, 4  # obs dim, action dim, batch size, minibatches
 

@@ -1,7 +1,7 @@
 """Hyperparameter sweeps as one compiled program: a grid of traced hyperparameters × seeds is a ``vmap``.
 
     from gedisc_jax import preset
-    from gedisc_jax.sweep import sweep
+    from .sweep import sweep
     cfg, hp = preset("gedisc", env="inverted_double_pendulum")
     result = sweep(cfg, hp, {"eps1": [0.2, 0.4, 0.8], "eps2": [0.4, 0.8]}, seeds=5)
     result.final_return  # [points, seeds]
@@ -20,8 +20,8 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from . import faults
-from .config import HYPERPARAM_KEYS, ConfigError, Hyperparams, TrainConfig, validate
+from gedisc_jax import faults
+from gedisc_jax.config import HYPERPARAM_KEYS, ConfigError, Hyperparams, TrainConfig, validate
 
 MEMORY_FRACTION = 0.7  # of the device's memory that a sweep's programs may plan to use
 
@@ -133,7 +133,7 @@ def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float
     group finishes (to keep it); ``on_start(plan)`` before the first. A SIGINT/SIGTERM (``faults``) stops after the chunk in flight."""
     import time
 
-    from .envs import make_env
+    from gedisc_jax.envs.registry import make_env
     from .runner import run_sweep
 
     points = grid_points(grid)

@@ -7,7 +7,7 @@ termination (the baselines ``EpisodicLife`` semantics: the game goes on) and rew
 {−1, 0, 1}; reported episode returns are the raw scores of whole games. Evaluation runs on separate
 instances with whole games and raw rewards. ROMs come with the ale-py wheel (no download at run time).
 
-Design (as ``host_envs``): reset and step are ``jax.pure_callback`` calls with
+Design (as ``host``): reset and step are ``jax.pure_callback`` calls with
 ``vmap_method="broadcast_all"`` so that under the runner's vmap over seeds the engine sees the whole
 seeds × envs batch at once; the instances live on the host, one ``AtariVectorEnv`` per (game, role,
 batch size); a per-instance tick threads through the calls so XLA can neither reorder nor merge steps.
@@ -27,9 +27,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .envs import ATARI49, ATARI_PREFIX, EnvState, StepResult
-from .host_envs import HostEnv, HostPhysics, _flat, instance_keys, seeds_from_keys
+from .base import EnvState, StepResult, record_step
+from .host import HostEnv, HostPhysics, flat_instances, instance_keys, seeds_from_keys
 
+ATARI_PREFIX = "atari/"  # ALE games from pixels, stepped by ale-py on the host
+# The 49 games of the Nature DQN paper (the paper's Table I suite), in ale-py's CamelCase names.
+ATARI49 = ("Alien", "Amidar", "Assault", "Asterix", "Asteroids", "Atlantis", "BankHeist", "BattleZone", "BeamRider",
+           "Bowling", "Boxing", "Breakout", "Centipede", "ChopperCommand", "CrazyClimber", "DemonAttack",
+           "DoubleDunk", "Enduro", "FishingDerby", "Freeway", "Frostbite", "Gopher", "Gravitar", "Hero",
+           "IceHockey", "Jamesbond", "Kangaroo", "Krull", "KungFuMaster", "MontezumaRevenge", "MsPacman",
+           "NameThisGame", "Pong", "PrivateEye", "Qbert", "Riverraid", "RoadRunner", "Robotank", "Seaquest",
+           "SpaceInvaders", "StarGunner", "Tennis", "TimePilot", "Tutankham", "UpNDown", "Venture", "VideoPinball",
+           "WizardOfWor", "Zaxxon")
 MAX_FRAMES = 108_000  # per episode (30 minutes of play)
 FRAME_SKIP = 4
 OBS_SHAPE = (84, 84, 4)
@@ -106,7 +115,7 @@ def atari_set(game: str, role: str, n: int) -> AtariSet:
 
 
 class AtariEnv:
-    """An ALE game behind the ``BraxEnv`` interface (discrete actions, uint8 frames)."""
+    """An ALE game behind the ``base.Env`` interface (discrete actions, uint8 frames)."""
 
     discrete = True
     host_stepped = True  # emulators live on the CPU: the runner evaluates one chunk's points per call
@@ -127,12 +136,12 @@ class AtariEnv:
     _role = staticmethod(HostEnv._role)  # train instances (with_pool) or separate eval instances
 
     def _host_reset(self, role: str, key_data):
-        flat, lead = _flat(np.asarray(key_data), 1)
+        flat, lead = flat_instances(np.asarray(key_data), 1)
         obs = atari_set(self.game, role, flat.shape[0]).reset(flat)
         return obs.reshape(lead + OBS_SHAPE), np.zeros(lead, np.int32)
 
     def _host_step(self, role: str, tick, actions):
-        flat_tick, lead = _flat(np.asarray(tick), 0)
+        flat_tick, lead = flat_instances(np.asarray(tick), 0)
         out = atari_set(self.game, role, flat_tick.shape[0]).step(np.asarray(actions).reshape(-1))
         obs, final_obs, reward, term, trunc, game_over, finished = out
         shaped = lambda x, tail=(): x.reshape(lead + tail)
@@ -160,10 +169,6 @@ class AtariEnv:
         obs, final_obs, reward, term, trunc, game_over, finished, tick = jax.pure_callback(
             functools.partial(self._host_step, phys.role), shapes, phys.tick, action.astype(jnp.int32),
             vmap_method="broadcast_all")
-        done = term | trunc
-        result = StepResult(obs=obs, final_obs=final_obs, reward=reward, termination=term, truncation=trunc,
-                            finished_return=finished, episode_end=game_over)
-        new_state = state.replace(physics=phys.replace(obs=obs, tick=tick),
-                                  step_count=jnp.where(game_over, 0, state.step_count + 1),
-                                  episode_return=jnp.where(done, 0.0, state.episode_return + reward))
-        return new_state, result
+        # the engine reports whole games (a lost life ends only the training episode) and their raw returns
+        return record_step(state, phys.replace(obs=obs, tick=tick), final_obs, reward, term, trunc,
+                           episode_end=game_over, finished_return=finished)

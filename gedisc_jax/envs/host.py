@@ -1,7 +1,7 @@
 """Host environments: gymnasium tasks stepped on the host from inside the compiled program.
 
 Some tasks have no JAX physics (Box2D's BipedalWalkerHardcore, the real MuJoCo C engine behind
-gymnasium's ``-v5`` tasks). ``HostEnv`` gives them the same pure interface as ``BraxEnv`` so that the
+gymnasium's ``-v5`` tasks). ``HostEnv`` gives them the same pure interface (``base.Env``) as the jitted adapters so that the
 rest of the pipeline — buffer, V-trace, filter, epochs, evaluation, seeds — is unchanged and a run is
 still one compiled program per stage.
 
@@ -46,7 +46,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from .envs import EnvState, StepResult, count_episodes
+from .base import EnvState, StepResult, record_step
 
 GYM_PREFIX = "gym/"
 
@@ -190,7 +190,7 @@ class _PoolVector:
 
     def __init__(self, make, n: int, workers: int):
         ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(["gedisc_jax.host_envs"])  # imported once in the server, not per worker
+        ctx.set_forkserver_preload(["gedisc_jax.envs.host"])  # imported once in the server, not per worker
         workers = max(1, min(workers, n))
         self.bounds = [n * w // workers for w in range(workers + 1)]
         self.conns, self.procs = [], []
@@ -340,14 +340,14 @@ def host_set(env_id: str, max_steps: int | None, role: str, n: int, mode: str = 
         return _SETS[key]
 
 
-def _flat(x: np.ndarray, trailing: int) -> tuple[np.ndarray, tuple]:
+def flat_instances(x: np.ndarray, trailing: int) -> tuple[np.ndarray, tuple]:
     """Merge the leading (vmap) axes and E into one instance axis; returns (flat, leading shape with E)."""
     lead = x.shape[: x.ndim - trailing]
     return x.reshape((math.prod(lead),) + x.shape[x.ndim - trailing:]), lead
 
 
 class HostEnv:
-    """A gymnasium task behind the ``BraxEnv`` interface; reset and step run on the host.
+    """A gymnasium task behind the ``base.Env`` interface; reset and step run on the host.
 
     Continuous actions are clipped to the action space's bounds (as SB3 and CleanRL do for the
     published PPO numbers); discrete action spaces give a categorical policy."""
@@ -387,17 +387,17 @@ class HostEnv:
     # pure_callback hands over jax Arrays on the CPU: np.asarray views them without a copy, and keeps
     # every later reshape or comparison out of JAX's op-by-op dispatch (≈ 0.25 ms per step otherwise).
     def _host_reset(self, role: str, key_data):
-        flat, lead = _flat(np.asarray(key_data), 1)
+        flat, lead = flat_instances(np.asarray(key_data), 1)
         obs = self.host_set(role, flat.shape[0]).reset(flat)
         return obs.reshape(lead + self.obs_shape), np.zeros(lead, np.int32)
 
     def _host_offsets(self, role: str, ticks, offsets):
-        flat_ticks, lead = _flat(np.asarray(ticks), 0)
+        flat_ticks, lead = flat_instances(np.asarray(ticks), 0)
         flat_offsets = np.asarray(offsets).reshape(-1)
         return self.host_set(role, flat_ticks.shape[0]).set_time_limit_counters(flat_ticks, flat_offsets).reshape(lead)
 
     def _host_step(self, role: str, ticks, actions):
-        flat_ticks, lead = _flat(np.asarray(ticks), 0)
+        flat_ticks, lead = flat_instances(np.asarray(ticks), 0)
         flat_act = np.asarray(actions).reshape((flat_ticks.shape[0],) + self._act_shape)
         out = self.host_set(role, flat_ticks.shape[0]).step(flat_ticks, flat_act)
         obs, final_obs, reward, term, trunc, new_ticks = out
@@ -405,7 +405,7 @@ class HostEnv:
         return (shaped(obs, self.obs_shape), shaped(final_obs, self.obs_shape), shaped(reward), shaped(term),
                 shaped(trunc), shaped(new_ticks))
 
-    # -- device side (the BraxEnv interface) ---------------------------------------------------
+    # -- device side (the base.Env interface) ---------------------------------------------------
     @staticmethod
     def _role(with_pool: bool) -> str:
         return "train" if with_pool else "eval"
@@ -449,17 +449,5 @@ class HostEnv:
                   per_env(jnp.int32))
         obs, final_obs, reward, term, trunc, tick = jax.pure_callback(
             functools.partial(self._host_step, phys.role), shapes, phys.tick, action, vmap_method="broadcast_all")
-        return _account(state, phys.replace(obs=obs, tick=tick), final_obs, reward, term, trunc & ~term)
+        return record_step(state, phys.replace(obs=obs, tick=tick), final_obs, reward, term, trunc & ~term)
 
-
-def _account(state: EnvState, physics: HostPhysics, final_obs, reward, termination, truncation):
-    """Episode bookkeeping on the device from the host's flags (the host has already reset ended
-    instances): step count, running return, and the return of each episode that just ended."""
-    done = termination | truncation
-    episode_return = state.episode_return + reward
-    result = StepResult(obs=physics.obs, final_obs=final_obs, reward=reward, termination=termination,
-                        truncation=truncation, finished_return=jnp.where(done, episode_return, 0.0))
-    result, uncounted = count_episodes(state, result, done)
-    new_state = state.replace(physics=physics, step_count=jnp.where(done, 0, state.step_count + 1),
-                              episode_return=jnp.where(done, 0.0, episode_return), uncounted=uncounted)
-    return new_state, result

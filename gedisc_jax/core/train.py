@@ -16,8 +16,9 @@ from flax import struct
 from .advantage import vtrace_gae
 from .batch_filter import BATCH_FILTERS, FILTER_INPUT
 from .buffer import ReplayBuffer, add_batch, init_buffer, time_ordered
-from .config import Hyperparams, TrainConfig
-from .envs import BraxEnv, EnvState, make_env, stagger_starts
+from gedisc_jax.config import Hyperparams, TrainConfig
+from gedisc_jax.envs.base import Env, EnvState, stagger_starts
+from gedisc_jax.envs.registry import make_env
 from .evaluation import evaluate, evaluate_points
 from .networks import Networks, choose_network, make_networks
 from .normalization import Normalizer, normalize_obs, scale_reward
@@ -67,7 +68,7 @@ def explained_variance(pred, target, mask):
 class Trainer:
     """Holds the static parts of a run (env, networks, config) and exposes pure functions."""
 
-    def __init__(self, cfg: TrainConfig, env: BraxEnv | None = None, run_axis: str | None = None):
+    def __init__(self, cfg: TrainConfig, env: Env | None = None, run_axis: str | None = None):
         """``run_axis``: the name of the ``vmap`` axis over runs when the caller vmaps with one (the
         runner does); the update then picks one minibatch width for all runs (``update.run_epochs``)."""
         self.cfg = cfg

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import faults
+from gedisc_jax import faults
 
 CHECKPOINT_DIR = "checkpoints"
 MANIFEST = "SHA256SUMS"  # in every checkpoints/<n>/, written once the save is complete (`sha256sum -c` format)

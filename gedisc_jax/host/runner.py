@@ -13,9 +13,9 @@ import numpy as np
 from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from . import faults
-from .config import HYPERPARAM_KEYS, Hyperparams, TrainConfig, validate
-from .train import Trainer, make_train
+from gedisc_jax import faults
+from gedisc_jax.config import HYPERPARAM_KEYS, Hyperparams, TrainConfig, validate
+from gedisc_jax.core.train import Trainer, make_train
 
 
 def seed_keys(seed: int, seeds: int) -> jax.Array:

@@ -5,7 +5,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from .envs import BraxEnv, EnvState
+from gedisc_jax.envs.base import Env, EnvState
 from .networks import Networks
 from .normalization import Normalizer, normalize_obs
 
@@ -66,7 +66,7 @@ class EpisodeLog(struct.PyTreeNode):
                 "train_return_last100": jnp.sum(jnp.where(valid, self.last, 0.0)) / n_last}
 
 
-def collect_rollout(env: BraxEnv, networks: Networks, params, env_state: EnvState, normalizer: Normalizer,
+def collect_rollout(env: Env, networks: Networks, params, env_state: EnvState, normalizer: Normalizer,
                     key: jax.Array, num_steps: int, gamma, refresh_pool: bool = True):
     """Run T steps; returns (env_state, normalizer, batch [T, E, ...], stats).
 

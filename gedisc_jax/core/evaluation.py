@@ -5,7 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .envs import BraxEnv
+from gedisc_jax.envs.base import Env
 from .networks import Networks
 from .normalization import RunningMeanStd, normalize_obs
 
@@ -17,7 +17,7 @@ def _act(networks: Networks, params, obs_rms: RunningMeanStd, obs, action_key, t
     return networks.mode(dist)
 
 
-def _episode_returns(env: BraxEnv, state, act, num_envs: int):
+def _episode_returns(env: Env, state, act, num_envs: int):
     """Raw return of one episode in each of ``num_envs`` envs, stepped together by ``act(t, obs)`` in a
     ``while_loop`` that stops as soon as every episode has ended (or at the time limit)."""
     def cond(carry):
@@ -35,7 +35,7 @@ def _episode_returns(env: BraxEnv, state, act, num_envs: int):
     return jax.lax.while_loop(cond, body, init)[2]
 
 
-def evaluate(env: BraxEnv, networks: Networks, params, obs_rms: RunningMeanStd, key, episodes: int,
+def evaluate(env: Env, networks: Networks, params, obs_rms: RunningMeanStd, key, episodes: int,
              policy: str = "mode"):
     """Mean raw return of ``episodes`` episodes run in parallel. A ``while_loop`` stops as soon as
     every episode has ended, so short early-training episodes cost little. ``policy='mode'`` acts
@@ -48,7 +48,7 @@ def evaluate(env: BraxEnv, networks: Networks, params, obs_rms: RunningMeanStd, 
     return _episode_returns(env, state, act, episodes).mean()
 
 
-def evaluate_points(env: BraxEnv, networks: Networks, params, obs_rms: RunningMeanStd, keys, episodes: int,
+def evaluate_points(env: Env, networks: Networks, params, obs_rms: RunningMeanStd, keys, episodes: int,
                     policy: str = "mode"):
     """``evaluate`` of P points (params, obs_rms and keys stacked on a leading axis) side by side, as one
     batch of P·episodes envs: one physics step per time step for all of them (not a ``vmap`` of P

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import faults
+from gedisc_jax import faults
 
 
 def new_run_dir(base: str | os.PathLike, name: str) -> Path:

@@ -1,0 +1,31 @@
+"""Env names and ``make_env``: which adapter runs a name. The adapters own their tables (``BRAX_ENVS``,
+``GYMNAX_ENVS``, ``ATARI49``); this module joins them into the names the CLI accepts."""
+from __future__ import annotations
+
+from .atari import ATARI49, ATARI_PREFIX, AtariEnv
+from .brax import BRAX_ENVS, BraxEnv
+from .gymnax import GYMNAX_ENVS, GymnaxEnv
+from .host import GYM_PREFIX, HostEnv
+
+# gymnasium tasks without JAX physics, stepped on the host (host.HostEnv); any gym/<id> works
+# through make_env, these are the ones the CLI accepts.
+GYM_ENVS = tuple(GYM_PREFIX + i for i in (
+    "BipedalWalkerHardcore-v3", "Humanoid-v5", "Ant-v5", "HalfCheetah-v5", "Hopper-v5", "Walker2d-v5",
+    "Swimmer-v5", "InvertedPendulum-v5", "InvertedDoublePendulum-v5", "HumanoidStandup-v5"))
+ATARI_ENVS = tuple(ATARI_PREFIX + g for g in ATARI49)
+ENV_NAMES = tuple(sorted(BRAX_ENVS)) + tuple(sorted(GYMNAX_ENVS)) + GYM_ENVS + ATARI_ENVS
+ENV_LISTS = {"atari49": ATARI_ENVS}  # names that stand for a list of envs (experiments.compare envs=atari49)
+
+
+def make_env(name: str, episode_length: int | None = None, host_vector: str = "auto"):
+    """The adapter for ``name``: Brax/MJX (continuous), gymnax (discrete), a host env (gym/<id>; stepped in
+    worker processes or in this one, as ``host_vector`` says) or an Atari game (atari/<Game>)."""
+    if name.startswith(GYM_PREFIX):
+        return HostEnv(name, episode_length, host_vector)
+    if name.startswith(ATARI_PREFIX):
+        return AtariEnv(name, episode_length)
+    if name in GYMNAX_ENVS:
+        return GymnaxEnv(name, episode_length)
+    if name not in BRAX_ENVS:
+        raise ValueError(f"unknown env {name!r}; valid: {', '.join(ENV_NAMES)}")
+    return BraxEnv(name, episode_length or 1000)
