@@ -44,7 +44,7 @@ import tarfile
 import time
 from pathlib import Path
 
-from experiments.run import fail
+from gedisc_jax.host.cli import fail
 
 MODULES = ("compare", "sweep")
 DONE = "DONE.json"

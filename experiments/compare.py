@@ -25,10 +25,12 @@ import re
 import sys
 from pathlib import Path
 
-from experiments.run import fail, join_processes, resolve, resume_dir_arg, train_and_write
 from gedisc_jax import faults
 from gedisc_jax.config import ALGOS, CONF_DIR
 from gedisc_jax.envs.registry import ENV_LISTS, ENV_NAMES
+from gedisc_jax.host.cli import fail, resolve, resume_dir_arg, train_and_write
+from gedisc_jax.host.startup import join_processes
+from gedisc_jax.reporting.console import print_comparison
 
 USAGE = ("usage: python -m experiments.compare [envs=[a,b]] [algos=[gedisc,ppo] | ablation=NAME] "
          "[key=value ...]")
@@ -327,13 +329,7 @@ def _compare(p: Plan, argv: list[str], cmp_dir: Path | None, manifest: dict | No
     except faults.WriteFailed as e:
         raise faults.Fault(f"{e}; every program finished and is kept; free some space, then write the report "
                            f"with: python -m experiments.plot {cmp_dir}") from None
-    print()
-    print(markdown)
-    print("wall time per program (compile included):")
-    for r in manifest["runs"]:
-        print(f"  {r['env']:<24} {r['label']:<20} {r['wall_s']:8.1f} s (compile {r['compile_s']:.1f} s)")
-    print(f"  {'total':<45} {sum(r['wall_s'] for r in manifest['runs']):8.1f} s")
-    print(f"comparison directory: {cmp_dir}")
+    print_comparison(markdown, manifest["runs"], cmp_dir)
     return {"dir": str(cmp_dir), "summaries": summaries, "markdown": markdown}
 
 

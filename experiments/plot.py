@@ -15,7 +15,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from experiments.run import fail
+from gedisc_jax.host.cli import fail
 
 
 def main(argv: list[str] | None = None) -> str:

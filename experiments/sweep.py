@@ -21,9 +21,11 @@ import sys
 import types
 from pathlib import Path
 
-from experiments.run import fail, join_processes, resolve, resume_dir_arg, steps_note
 from gedisc_jax import faults
 from gedisc_jax.config import HYPERPARAM_KEYS
+from gedisc_jax.host.cli import fail, resolve, resume_dir_arg, steps_note
+from gedisc_jax.host.startup import join_processes
+from gedisc_jax.reporting.console import sweep_progress_line
 
 MANIFEST = "sweep.json"  # the command, the groups and which of them finished (what resume= reads)
 GROUPS_DIR = "groups"  # group_<g>.npz: a finished group's results, exact
@@ -289,8 +291,7 @@ def _sweep(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, sweep_dir, mani
             latest_eval[group] = (int(steps[-1]), float(evals[:, -1].mean()))
         if run_opts["progress"] and metrics:  # one line per chunk trained
             step, value = latest_eval.get(group, (0, float("nan")))
-            print(f"group {group + 1}: steps {done_evals * cfg.eval_every:,}/{cfg.env_steps:,} | "
-                  f"eval return (mean over the group's runs) {value:.1f} at {step:,}", flush=True)
+            print(sweep_progress_line(group, done_evals * cfg.eval_every, cfg.env_steps, step, value), flush=True)
 
     def on_plan(text):
         print(text, flush=True)

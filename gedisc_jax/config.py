@@ -259,6 +259,7 @@ def _to_float(v):
 
 
 CONF_DIR = Path(__file__).parent / "conf"
+PRESETS = tuple(sorted(p.stem for p in (CONF_DIR / "preset").glob("*.yaml")))  # named budgets: preset=quick
 RUN_KEYS = ("seeds", "seed", "out", "progress", "chunks", "checkpoint_every", "keep_checkpoints",
             "resume", "distributed", "compile_cache", "preempt_checkpoint")  # keys of the CLI, not of the train config
 
@@ -285,17 +286,54 @@ def suite_overlay(algo: str, env: str) -> dict[str, Any]:
     return OmegaConf.to_container(OmegaConf.load(path)) if path and path.exists() else {}
 
 
-def load_defaults(algo: str = "gedisc", env: str | None = None) -> dict[str, Any]:
-    """The flat default config for ``algo`` (config.yaml merged with algo/<algo>.yaml and, for an env of
-    a suite such as Atari, that suite's preset), run keys dropped."""
+def compose(overrides: list[str]) -> dict[str, Any]:
+    """The one place a flat config is composed: conf/config.yaml, the algorithm's preset (``algo=``, from
+    conf/algo/), a named budget (``preset=``, from conf/preset/), Hydra-style ``key=value`` overrides, and
+    for an env of a suite such as Atari that suite's preset, which replaces the algorithm's defaults but
+    never a key given in ``overrides``. Every override key is checked first; a bad one raises ConfigError
+    (one line). Run keys (``RUN_KEYS``) are included."""
+    from hydra import compose as hydra_compose, initialize_config_dir
+    from hydra.core.override_parser.overrides_parser import OverridesParser
     from omegaconf import OmegaConf
 
-    _choice("algo", algo, ALGOS)
+    try:
+        parsed = OverridesParser.create().parse_overrides(overrides)
+    except Exception as e:  # Hydra's grammar errors are multi-line
+        raise ConfigError(f"cannot parse overrides {' '.join(overrides)!r}: {str(e).splitlines()[0]}") from None
     base = OmegaConf.load(CONF_DIR / "config.yaml")
-    base.pop("defaults", None)
-    merged = OmegaConf.to_container(OmegaConf.merge(base, OmegaConf.load(CONF_DIR / "algo" / f"{algo}.yaml")))
-    merged.update(suite_overlay(algo, env or merged["env"]))
-    return {k: v for k, v in merged.items() if k not in RUN_KEYS}
+    algo_cfg = OmegaConf.load(CONF_DIR / "algo" / "gedisc.yaml")
+    known = (set(base.keys()) | set(algo_cfg.keys()) | {"preset"}) - {"defaults"}
+    for o in parsed:
+        key = o.key_or_group
+        if o.package or key.startswith(("+", "~")) or o.is_add() or o.is_delete():
+            raise ConfigError(f"override {o.input_line!r} adds or deletes keys; only key=value of existing keys "
+                              f"is allowed")
+        if key not in known:
+            raise ConfigError(f"unknown config key {key!r}; valid keys: {', '.join(sorted(known))}")
+        if key == "algo" and o.value() not in ALGOS:
+            raise ConfigError(f"algo={o.value()!r} is not valid; choose one of: {', '.join(ALGOS)}")
+        if key == "preset" and o.value() not in PRESETS:
+            raise ConfigError(f"preset={o.value()!r} is not valid; choose one of: {', '.join(PRESETS)}")
+        if o.is_sweep_override():
+            raise ConfigError(f"{o.input_line!r} is a sweep; use python -m experiments.sweep for grids")
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
+        try:
+            cfg = hydra_compose(config_name="config", overrides=overrides)
+        except Exception as e:
+            raise ConfigError(str(e).splitlines()[0]) from None
+    flat = OmegaConf.to_container(cfg, resolve=True)
+    # a suite preset (Table III for atari/<Game>) replaces the algo's defaults, not the user's overrides
+    given = {o.key_or_group for o in parsed}
+    flat.update({k: v for k, v in suite_overlay(flat["algo"], flat["env"]).items() if k not in given})
+    return flat
+
+
+def load_defaults(algo: str = "gedisc", env: str | None = None) -> dict[str, Any]:
+    """The flat default config for ``algo`` (``compose``: config.yaml, algo/<algo>.yaml and, for an env of
+    a suite such as Atari, that suite's preset), run keys dropped."""
+    _choice("algo", algo, ALGOS)
+    flat = compose([f"algo={algo}"] + ([f"env={env}"] if env is not None else []))
+    return {k: v for k, v in flat.items() if k not in RUN_KEYS}
 
 
 def preset(algo: str, **overrides) -> tuple[TrainConfig, Hyperparams]:

@@ -13,8 +13,7 @@ CARTPOLE_TINY = dict(env="cartpole", num_envs=8, batch_size=256, num_batches=4, 
 
 def config_from_overrides(overrides):
     """(TrainConfig, Hyperparams, run options) exactly as the CLI resolves them."""
-    from experiments.run import compose
-    from gedisc_jax.config import RUN_KEYS, split_config
+    from gedisc_jax.config import RUN_KEYS, compose, split_config
 
     flat = compose(list(overrides))
     run_opts = {k: flat.pop(k) for k in RUN_KEYS}

@@ -61,7 +61,7 @@ def test_compiled_rollout_matches_a_plain_ale_loop():
 
 
 def test_atari_names_and_presets():
-    from experiments.run import resolve
+    from gedisc_jax.host.cli import resolve
 
     assert len(ATARI_ENVS) == 49 and "atari/SpaceInvaders" in ATARI_ENVS
     cfg, hp, _, _ = resolve(["env=atari/Pong", "algo=gedisc"])

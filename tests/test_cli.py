@@ -106,7 +106,7 @@ def test_unwritable_out_is_a_clean_error(tmp_path):
 
 def test_rounding_total_steps_down_is_said():
     """total_steps trains whole eval periods; a remainder is announced with the steps actually trained."""
-    from experiments.run import resolve, steps_note
+    from gedisc_jax.host.cli import resolve, steps_note
 
     cfg = resolve(["env=atari/Breakout", "total_steps=200000"])[0]  # Atari evaluates every 102,400 steps
     assert cfg.env_steps == 102400
@@ -118,7 +118,7 @@ def test_rounding_total_steps_down_is_said():
 
 def test_gpu_autotuning_off_for_a_cnn_is_said():
     """--xla_gpu_autotune_level=0 with convolutions on the GPU gets a note; MLPs, the CPU and other levels do not."""
-    from experiments.run import autotune_note, resolve
+    from gedisc_jax.host.cli import autotune_note, resolve
 
     atari = resolve(["env=atari/Breakout"])[0]
     off = "--xla_force_host_platform_device_count=2 --xla_gpu_autotune_level=0"

@@ -216,7 +216,7 @@ def test_same_seed_twice_is_identical(ppo_run):
 
 
 def test_cli_accepts_gym_names_and_rejects_unknown_ones(capsys):
-    from experiments.run import resolve
+    from gedisc_jax.host.cli import resolve
 
     cfg, _, _, _ = resolve(["env=gym/Hopper-v5", "algo=ppo"])
     assert cfg.env == "gym/Hopper-v5"

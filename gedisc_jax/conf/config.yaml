@@ -3,6 +3,7 @@
 defaults:
   - _self_
   - algo: gedisc
+  - preset: null  # preset=quick: a named budget from preset/ (applied over the algo's preset)
 
 # --- run ----------------------------------------------------------------------------------------
 env: inverted_pendulum

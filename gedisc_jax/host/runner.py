@@ -46,44 +46,6 @@ def seed_sharding(runs: int):
     return NamedSharding(Mesh(np.array(devices), ("seeds",)), PartitionSpec("seeds"))
 
 
-def initialize_distributed() -> None:
-    """Join a multi-process run (one process per host, each driving its local GPUs). Coordinator,
-    process count and id come from JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and JAX_PROCESS_ID when
-    set, else from the cluster (SLURM, Open MPI, …). Must run before anything touches a device."""
-    import os
-
-    if jax.distributed.is_initialized():
-        return
-    env = lambda name: int(os.environ[name]) if os.environ.get(name) else None
-    jax.distributed.initialize(coordinator_address=os.environ.get("JAX_COORDINATOR_ADDRESS"),
-                               num_processes=env("JAX_NUM_PROCESSES"), process_id=env("JAX_PROCESS_ID"))
-
-
-DEFAULT_COMPILE_CACHE = "~/.cache/gedisc_jax/xla"
-_cache_dir_in_use: list = []  # set once per process
-
-
-def enable_compile_cache(path: str | None = DEFAULT_COMPILE_CACHE) -> str | None:
-    """Turn on JAX's persistent compilation cache in ``path`` (None: off), so that a command run a second
-    time loads its programs instead of compiling them. ``JAX_COMPILATION_CACHE_DIR``, when set, wins (jax
-    reads it itself). Returns the directory in use, or None. Call before the first compile."""
-    import os
-
-    if _cache_dir_in_use:
-        return _cache_dir_in_use[0]
-    env_dir = os.environ.get("JAX_COMPILATION_CACHE_DIR")
-    if env_dir:
-        directory = env_dir
-    elif path is None:
-        return None
-    else:
-        directory = os.path.expanduser(str(path))
-        os.makedirs(directory, exist_ok=True)
-        jax.config.update("jax_compilation_cache_dir", directory)
-    _cache_dir_in_use.append(directory)
-    return directory
-
-
 def put(tree, sharding):
     """Host values (the same on every process) → arrays laid out by ``sharding``, which may span the
     devices of several processes (``jax.device_put`` needs every device addressable)."""
