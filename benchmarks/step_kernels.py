@@ -25,6 +25,7 @@ import optax  # noqa: E402
 
 from gedisc_jax import preset  # noqa: E402
 from gedisc_jax.core.networks import make_networks  # noqa: E402
+from gedisc_jax.core.objectives import OBJECTIVES  # noqa: E402
 from gedisc_jax.core.update import Samples, run_epochs  # noqa: E402
 
 SKIP = {"parameter", "tuple", "get-tuple-element", "constant", "bitcast", "copy-start", "copy-done"}
@@ -45,7 +46,7 @@ def main():
     on[-N:] = 1
     samples = Samples(obs=f(R, obs), action=f(R, act), behaviour_log_prob=f(R), log_rho=0.1 * f(R), advantage=f(R),
                       target=f(R), old_value=f(R), on_policy=jnp.asarray(on),
-                      behaviour_log_prob_per_dim=f(R, act) if cfg.objective == "disc" else None)
+                      behaviour_log_prob_per_dim=f(R, act) if OBJECTIVES[cfg.objective].per_dim else None)
     included = jnp.asarray(np.arange(M) >= M - a.n_act)
     networks = make_networks(act, cfg.hidden)
     params = networks.init(jax.random.PRNGKey(0), obs)

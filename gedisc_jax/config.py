@@ -13,23 +13,28 @@ from typing import Any, Mapping
 import jax.numpy as jnp
 from flax import struct
 
-from gedisc_jax.envs.registry import ENV_NAMES
+from gedisc_jax.core import parts
+from gedisc_jax.core.batch_filter import BATCH_FILTERS
+from gedisc_jax.core.objectives import ADV_NORMS as _ADV_NORMS, OBJECTIVES as _OBJECTIVES
 from gedisc_jax.envs.gymnax import GYMNAX_ENVS
+from gedisc_jax.envs.host import HOST_VECTOR_MODES
+from gedisc_jax.envs.registry import ENV_NAMES
 
-ALGOS = ("gedisc", "ppo", "disc", "geppo")
+# Valid choices: the keys of the registries the trainer looks its parts up in (core.parts).
+ALGOS = tuple(parts.ALGORITHMS)
+CENTERS = tuple(parts.CENTERS)
+SAMPLERS = tuple(parts.SAMPLERS)
+FILTERS = tuple(BATCH_FILTERS)
+OBJECTIVES = tuple(_OBJECTIVES)
+ADV_NORMS = tuple(_ADV_NORMS)
+LR_RULES = tuple(parts.LR_RULES)
+ALPHA_RULES = tuple(parts.ALPHA_RULES)
 TRUNCATION_MODES = ("bootstrap", "terminal")
 EVAL_POLICIES = ("mode", "sample")  # evaluation actions: most likely / mean, or drawn from the policy
-ALPHA_RULES = ("code", "paper")
-CENTERS = ("behaviour", "one")
-SAMPLERS = ("replacement", "shuffle")
-FILTERS = ("joint", "per_dim", "none")
-OBJECTIVES = ("clip", "disc")
-ADV_NORMS = ("truncated", "untruncated", "weighted")
 OPTIMIZERS = ("joint", "split")
-LR_RULES = ("anneal", "tv")
 SAMPLE_WEIGHTS = ("uniform", "age")
 NETWORKS = ("auto", "mlp", "nature_cnn", "minatar_cnn")  # see networks.choose_network
-HOST_VECTORS = ("auto", "sync", "async")  # envs.host.HOST_VECTOR_MODES
+HOST_VECTORS = HOST_VECTOR_MODES
 
 
 class ConfigError(ValueError):
@@ -166,9 +171,10 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
         _positive_int(name, getattr(cfg, name))
     if cfg.episode_length is not None:
         _positive_int("episode_length", cfg.episode_length)
-    if cfg.algo == "disc" and cfg.env in GYMNAX_ENVS:
-        raise ConfigError(f"algo=disc needs a factorised (per-dimension) policy and cannot run on the discrete "
-                          f"env={cfg.env!r}; choose gedisc, ppo or geppo, or a continuous env")
+    if parts.ALGORITHMS[cfg.algo].factorised_policy and cfg.env in GYMNAX_ENVS:
+        others = [a for a in ALGOS if not parts.ALGORITHMS[a].factorised_policy]
+        raise ConfigError(f"algo={cfg.algo} needs a factorised (per-dimension) policy and cannot run on the discrete "
+                          f"env={cfg.env!r}; choose {', '.join(others[:-1])} or {others[-1]}, or a continuous env")
     if cfg.batch_size % cfg.num_envs:
         raise ConfigError(f"batch_size={cfg.batch_size} is not divisible by num_envs={cfg.num_envs}; "
                           f"choose num_envs among the divisors of {cfg.batch_size}")

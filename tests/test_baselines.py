@@ -8,7 +8,8 @@ from gedisc_jax.core.batch_filter import per_dim_batch_filter
 from gedisc_jax.config import preset
 from gedisc_jax.core.networks import make_networks
 from gedisc_jax.core.objectives import clipped_policy_loss, disc_policy_loss
-from gedisc_jax.core.update import Samples, adapt_actor_lr, age_weights, minibatch_loss, total_variation
+from gedisc_jax.core.parts import adapt_actor_lr, age_weights, parts_of, total_variation
+from gedisc_jax.core.update import Samples, minibatch_loss
 
 rng = np.random.default_rng(0)
 
@@ -140,7 +141,7 @@ def test_geppo_minibatch_loss_matches_numpy_loop(adv_norm):
     mask = (jnp.arange(64) % 7 != 3).astype(jnp.float32)
     cfg, hp = preset("geppo", adv_norm=adv_norm)
     alpha = 0.7
-    loss, aux = minibatch_loss(params, networks, mb, mask, hp, alpha, True, cfg.objective, cfg.adv_norm)
+    loss, aux = minibatch_loss(params, networks, mb, mask, hp, alpha, True, parts_of(cfg).objective, parts_of(cfg).adv_norm)
     m = np.asarray(mask)
     sel = m > 0
     logp, _ = _np_logp(params, networks, mb)
@@ -176,7 +177,8 @@ def test_disc_loss_uses_per_dimension_ratios():
     mb = mb.replace(log_rho=0.3 * jax.random.normal(jax.random.PRNGKey(4), (64,)))
     cfg, hp = preset("disc")
     mask = (jnp.arange(64) % 5 != 2).astype(jnp.float32)
-    _, aux = minibatch_loss(params, networks, mb, mask, hp, 1.0, True, cfg.objective, cfg.adv_norm)
+    _, aux = minibatch_loss(params, networks, mb, mask, hp, 1.0, True, parts_of(cfg).objective,
+                            parts_of(cfg).adv_norm)
     m = np.asarray(mask)
     _, per_dim = _np_logp(params, networks, mb)
     ratio = np.exp(per_dim - np.asarray(mb.behaviour_log_prob_per_dim, np.float64))  # [B, D]

@@ -10,7 +10,7 @@ import pytest
 
 from gedisc_jax import ConfigError, preset
 from gedisc_jax.config import Hyperparams
-from gedisc_jax.core.update import learning_rate
+from gedisc_jax.core.parts import learning_rate
 from helpers import CARTPOLE_TINY
 
 

@@ -23,8 +23,8 @@ from gedisc_jax.core.normalization import Normalizer, RunningMeanStd, normalize_
 from gedisc_jax.core.objectives import (clipped_policy_loss, clipped_value_loss, double_clip,  # noqa: E402
                                         is_penalty, masked_mean, normalize_advantages)
 from gedisc_jax.core.rollout import Transition  # noqa: E402
-from gedisc_jax.core.update import (adapt_alpha, clip_by_global_norm, learning_rate,  # noqa: E402
-                                    sample_shuffled, sample_with_replacement)
+from gedisc_jax.core.parts import adapt_alpha, learning_rate, sample_shuffled, sample_with_replacement  # noqa: E402
+from gedisc_jax.core.update import clip_by_global_norm  # noqa: E402
 
 RTOL = 1e-5
 ATOL = 1e-6

@@ -14,8 +14,9 @@ import pytest
 
 from gedisc_jax.config import Hyperparams, TrainConfig
 from gedisc_jax.core.networks import make_networks
-from gedisc_jax.core.update import (EPOCH_METRICS, SAMPLERS, STEP_METRICS, Samples, minibatch_loss, minibatch_widths,
-                                    pack_samples, run_epochs, width_index)
+from gedisc_jax.core.parts import SAMPLERS, parts_of
+from gedisc_jax.core.update import (EPOCH_METRICS, STEP_METRICS, Samples, minibatch_loss, minibatch_widths, pack_samples,
+                                    run_epochs, width_index)
 
 OBS, ACT, N, S = 3, 2, 32, 4  # obs dim, action dim, batch size, minibatches
 
@@ -79,8 +80,9 @@ def reference_epochs(key, params, samples, included, networks, hp, alpha, actor_
     count = 0
     steps, diags = [], []
     lrs = {"actor": actor_lr, "critic": critic_lr, "shared": actor_lr}
+    parts = parts_of(cfg)
     grad = jax.jit(jax.grad(lambda q, mb, m: minibatch_loss(q, networks, mb, m, hp, alpha, cfg.is_penalty,
-                                                            cfg.objective, cfg.adv_norm), has_aux=True))
+                                                            parts.objective, parts.adv_norm), has_aux=True))
     for epoch_key in jax.random.split(key, cfg.epochs):
         idx, mask = map(np.asarray, sample_fn(epoch_key, included, cfg.batch_size, cfg.minibatches))
         for s in range(cfg.minibatches):
@@ -88,7 +90,7 @@ def reference_epochs(key, params, samples, included, networks, hp, alpha, actor_
             g, aux = grad(p, mb, jnp.asarray(mask[s]))
             if s == 0:
                 _, d = minibatch_loss(p, networks, mb, jnp.asarray(mask[s]), hp, alpha, cfg.is_penalty,
-                                      cfg.objective, cfg.adv_norm)
+                                      parts.objective, parts.adv_norm)
                 diags.append([float(d[k]) for k in EPOCH_METRICS])
             g = jax.tree_util.tree_map(np.asarray, g)
             clipped = ["actor"] if cfg.optimizer == "split" else list(g)

@@ -5,6 +5,8 @@ Computed once per iteration with ρ = π_k/μ, before the epochs. Inputs are per
 """
 from __future__ import annotations
 
+from typing import Callable, NamedTuple
+
 import jax
 import jax.numpy as jnp
 
@@ -44,6 +46,13 @@ def no_batch_filter(log_rho: jax.Array, slot_valid: jax.Array, eps_b, inclusive:
     return _keep_newest(slot_valid), mean_rho_prime(log_rho)
 
 
-BATCH_FILTERS = {"joint": joint_batch_filter, "per_dim": per_dim_batch_filter, "none": no_batch_filter}
-# which log-ratio each filter reads: joint [M, T, E] or per-dimension [M, T, E, D]
-FILTER_INPUT = {"joint": "joint", "per_dim": "per_dim", "none": "joint"}
+class BatchFilter(NamedTuple):
+    """A batch filter and which log-ratio it reads: joint [M, T, E] or (``per_dim``) per-dimension [M, T, E, D]."""
+
+    select: Callable
+    per_dim: bool
+
+
+BATCH_FILTERS = {"joint": BatchFilter(joint_batch_filter, per_dim=False),
+                 "per_dim": BatchFilter(per_dim_batch_filter, per_dim=True),
+                 "none": BatchFilter(no_batch_filter, per_dim=False)}

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 
 from gedisc_jax.envs.base import Env
+
 from .networks import Networks
 from .normalization import RunningMeanStd, normalize_obs
 

@@ -5,6 +5,8 @@ minibatches keep one fixed shape while the number of reused batches changes.
 """
 from __future__ import annotations
 
+from typing import Callable, NamedTuple
+
 import jax
 import jax.numpy as jnp
 
@@ -72,3 +74,38 @@ def clipped_value_loss(values, old_values, targets, value_clip, mask, weight=1.0
     (weighted) MSE of GePPO."""
     clipped = old_values + jnp.clip(values - old_values, -value_clip, value_clip)
     return 0.5 * masked_mean(weight * jnp.maximum((values - targets) ** 2, (clipped - targets) ** 2), mask)
+
+
+# ---------------------------------------------------------------------------------------------
+# Registries (``parts.parts_of``): the policy objective and the advantage-normalisation weight.
+
+def clip_objective(ratio, logp_per_dim, mb, center, norm_adv, hp, mask, weight):
+    """'clip': the double clip around ρ_k and 1, eq. (6); PPO (centre 1, ε₂ = ∞) and GePPO (ε₂ = ∞) are
+    its special cases."""
+    return clipped_policy_loss(ratio, center, norm_adv, hp.eps1, hp.eps2, mask, weight)
+
+
+def disc_objective(ratio, logp_per_dim, mb, center, norm_adv, hp, mask, weight):
+    """'disc': DISC's dimension-wise clip of the per-dimension ratios π_θ,d/μ_d."""
+    ratio_per_dim = jnp.exp(logp_per_dim - mb.behaviour_log_prob_per_dim)
+    return disc_policy_loss(ratio_per_dim, norm_adv, hp.eps1, mask)
+
+
+class Objective(NamedTuple):
+    """A policy objective: ``loss(ratio, logp_per_dim, mb, centre, Â, hp, mask, w)`` → (L_π, inner clip
+    fraction, outer clip fraction); ``per_dim``: it reads the per-dimension behaviour log-probs."""
+
+    loss: Callable
+    per_dim: bool
+
+
+OBJECTIVES = {"clip": Objective(clip_objective, per_dim=False), "disc": Objective(disc_objective, per_dim=True)}
+
+# The weight c of the advantage normalisation (``normalize_advantages``), from the centre ρ_k and the
+# per-sample policy weight w: 'truncated' min(1, ρ_k) (GeDISC, DISC), 'untruncated' ρ_k (GePPO in the
+# GeDISC code), 'weighted' ρ_k·w (the original GePPO).
+ADV_NORMS = {
+    "truncated": lambda center, weight: jnp.minimum(1.0, center),
+    "untruncated": lambda center, weight: center,
+    "weighted": lambda center, weight: center * weight,
+}

@@ -6,6 +6,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from gedisc_jax.envs.base import Env, EnvState
+
 from .networks import Networks
 from .normalization import Normalizer, normalize_obs
 

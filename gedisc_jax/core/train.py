@@ -7,24 +7,25 @@ grouped into chunks so that the host can report progress between compiled calls.
 """
 from __future__ import annotations
 
+import importlib
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 from flax import struct
 
-from .advantage import vtrace_gae
-from .batch_filter import BATCH_FILTERS, FILTER_INPUT
-from .buffer import ReplayBuffer, add_batch, init_buffer, time_ordered
 from gedisc_jax.config import Hyperparams, TrainConfig
 from gedisc_jax.envs.base import Env, EnvState, stagger_starts
 from gedisc_jax.envs.registry import make_env
+
+from .advantage import vtrace_gae
+from .buffer import ReplayBuffer, add_batch, init_buffer, time_ordered
 from .evaluation import evaluate, evaluate_points
 from .networks import Networks, choose_network, make_networks
 from .normalization import Normalizer, normalize_obs, scale_reward
+from .parts import ALGORITHMS, Parts, age_weights, parts_of
 from .rollout import EpisodeLog, collect_rollout
-from .update import (Samples, adapt_actor_lr, adapt_alpha, age_weights, learning_rate, make_optimizer, run_epochs,
-                     total_variation)
+from .update import Samples, make_optimizer, run_epochs
 
 
 class TrainState(struct.PyTreeNode):
@@ -73,6 +74,7 @@ class Trainer:
         runner does); the update then picks one minibatch width for all runs (``update.run_epochs``)."""
         self.cfg = cfg
         self.run_axis = run_axis
+        self.parts: Parts = parts_of(cfg)  # the algorithm's pluggable parts, looked up once
         self.env = env or make_env(cfg.env, cfg.episode_length, cfg.host_vector)
         self.networks: Networks = make_networks(self.env.action_size, cfg.hidden, self.env.discrete,
                                                 len(self.env.obs_shape), choose_network(self.env.obs_shape, cfg.network),
@@ -108,94 +110,121 @@ class Trainer:
 
     # -- one iteration -------------------------------------------------------------------------
     def pre_update(self, params, normalizer: Normalizer, buffer: ReplayBuffer, hp: Hyperparams) -> PreUpdate:
-        """Re-normalise the whole buffer with the current statistics, evaluate V and log π_k on it,
-        and compute V-trace advantages and the batch filter. No gradients."""
-        cfg = self.cfg
-        data, slot_valid = time_ordered(buffer)  # [M·T, E, ...]
-        rows = cfg.num_batches * cfg.num_steps
-        row_valid = jnp.repeat(slot_valid, cfg.num_steps)[:, None]  # [M·T, 1]
-        obs = normalize_obs(normalizer.obs_rms, data.obs)
-        next_obs = normalize_obs(normalizer.obs_rms, data.next_obs)
-        rewards = scale_reward(normalizer.ret_rms, data.reward)
-        dist_k, values = self.networks.policy_and_value(params, obs)
-        next_values = self.networks.value(params, next_obs)
-        logp_k, logp_k_per_dim = self.networks.log_prob(dist_k, data.action)
-        if cfg.center == "behaviour":
-            log_rho = jnp.where(row_valid, logp_k - data.behaviour_log_prob, 0.0)
-            log_rho_per_dim = jnp.where(row_valid[..., None], logp_k_per_dim - data.behaviour_log_prob_per_dim, 0.0)
-        else:  # PPO: ratios are taken against the behaviour policy with centre 1, c = 1
-            log_rho = jnp.zeros_like(logp_k)
-            log_rho_per_dim = jnp.zeros_like(logp_k_per_dim)
-        if cfg.truncation == "bootstrap":
-            terminations = data.termination
-        else:  # the authors' code: a time limit ends the return like a termination
-            terminations = data.termination | data.truncation
-        dones = data.termination | data.truncation
-        advantages, targets = vtrace_gae(rewards, values, next_values, terminations, dones, log_rho,
-                                         hp.gamma, hp.lam)
-        per_slot = lambda x: x.reshape((cfg.num_batches, -1) + x.shape[2:])
-        filter_input = log_rho_per_dim if FILTER_INPUT[cfg.batch_filter] == "per_dim" else log_rho
-        included, rho_prime = BATCH_FILTERS[cfg.batch_filter](per_slot(filter_input), slot_valid, hp.eps_b,
-                                                              cfg.filter_inclusive)
-        flat = lambda x: x.reshape((rows * cfg.num_envs,) + x.shape[2:])
-        on_policy = jnp.zeros((cfg.num_batches, cfg.num_steps * cfg.num_envs)).at[-1].set(1.0)
-        samples = Samples(
-            obs=flat(obs), action=flat(data.action), behaviour_log_prob=flat(data.behaviour_log_prob),
-            log_rho=flat(log_rho), advantage=flat(advantages), target=flat(targets),
-            old_value=flat(values), on_policy=on_policy.reshape(-1),
-            behaviour_log_prob_per_dim=flat(data.behaviour_log_prob_per_dim) if cfg.objective == "disc" else None,
-            weight=(jnp.repeat(age_weights(slot_valid, cfg.policy_weights), cfg.num_steps * cfg.num_envs)
-                    if cfg.sample_weights == "age" else None))
+        """The pre-update pass over the whole buffer (docs/ALGORITHMS.md §2–§4), no gradients: re-normalise
+        every row with the current statistics, evaluate V and log π_k on it, take log ρ_k against the
+        behaviour policy (the centre), V-trace advantages and targets, and the batch filter."""
+        data, slot_valid = time_ordered(buffer)  # [M·T, E, ...], oldest slot first
+        row_valid = jnp.repeat(slot_valid, self.cfg.num_steps)[:, None]  # [M·T, 1]
+        obs, next_obs, rewards = self._renormalise(normalizer, data)
+        values, next_values, logp_k, logp_k_per_dim = self._evaluate_buffer(params, obs, next_obs, data.action)
+        log_rho, log_rho_per_dim = self.parts.centre(row_valid, logp_k, logp_k_per_dim, data)
+        advantages, targets = self._advantages(data, rewards, values, next_values, log_rho, hp)
+        included, rho_prime = self._filter_batches(log_rho, log_rho_per_dim, slot_valid, hp)
+        samples = self._samples(data, obs, log_rho, advantages, targets, values, slot_valid)
         ev = explained_variance(values, targets, jnp.broadcast_to(row_valid, values.shape).astype(jnp.float32))
         return PreUpdate(samples, included, rho_prime, slot_valid, ev)
 
-    def iteration(self, state: TrainState, hp: Hyperparams):
+    @staticmethod
+    def _renormalise(normalizer: Normalizer, data):
+        """Observations and rewards of every stored row under the current statistics."""
+        return (normalize_obs(normalizer.obs_rms, data.obs), normalize_obs(normalizer.obs_rms, data.next_obs),
+                scale_reward(normalizer.ret_rms, data.reward))
+
+    def _evaluate_buffer(self, params, obs, next_obs, action):
+        """V(s_t), V(s_{t+1}) and log π_k(a_t|s_t) (joint and per action dimension) on every row."""
+        dist_k, values = self.networks.policy_and_value(params, obs)
+        next_values = self.networks.value(params, next_obs)
+        logp_k, logp_k_per_dim = self.networks.log_prob(dist_k, action)
+        return values, next_values, logp_k, logp_k_per_dim
+
+    def _advantages(self, data, rewards, values, next_values, log_rho, hp: Hyperparams):
+        """V-trace GAE over the time-ordered rows (docs/ALGORITHMS.md §3). ``truncation='bootstrap'``: a time
+        limit bootstraps from V(true final obs); 'terminal': it ends the return like a termination (the
+        authors' code). Traces are cut at every episode end either way."""
+        if self.cfg.truncation == "bootstrap":
+            terminations = data.termination
+        else:
+            terminations = data.termination | data.truncation
+        dones = data.termination | data.truncation
+        return vtrace_gae(rewards, values, next_values, terminations, dones, log_rho, hp.gamma, hp.lam)
+
+    def _filter_batches(self, log_rho, log_rho_per_dim, slot_valid, hp: Hyperparams):
+        """Which stored batches the update reuses (eq. 4; DISC per dimension): (included [M], mean ρ' [M])."""
         cfg = self.cfg
+        per_slot = lambda x: x.reshape((cfg.num_batches, -1) + x.shape[2:])
+        batch_filter = self.parts.batch_filter
+        filter_input = log_rho_per_dim if batch_filter.per_dim else log_rho
+        return batch_filter.select(per_slot(filter_input), slot_valid, hp.eps_b, cfg.filter_inclusive)
+
+    def _samples(self, data, obs, log_rho, advantages, targets, values, slot_valid) -> Samples:
+        """The rows flattened to the samples of the update [M·N, ...], the newest batch marked on-policy."""
+        cfg = self.cfg
+        flat = lambda x: x.reshape((cfg.num_batches * cfg.num_steps * cfg.num_envs,) + x.shape[2:])
+        on_policy = jnp.zeros((cfg.num_batches, cfg.num_steps * cfg.num_envs)).at[-1].set(1.0)
+        return Samples(
+            obs=flat(obs), action=flat(data.action), behaviour_log_prob=flat(data.behaviour_log_prob),
+            log_rho=flat(log_rho), advantage=flat(advantages), target=flat(targets),
+            old_value=flat(values), on_policy=on_policy.reshape(-1),
+            behaviour_log_prob_per_dim=flat(data.behaviour_log_prob_per_dim) if self.parts.objective.per_dim else None,
+            weight=(jnp.repeat(age_weights(slot_valid, cfg.policy_weights), cfg.num_steps * cfg.num_envs)
+                    if cfg.sample_weights == "age" else None))
+
+    def iteration(self, state: TrainState, hp: Hyperparams):
+        """One iteration (docs/ALGORITHMS.md §1): rollout → ring buffer → pre-update pass → epochs → α_IS and
+        the actor's lr. Returns the new state and this iteration's metrics (metrics.csv)."""
         key, k_roll, k_upd = jax.random.split(state.key, 3)
         env_state, normalizer, batch, stats = collect_rollout(
             self.env, self.networks, state.params, state.env_state, state.normalizer, k_roll,
-            cfg.num_steps, hp.gamma)
+            self.cfg.num_steps, hp.gamma)
         buffer = add_batch(state.buffer, batch)
         pre = self.pre_update(state.params, normalizer, buffer, hp)
         k = state.iteration + 1
-        if cfg.lr_rule == "tv":
-            lr = state.actor_lr
-        else:
-            lr = learning_rate(hp, k.astype(jnp.float32), cfg.lr_iterations)  # K_h: lr_horizon_steps
-        critic_lr = hp.lr_critic if cfg.optimizer == "split" else lr
-        lr, critic_lr = lr * hp.lr_scale, critic_lr * hp.lr_scale
+        lr, critic_lr = self._learning_rates(state, hp, k)
         params, opt_state, step_metrics = run_epochs(
             k_upd, state.params, state.opt_state, pre.samples, pre.included, self.networks, hp,
-            state.alpha, lr, critic_lr, cfg, self.run_axis)
-        alpha = adapt_alpha(state.alpha, step_metrics["j_is"], hp.j_target, cfg.alpha_rule) \
-            if cfg.is_penalty else state.alpha
-        actor_lr = state.actor_lr
-        if cfg.lr_rule == "tv":
-            sample_mask = jnp.repeat(pre.included, cfg.batch_size).astype(jnp.float32)
-            tv = total_variation(params, self.networks, pre.samples, sample_mask)
-            actor_lr = adapt_actor_lr(state.actor_lr, tv, hp.eps1)
-            step_metrics = dict(step_metrics, total_variation=tv)
+            state.alpha, lr, critic_lr, self.cfg, self.run_axis, self.parts)
+        alpha = self._adapt_alpha(state.alpha, step_metrics, hp)
+        actor_lr, lr_metrics = self.parts.lr_rule.after_update(state.actor_lr, params, self.networks, pre, hp,
+                                                                self.cfg)
+        step_metrics = dict(step_metrics, **lr_metrics)
         train_return = jnp.where(stats.finished_episodes > 0,
                                  stats.finished_return_sum / jnp.maximum(stats.finished_episodes, 1),
                                  state.train_return)
+        metrics = self._metrics(step_metrics, params, pre, state.alpha, lr, train_return)
+        new_state = state.replace(params=params, opt_state=opt_state, normalizer=normalizer, env_state=env_state,
+                                  buffer=buffer, alpha=alpha, actor_lr=actor_lr, iteration=k, key=key,
+                                  train_return=train_return, episodes=state.episodes.record(stats))
+        return new_state, metrics
+
+    def _learning_rates(self, state: TrainState, hp: Hyperparams, k):
+        """(actor lr, critic lr) of iteration k: the lr rule's actor lr; the critic's is lr_critic with the
+        split optimiser (GePPO), else the actor's; both × lr_scale."""
+        lr = self.parts.lr_rule.actor_lr(state.actor_lr, hp, k, self.cfg)
+        critic_lr = hp.lr_critic if self.cfg.optimizer == "split" else lr
+        return lr * hp.lr_scale, critic_lr * hp.lr_scale
+
+    def _adapt_alpha(self, alpha, step_metrics, hp: Hyperparams):
+        """α_IS after the epochs from the iteration's mean J_IS (with the IS penalty on; eq. 7 or the code)."""
+        return self.parts.alpha_rule(alpha, step_metrics["j_is"], hp.j_target) if self.cfg.is_penalty else alpha
+
+    @staticmethod
+    def _metrics(step_metrics, params, pre: PreUpdate, alpha, lr, train_return) -> dict:
+        """The iteration's row of metrics.csv, with a NaN/Inf flag (checked on the host) for the new params
+        and this iteration's losses and gradients."""
         n_act = pre.included.sum()
-        # NaN/Inf anywhere in the new params or this iteration's losses and gradients (checked on the host)
         finite = jnp.all(jnp.asarray([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(params)]))
         finite &= jnp.isfinite(step_metrics["policy_loss"]) & jnp.isfinite(step_metrics["value_loss"])
         finite &= jnp.isfinite(step_metrics["grad_norm"])
-        metrics = dict(
+        return dict(
             step_metrics,
             nonfinite=(~finite).astype(jnp.float32),
             n_act=n_act,
             mean_rho_prime=jnp.sum(pre.rho_prime * pre.included) / n_act,
-            alpha_is=state.alpha,  # the coefficient used during this iteration's update
+            alpha_is=alpha,  # the coefficient used during this iteration's update
             lr=lr,
             explained_variance=pre.explained_variance,
             train_return=train_return,
         )
-        new_state = TrainState(params, opt_state, normalizer, env_state, buffer, alpha, actor_lr, k, key,
-                               train_return, state.episodes.record(stats))
-        return new_state, metrics
 
     # -- evaluation, blocks, chunks, whole run ------------------------------------------------
     @staticmethod
@@ -242,4 +271,9 @@ class Trainer:
 
 
 def make_train(cfg: TrainConfig, run_axis: str | None = None) -> Trainer:
-    return Trainer(cfg, run_axis=run_axis)
+    """The trainer of ``cfg.algo`` (``parts.ALGORITHMS``: "module:Class", ``Trainer`` unless an algorithm
+    names its own). Unlike PureJaxRL's ``make_train``, it returns the trainer, whose ``train`` is the
+    whole run as one pure function."""
+    module, _, name = ALGORITHMS[cfg.algo].trainer.partition(":")
+    trainer = getattr(importlib.import_module(module), name)
+    return trainer(cfg, run_axis=run_axis)

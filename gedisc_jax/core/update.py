@@ -1,5 +1,5 @@
-"""Stage 8 — the update: minibatch sampling, the loss of one gradient step, epochs as a ``lax.scan``,
-the adaptive IS-penalty coefficient and the learning-rate schedule."""
+"""Stage 8 — the update: the loss of one gradient step and the epochs of minibatch steps as a ``lax.scan``
+(the minibatch samplers, learning-rate and α_IS rules it is handed are in ``parts``)."""
 from __future__ import annotations
 
 import dataclasses
@@ -13,10 +13,9 @@ from flax import struct
 from jax.flatten_util import ravel_pytree
 
 from .networks import Networks
-from .objectives import (clipped_policy_loss, clipped_value_loss, disc_policy_loss, is_penalty, masked_mean,
+from .objectives import (ADV_NORMS, OBJECTIVES, Objective, clipped_value_loss, is_penalty, masked_mean,
                          normalize_advantages)
-
-ALPHA_MIN, ALPHA_MAX = 2.0 ** -10, 64.0
+from .parts import Parts, parts_of
 
 
 class Samples(struct.PyTreeNode):
@@ -34,85 +33,6 @@ class Samples(struct.PyTreeNode):
     weight: jax.Array | None = None  # per-sample policy weight (GePPO's ν by batch age); None = 1
 
 
-def learning_rate(hp, iteration, num_iterations: int):
-    """max(lr_floor, lr_init·(1 − (k−1)/K)) for k = 1..K; K is the schedule's horizon in iterations
-    (``TrainConfig.lr_iterations``: the run's own K, or that of a run of ``lr_horizon_steps``)."""
-    frac = 1.0 - (iteration - 1.0) / num_iterations
-    return jnp.maximum(hp.lr_floor, hp.lr_init * frac)
-
-
-TV_STEP = 0.03  # GePPO: lr ← lr/(1 + 0.03) above ε/2, lr·(1 + 0.03) below ε/4
-
-
-def adapt_actor_lr(lr, total_variation, eps):
-    """GePPO's adaptive actor learning rate from the total-variation distance after the epochs."""
-    return jnp.where(total_variation > eps / 2.0, lr / (1.0 + TV_STEP),
-                     jnp.where(total_variation < eps / 4.0, lr * (1.0 + TV_STEP), lr))
-
-
-def age_weights(slot_valid, pol_weights):
-    """GePPO's per-batch policy weights (spec §3.2): ``pol_weights`` oldest → newest aligned with the
-    time-ordered slots, renormalised over the valid ones to average 1 (w·M_act/Σw)."""
-    w = jnp.where(slot_valid, jnp.asarray(pol_weights, jnp.float32), 0.0)
-    return w / jnp.sum(w) * jnp.sum(slot_valid)
-
-
-def adapt_alpha(alpha, mean_j_is, j_target, rule: str):
-    """α_IS update after the epochs. 'code' (default; the DISC/GeDISC code): ×2 above 1.5·J_targ,
-    ÷2 below J_targ/1.5, clipped to [2^-10, 64]. 'paper': eq. (7), ×1.5 above 2·J_targ,
-    ÷1.5 below J_targ/2, no clip."""
-    if rule == "code":
-        alpha = jnp.where(mean_j_is > 1.5 * j_target, alpha * 2.0,
-                          jnp.where(mean_j_is < j_target / 1.5, alpha / 2.0, alpha))
-        return jnp.clip(alpha, ALPHA_MIN, ALPHA_MAX)
-    return jnp.where(mean_j_is > 2.0 * j_target, alpha * 1.5,
-                     jnp.where(mean_j_is < j_target / 2.0, alpha / 1.5, alpha))
-
-
-# ---------------------------------------------------------------------------------------------
-# Minibatch samplers: (key, included slots, num_slots, N, steps) -> indices [S, B], mask [S, B].
-# Shapes depend only on the config, never on how many batches the filter kept.
-
-def sample_with_replacement(key, included, batch_size: int, steps: int):
-    """GeDISC code (spec §1.5): per step, N/S samples from the newest batch and a fixed
-    K_max = (M−1)·N/S slots from the included old batches, uniform with replacement; slots beyond
-    (n_act − 1)·N/S are masked out. Columns: the N/S newest-batch samples first, then the old ones,
-    so that the unmasked columns are always the first n_act·N/S (see ``minibatch_widths``)."""
-    num_slots = included.shape[0]
-    per_batch = batch_size // steps
-    k_on, k_slot, k_row = jax.random.split(key, 3)
-    newest_start = (num_slots - 1) * batch_size
-    on_idx = newest_start + jax.random.randint(k_on, (steps, per_batch), 0, batch_size)
-    if num_slots == 1:
-        return on_idx, jnp.ones(on_idx.shape, jnp.float32)
-    old_included = included[:-1]
-    n_old = old_included.sum()
-    # included old slots first (stable), then pick uniformly among the first n_old
-    old_slots = jnp.argsort(~old_included, stable=True)
-    k_max = (num_slots - 1) * per_batch
-    pick = jax.random.randint(k_slot, (steps, k_max), 0, jnp.maximum(n_old, 1))
-    old_idx = old_slots[pick] * batch_size + jax.random.randint(k_row, (steps, k_max), 0, batch_size)
-    old_mask = (jnp.arange(k_max) < n_old * per_batch).astype(jnp.float32)
-    idx = jnp.concatenate([on_idx, old_idx], axis=1)
-    mask = jnp.concatenate([jnp.ones(on_idx.shape), jnp.broadcast_to(old_mask, (steps, k_max))], axis=1)
-    return idx, mask
-
-
-def sample_shuffled(key, included, batch_size: int, steps: int):
-    """PPO/GePPO: shuffle all included samples and split them into S minibatches without
-    replacement (size ⌊n/S⌋, remainder dropped); fixed shape M·N/S with a mask (unmasked columns first)."""
-    num_slots = included.shape[0]
-    total = num_slots * batch_size
-    sample_ok = jnp.repeat(included, batch_size)
-    order = jnp.argsort(jnp.where(sample_ok, jax.random.uniform(key, (total,)), 2.0))
-    size = sample_ok.sum() // steps
-    width = total // steps
-    pos = jnp.arange(steps)[:, None] * size + jnp.arange(width)[None, :]
-    mask = (jnp.arange(width)[None, :] < size).astype(jnp.float32)
-    idx = order[jnp.clip(pos, 0, total - 1)]
-    return idx, jnp.broadcast_to(mask, idx.shape)
-
-
 def minibatch_widths(num_batches: int, buckets: int) -> tuple[int, ...]:
     """The static minibatch widths, in batches of N/S rows: M, M/2, …, M/2^(buckets−1) (at least 1),
     ascending. Both samplers put their unmasked columns first, n_act·N/S of them, so an iteration
@@ -126,17 +46,17 @@ def width_index(n_act, widths: tuple[int, ...]):
     return jnp.sum(jnp.asarray(widths) < n_act).astype(jnp.int32)
 
 
-SAMPLERS = {"replacement": sample_with_replacement, "shuffle": sample_shuffled}
-
 
 # ---------------------------------------------------------------------------------------------
 def minibatch_loss(params, networks: Networks, mb: Samples, mask, hp, alpha, use_is_penalty: bool,
-                   objective: str = "clip", adv_norm: str = "truncated", diagnostics: bool = True):
-    """Loss of one gradient step (spec §1.6): L_π + α·J_IS + vf_coef·L_V − ent_coef·H.
+                   objective: Objective = OBJECTIVES["clip"], adv_norm=ADV_NORMS["truncated"],
+                   diagnostics: bool = True):
+    """Loss of one gradient step (docs/ALGORITHMS.md §6): L_π + α·J_IS + vf_coef·L_V − ent_coef·H.
 
-    ``objective``: 'clip' (double clip, eq. 6; PPO and GePPO are its special cases) or 'disc'.
-    ``adv_norm``: the weight of the advantage normalisation: 'truncated' c = min(1, ρ_k) (GeDISC,
-    DISC), 'untruncated' ρ_k (GePPO in the GeDISC code), 'weighted' ρ_k·w (original GePPO).
+    ``objective``: an entry of ``objectives.OBJECTIVES``: 'clip' (double clip, eq. 6; PPO and GePPO are
+    its special cases) or 'disc'. ``adv_norm``: an entry of ``objectives.ADV_NORMS``, the weight of the
+    advantage normalisation: 'truncated' c = min(1, ρ_k) (GeDISC, DISC), 'untruncated' ρ_k (GePPO in the
+    GeDISC code), 'weighted' ρ_k·w (original GePPO).
     ``diagnostics``: also return the log-only statistics (clip fractions, approximate KL, max/min IS
     weight); the training loop asks for them once per epoch, not in every gradient step."""
     dist_params, values = networks.policy_and_value(params, mb.obs)
@@ -145,15 +65,8 @@ def minibatch_loss(params, networks: Networks, mb: Samples, mask, hp, alpha, use
     ratio = jnp.exp(log_ratio)
     center = jnp.exp(mb.log_rho)
     weight = jnp.ones_like(ratio) if mb.weight is None else mb.weight
-    norm_weight = {"truncated": jnp.minimum(1.0, center), "untruncated": center,
-                   "weighted": center * weight}[adv_norm]
-    norm_adv = normalize_advantages(mb.advantage, norm_weight, mask)
-    if objective == "disc":
-        ratio_per_dim = jnp.exp(logp_per_dim - mb.behaviour_log_prob_per_dim)
-        policy_loss, inner_frac, outer_frac = disc_policy_loss(ratio_per_dim, norm_adv, hp.eps1, mask)
-    else:
-        policy_loss, inner_frac, outer_frac = clipped_policy_loss(ratio, center, norm_adv, hp.eps1, hp.eps2,
-                                                                  mask, weight)
+    norm_adv = normalize_advantages(mb.advantage, adv_norm(center, weight), mask)
+    policy_loss, inner_frac, outer_frac = objective.loss(ratio, logp_per_dim, mb, center, norm_adv, hp, mask, weight)
     on_mask = mask * mb.on_policy
     j_is = is_penalty(logp, mb.behaviour_log_prob, on_mask)
     value_loss = clipped_value_loss(values, mb.old_value, mb.target, hp.value_clip, mask, weight)
@@ -219,9 +132,10 @@ def pack_samples(samples: Samples):
 
 
 def run_epochs(key, params, opt_state, samples: Samples, included, networks: Networks, hp, alpha,
-               actor_lr, critic_lr, cfg, run_axis: str | None = None):
-    """Epochs × minibatches gradient steps as nested ``lax.scan``s. ``cfg`` (a TrainConfig, static)
-    selects the sampler, objective, advantage normalisation and optimiser split. Returns
+               actor_lr, critic_lr, cfg, run_axis: str | None = None, parts: Parts | None = None):
+    """Epochs × minibatches gradient steps as nested ``lax.scan``s. ``cfg`` (a TrainConfig, static) sets the
+    sizes and the optimiser split; ``parts`` (default ``parts_of(cfg)``, as the trainer looked them up)
+    the sampler, objective and advantage normalisation. Returns
     (params, opt_state, metrics): the loss terms and gradient norm averaged over all steps, the
     log-only diagnostics (EPOCH_METRICS) over the first step of each epoch, and the minibatch rows used.
 
@@ -231,8 +145,8 @@ def run_epochs(key, params, opt_state, samples: Samples, included, networks: Net
     column (``minibatch_widths``; ``lax.switch`` once per iteration). ``run_axis``: the name of a
     ``vmap`` axis over runs; the width then follows the largest n_act over the runs, so the switch is
     not batched (a batched switch would run every branch)."""
+    parts = parts_of(cfg) if parts is None else parts
     optimizer = make_optimizer(cfg.adam_eps)
-    sample_fn = SAMPLERS[cfg.sampler]
     per_batch = cfg.batch_size // cfg.minibatches
     packs, unpack = pack_samples(samples)
     flat, unravel = ravel_pytree(params)
@@ -247,8 +161,8 @@ def run_epochs(key, params, opt_state, samples: Samples, included, networks: Net
                                                                params[g]) for g in params})
 
     def loss_fn(flat_params, mb, mask, diagnostics):
-        return minibatch_loss(unravel(flat_params), networks, mb, mask, hp, alpha, cfg.is_penalty, cfg.objective,
-                              cfg.adv_norm, diagnostics)
+        return minibatch_loss(unravel(flat_params), networks, mb, mask, hp, alpha, cfg.is_penalty, parts.objective,
+                              parts.adv_norm, diagnostics)
 
     grad_fn = jax.grad(lambda p, mb, mask: loss_fn(p, mb, mask, False), has_aux=True)
 
@@ -269,7 +183,7 @@ def run_epochs(key, params, opt_state, samples: Samples, included, networks: Net
 
     def epochs(width, flat, adam_state):
         def epoch(carry, epoch_key):
-            idx, mask = sample_fn(epoch_key, included, cfg.batch_size, cfg.minibatches)
+            idx, mask = parts.sampler(epoch_key, included, cfg.batch_size, cfg.minibatches)
             idx, mask = idx[:, :width], mask[:, :width]
             _, diag = loss_fn(carry[0], minibatch(idx[0]), mask[0], True)  # the epoch's first step, before it
             carry, _ = jax.lax.scan(gradient_step, carry, (idx, mask))
@@ -294,10 +208,3 @@ def run_epochs(key, params, opt_state, samples: Samples, included, networks: Net
                                            nu=unravel(adam_state.nu))
     return unravel(flat), new_opt_state, metrics
 
-
-def total_variation(params, networks: Networks, samples: Samples, sample_mask):
-    """½ mean(w·|ρ_θ − ρ_k|) over the used buffer samples, after the epochs (GePPO's lr rule)."""
-    logp, _ = networks.log_prob(networks.policy(params, samples.obs), samples.action)
-    ratio = jnp.exp(logp - samples.behaviour_log_prob)
-    weight = 1.0 if samples.weight is None else samples.weight
-    return 0.5 * masked_mean(weight * jnp.abs(ratio - jnp.exp(samples.log_rho)), sample_mask)
