@@ -24,8 +24,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 # the fast subset: pure functions against NumPy loops, the update against its plain loop, pre_update
-FAST_TESTS = ["tests/test_units.py", "tests/test_baselines.py", "tests/test_reduction.py",
-              "tests/test_pipeline.py", "tests/test_update.py", "tests/test_rollout.py", "tests/test_chunks.py"]
+FAST_TESTS = ["tests/test_advantage.py", "tests/test_objectives.py", "tests/test_normalization.py",
+              "tests/test_buffer.py", "tests/test_batch_filter.py", "tests/test_parts.py", "tests/test_networks.py",
+              "tests/test_baselines.py", "tests/test_reduction.py", "tests/test_pipeline.py", "tests/test_update.py",
+              "tests/test_rollout.py", "tests/test_chunks.py"]
 TIMEOUT_S = 240
 
 # (name, file, old snippet, new snippet, what the mutant breaks)

@@ -1,7 +1,15 @@
 """Tests run on the CPU backend with two host devices, so that the seed-sharding path is exercised.
-The flags must be set before jax is imported."""
+The flags must be set before jax is imported.
+
+Compiled programs that several modules use come from the session-scoped fixtures below: the first test
+that asks for one compiles it (and trains it once), the runner's in-process cache keeps it for the rest of
+the session, and subprocesses or notebook kernels that run the same config load it from the persistent
+compilation cache it was written to. Modules may run in any order. After each module every other
+compiled program is dropped (``_release_unshared_programs``)."""
 import os
+import sys
 import tempfile
+from pathlib import Path
 
 os.environ["JAX_PLATFORMS"] = "cpu"
 os.environ["XLA_FLAGS"] = ("--xla_force_host_platform_device_count=2 "
@@ -10,38 +18,69 @@ os.environ["XLA_FLAGS"] = ("--xla_force_host_platform_device_count=2 "
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.join(tempfile.gettempdir(), "gedisc_jax_test_cache"))
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
 os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
-
-# Modules run in this order, not alphabetically: the tests that train the shared small configs first
-# (they compile them), then the ones that reuse those programs — in this process (the CLI, checkpoint
-# and NaN tests) or from the persistent cache (subprocesses, notebook kernels). Unlisted modules go first.
-MODULE_ORDER = ["test_training", "test_cli", "test_compare", "test_sweep", "test_checkpoint", "test_faults",
-                "test_notebooks"]
-
-
-def pytest_collection_modifyitems(items):
-    def rank(item):
-        name = item.module.__name__.rpartition(".")[2]
-        return MODULE_ORDER.index(name) + 1 if name in MODULE_ORDER else 0
-
-    items.sort(key=rank)  # stable: the order within a module is kept
-
+sys.path.insert(0, str(Path(__file__).parent))  # helpers.py
 
 import pytest  # noqa: E402
 
+from helpers import CHECKPOINT_ARGS, GEDISC_SMALL, PPO_SMALL, config_from_overrides  # noqa: E402
+
+_SHARED: set = set()  # keys of runner._COMPILED that a session fixture compiled: kept between modules
+
+
+def _run_shared(overrides, seeds: int):
+    """Train ``overrides`` on ``seeds`` seeds with the runner, keeping its compiled program for the session."""
+    from gedisc_jax.host import runner
+
+    cfg, hp, opts = config_from_overrides(overrides)
+    before = set(runner._COMPILED)
+    result = runner.run(cfg, hp, seeds=seeds, seed=opts["seed"], chunks=opts["chunks"])
+    _SHARED.update(set(runner._COMPILED) - before)
+    return result
+
+
+@pytest.fixture(scope="session")
+def gedisc_small_run():
+    """GeDISC on GEDISC_SMALL, 2 seeds (RunResult). Its program is the one test_training checks, test_cli's
+    experiments.run, test_compare's GeDISC program, test_sweep's comparison run and the quickstart
+    notebook run (the last from the persistent cache)."""
+    return _run_shared(GEDISC_SMALL + ["seeds=2"], seeds=2)
+
+
+@pytest.fixture(scope="session")
+def ppo_small_run():
+    """PPO on PPO_SMALL, 2 seeds (RunResult): test_training's and test_compare's PPO program."""
+    return _run_shared(PPO_SMALL + ["seeds=2"], seeds=2)
+
+
+@pytest.fixture(scope="session")
+def checkpoint_reference(tmp_path_factory):
+    """The run directory of an uninterrupted experiments.run of CHECKPOINT_ARGS (tiny CartPole, a checkpoint
+    after each of 8 chunks): the reference of test_checkpoint's and test_faults' resume tests, whose
+    program they reuse (in this process and, for their subprocesses, from the persistent cache)."""
+    from experiments.run import main
+    from gedisc_jax.host import runner
+
+    out = tmp_path_factory.mktemp("checkpoint_reference")
+    before = set(runner._COMPILED)
+    main(CHECKPOINT_ARGS + [f"out={out}"])
+    _SHARED.update(set(runner._COMPILED) - before)
+    (run_dir,) = out.iterdir()
+    return run_dir
+
 
 @pytest.fixture(autouse=True, scope="module")
-def _release_programs_of_unlisted_modules(request):
-    """After a module outside MODULE_ORDER (nothing later reuses its programs in this process), drop its
-    compiled programs: the runner's in-process cache holds up to 32 runs' programs and jax's caches more,
-    and the suite's process otherwise grows by every program it ever compiled (gigabytes on XLA:CPU)."""
+def _release_unshared_programs():
+    """After each module, drop the compiled programs no session fixture holds: the runner's in-process
+    cache keeps up to 32 runs' programs and jax's caches more, and the suite's process otherwise grows by
+    every program it ever compiled (gigabytes on XLA:CPU; it once aborted serialising a program)."""
     yield
-    if request.module.__name__.rpartition(".")[2] not in MODULE_ORDER:
-        import gc
+    import gc
 
-        import jax
+    import jax
 
-        from gedisc_jax.host import runner
+    from gedisc_jax.host import runner
 
-        runner._COMPILED.clear()
-        jax.clear_caches()
-        gc.collect()
+    for key in [k for k in runner._COMPILED if k not in _SHARED]:
+        del runner._COMPILED[key]
+    jax.clear_caches()
+    gc.collect()

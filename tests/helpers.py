@@ -1,14 +1,34 @@
-"""Shared tiny configurations: the in-process learning tests and the CLI test use the very same
-overrides, so their programs are identical and compile once (persistent compilation cache)."""
+"""Shared tiny configurations (the in-process learning tests and the CLI test use the very same overrides, so
+their programs are identical and compile once) and the tolerances of the unit tests' NumPy comparisons."""
 from __future__ import annotations
+
+import numpy as np
+
+RTOL = 1e-5
+ATOL = 1e-6
+
+
+def f32(x):
+    return np.asarray(x, dtype=np.float32)
+
+
+def close(actual, desired, rtol=RTOL, atol=ATOL):
+    np.testing.assert_allclose(np.asarray(actual, np.float64), np.asarray(desired, np.float64),
+                               rtol=rtol, atol=atol)
+
 
 # inverted_pendulum (MJX), N = 16 envs × 32 steps = 512, eval every 2048 steps.
 SMALL = ["env=inverted_pendulum", "num_envs=16", "batch_size=512", "eval_every=2048", "chunks=2"]
 GEDISC_SMALL = SMALL + ["algo=gedisc", "total_steps=16384"]
 PPO_SMALL = SMALL + ["algo=ppo", "total_steps=16384"]
+DISC_SMALL = SMALL + ["algo=disc", "total_steps=16384"]
+GEPPO_SMALL = SMALL + ["algo=geppo", "total_steps=16384"]
 # gymnax CartPole, N = 8 envs × 32 steps, M = 4: compiles in seconds (sharding and NaN tests).
 CARTPOLE_TINY = dict(env="cartpole", num_envs=8, batch_size=256, num_batches=4, epochs=2, minibatches=4,
                      total_steps=2048, eval_every=1024, eval_episodes=2)
+# CARTPOLE_TINY: 8 chunks of 16 iterations, a checkpoint after each chunk (the resume tests' reference run)
+CHECKPOINT_ARGS = [f"{k}={v}" for k, v in {**CARTPOLE_TINY, "total_steps": 32768, "eval_every": 4096}.items()] + [
+    "algo=gedisc", "chunks=8", "seeds=2", "checkpoint_every=16", "progress=false"]
 
 
 def config_from_overrides(overrides):
@@ -19,5 +39,14 @@ def config_from_overrides(overrides):
     run_opts = {k: flat.pop(k) for k in RUN_KEYS}
     cfg, hp = split_config(flat)
     return cfg, hp, run_opts
-DISC_SMALL = SMALL + ["algo=disc", "total_steps=16384"]
-GEPPO_SMALL = SMALL + ["algo=geppo", "total_steps=16384"]
+
+
+def final_checkpoint(run_dir) -> dict:
+    """Every array of the newest checkpoint under ``run_dir`` (the whole train state)."""
+    import orbax.checkpoint as ocp
+
+    steps = sorted(int(p.name) for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit())
+    with ocp.CheckpointManager(run_dir / "checkpoints") as manager:
+        restored = manager.restore(steps[-1], args=ocp.args.Composite(state=ocp.args.StandardRestore(),
+                                                                      logs=ocp.args.StandardRestore()))
+    return {k: np.asarray(v) for k, v in restored["state"].items()}

@@ -1,4 +1,4 @@
-"""DISC and GePPO parts of the one pipeline, each against a NumPy loop written here from spec §2–3."""
+"""DISC and GePPO parts of the one pipeline, each against a NumPy loop written here from docs/ALGORITHMS.md §6–§8."""
 import jax
 import jax.numpy as jnp
 import numpy as np

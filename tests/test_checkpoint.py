@@ -10,12 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers import CARTPOLE_TINY
+from helpers import CHECKPOINT_ARGS as ARGS, final_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
-# gymnax CartPole (compiles in seconds): 8 chunks of 16 iterations, a checkpoint after each chunk
-ARGS = [f"{k}={v}" for k, v in {**CARTPOLE_TINY, "total_steps": 32768, "eval_every": 4096}.items()] + [
-    "algo=gedisc", "chunks=8", "seeds=2", "checkpoint_every=16", "progress=false"]
 
 
 def _start(args, cwd):
@@ -24,22 +21,8 @@ def _start(args, cwd):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def _final_checkpoint(run_dir: Path) -> dict:
-    import orbax.checkpoint as ocp
-
-    steps = sorted(int(p.name) for p in (run_dir / "checkpoints").iterdir() if p.name.isdigit())
-    with ocp.CheckpointManager(run_dir / "checkpoints") as manager:
-        restored = manager.restore(steps[-1], args=ocp.args.Composite(state=ocp.args.StandardRestore(),
-                                                                      logs=ocp.args.StandardRestore()))
-    return {k: np.asarray(v) for k, v in restored["state"].items()}
-
-
-def test_killed_and_resumed_run_is_bit_identical(tmp_path):
-    from experiments.run import main
-
-    ref_out, cut_out = tmp_path / "reference", tmp_path / "killed"
-    main(ARGS + [f"out={ref_out}"])  # uninterrupted, in this process (the training tests' program)
-    (ref_dir,) = ref_out.iterdir()
+def test_killed_and_resumed_run_is_bit_identical(tmp_path, checkpoint_reference):
+    ref_dir, cut_out = checkpoint_reference, tmp_path / "killed"  # uninterrupted, in this process
 
     killed = _start(ARGS + [f"out={cut_out}"], tmp_path)
     deadline = time.time() + 900
@@ -60,7 +43,7 @@ def test_killed_and_resumed_run_is_bit_identical(tmp_path):
     assert "resuming" in out
     for name in ("eval.csv", "metrics.csv"):
         assert (run_dir / name).read_bytes() == (ref_dir / name).read_bytes(), name
-    ref_state, state = _final_checkpoint(ref_dir), _final_checkpoint(run_dir)
+    ref_state, state = final_checkpoint(ref_dir), final_checkpoint(run_dir)
     assert ref_state.keys() == state.keys()
     for k in ref_state:
         np.testing.assert_array_equal(state[k], ref_state[k], err_msg=k)

@@ -49,8 +49,8 @@ def test_bad_input_is_one_line_exit_2(tmp_path, args, names, choices):
     assert not any(tmp_path.iterdir()), "nothing may be written for bad input"
 
 
-def test_run_writes_every_file(tmp_path, capsys):
-    # In-process, with the overrides of the learning test: the compiled programs are reused.
+def test_run_writes_every_file(tmp_path, capsys, gedisc_small_run):
+    # In-process, with the overrides of the learning test: its compiled program (conftest) is reused.
     from experiments.run import main
 
     main(GEDISC_SMALL + ["seeds=2", f"out={tmp_path}", "progress=true"])

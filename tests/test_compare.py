@@ -89,8 +89,8 @@ def test_welch_t_test_by_hand_and_against_scipy():
 
 # --- experiments.compare and experiments.plot ------------------------------------------------------
 
-# The same sizes as tests/helpers.py's GEDISC_SMALL / PPO_SMALL, so that in one pytest session the
-# programs compiled by the learning tests are reused here.
+# The same sizes as tests/helpers.py's GEDISC_SMALL / PPO_SMALL, so that the session's programs of those
+# (conftest: gedisc_small_run, ppo_small_run) are reused here.
 TINY = ["envs=[inverted_pendulum]", "algos=[gedisc,ppo]", "seeds=2", "num_envs=16", "batch_size=512",
         "eval_every=2048", "total_steps=16384", "chunks=2", "progress=false"]
 REPORT_FILES = ("curves.png", "reuse.png", "diagnostics.png", "results.csv", "results.md")
@@ -108,7 +108,7 @@ def _eval_matrix(run_dir):
 
 
 @pytest.fixture(scope="module")
-def comparison(tmp_path_factory):
+def comparison(tmp_path_factory, gedisc_small_run, ppo_small_run):
     from experiments.compare import main
 
     out = tmp_path_factory.mktemp("compare_out")

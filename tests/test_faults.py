@@ -17,7 +17,7 @@ import pytest
 
 from gedisc_jax import faults
 from gedisc_jax.host.checkpoint import CHECKPOINT_DIR, DAMAGED_DIR, MANIFEST, verify, write_manifest
-from test_checkpoint import ARGS, _final_checkpoint
+from helpers import CHECKPOINT_ARGS as ARGS, final_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 # orbax leaves an asyncio loop behind after a failed read or write, which Python reports when collecting it
@@ -25,15 +25,10 @@ pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptio
 PER_CHUNK = 16  # ARGS: 8 chunks of 16 iterations, a checkpoint after each (keep_checkpoints=2)
 
 
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory):
-    """An uninterrupted run of ARGS (test_checkpoint's program, compiled once per session)."""
-    from experiments.run import main
-
-    out = tmp_path_factory.mktemp("reference")
-    main(ARGS + [f"out={out}"])
-    (run_dir,) = out.iterdir()
-    return run_dir
+@pytest.fixture
+def reference(checkpoint_reference):
+    """An uninterrupted run of ARGS (conftest: one per session, its program shared with test_checkpoint)."""
+    return checkpoint_reference
 
 
 def _unfinished_copy(reference: Path, dest: Path) -> Path:
@@ -48,7 +43,7 @@ def _unfinished_copy(reference: Path, dest: Path) -> Path:
 def _assert_same_run(run_dir: Path, reference: Path):
     for name in ("eval.csv", "metrics.csv"):
         assert (run_dir / name).read_bytes() == (reference / name).read_bytes(), name
-    ref_state, state = _final_checkpoint(reference), _final_checkpoint(run_dir)
+    ref_state, state = final_checkpoint(reference), final_checkpoint(run_dir)
     assert ref_state.keys() == state.keys()
     for k in ref_state:
         np.testing.assert_array_equal(state[k], ref_state[k], err_msg=k)

@@ -19,7 +19,7 @@ PARAMETERS = {
 
 
 @pytest.mark.parametrize("name", sorted(PARAMETERS))
-def test_notebook_runs_end_to_end(name, tmp_path):
+def test_notebook_runs_end_to_end(name, tmp_path, gedisc_small_run):
     nb = nbformat.read(ROOT / "notebooks" / name, as_version=4)
     params = [c for c in nb.cells if "parameters" in c.get("metadata", {}).get("tags", [])]
     assert len(params) == 1, "each notebook has one cell tagged 'parameters'"

@@ -58,7 +58,7 @@ def small_sweep():
     return cfg, hp, sweep(cfg, hp, GRID, seeds=SEEDS, chunks=2, on_plan=None, value_clip_follows_eps1=True)
 
 
-def test_sweep_point_equals_a_separate_run(small_sweep):
+def test_sweep_point_equals_a_separate_run(small_sweep, gedisc_small_run):
     """Point g, seed i of the sweep is the same computation as a plain run with that point's values (to
     float32 rounding: the programs differ in batch size), and the two points differ."""
     from gedisc_jax.host.runner import run

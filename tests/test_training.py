@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from gedisc_jax.host.runner import run
-from helpers import DISC_SMALL, GEDISC_SMALL, GEPPO_SMALL, PPO_SMALL, config_from_overrides
+from helpers import DISC_SMALL, GEDISC_SMALL, GEPPO_SMALL, config_from_overrides
 
 
 def _run(overrides, seeds):
@@ -11,9 +11,9 @@ def _run(overrides, seeds):
     return run(cfg, hp, seeds=seeds, seed=opts["seed"], chunks=opts["chunks"])
 
 
-@pytest.fixture(scope="module")
-def gedisc_two_seeds():
-    return _run(GEDISC_SMALL + ["seeds=2"], seeds=2)
+@pytest.fixture
+def gedisc_two_seeds(gedisc_small_run):
+    return gedisc_small_run  # conftest: trained once per session
 
 
 def test_gedisc_learns_inverted_pendulum(gedisc_two_seeds):
@@ -59,8 +59,8 @@ def test_same_seed_twice_is_identical(gedisc_two_seeds):
         np.testing.assert_array_equal(again.metrics[k], v, err_msg=k)
 
 
-def test_ppo_learns_inverted_pendulum():
-    r = _run(PPO_SMALL + ["seeds=2"], seeds=2)
+def test_ppo_learns_inverted_pendulum(ppo_small_run):
+    r = ppo_small_run
     assert r.eval_returns[:, -1].mean() >= 900, r.eval_returns
     assert (r.metrics["n_act"] == 1).all()  # PPO never reuses
     assert (r.metrics["outer_clip_frac"] == 0).all()  # eps2 = inf: no second clip

@@ -1,10 +1,11 @@
-"""The update stage (update.run_epochs) against a plain loop written here: per-leaf gathers, gradients of
+"""The update stage (core/update.py: run_epochs, clip_by_global_norm) against a plain loop written here: per-leaf gathers, gradients of
 ``minibatch_loss`` on the parameter tree, global-norm clipping and Adam in NumPy, the full minibatch
 width. The compiled path packs the samples, flattens params and Adam's moments and cuts the minibatch
 to a static width that follows n_act; none of that may change the maths."""
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import jax
 import jax.numpy as jnp
@@ -15,8 +16,9 @@ import pytest
 from gedisc_jax.config import Hyperparams, TrainConfig
 from gedisc_jax.core.networks import make_networks
 from gedisc_jax.core.parts import SAMPLERS, parts_of
-from gedisc_jax.core.update import (EPOCH_METRICS, STEP_METRICS, Samples, minibatch_loss, minibatch_widths, pack_samples,
-                                    run_epochs, width_index)
+from gedisc_jax.core.update import (EPOCH_METRICS, STEP_METRICS, Samples, clip_by_global_norm, minibatch_loss,
+                                    minibatch_widths, pack_samples, run_epochs, width_index)
+from helpers import close, f32
 
 OBS, ACT, N, S = 3, 2, 32, 4  # obs dim, action dim, batch size, minibatches
 
@@ -185,3 +187,25 @@ def test_width_follows_the_largest_n_act_over_a_named_run_axis():
         assert int(alone[2]["minibatch_rows"]) == (1 if r == 0 else 8) * (N // S)
         jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(np.asarray(a)[r], np.asarray(b),
                                                                        rtol=2e-5, atol=1e-7), together[0], alone[0])
+
+
+def test_clip_by_global_norm():
+    rng = np.random.default_rng(17)
+    grads = {"a": f32(rng.normal(size=(3, 4))), "b": {"c": f32(rng.normal(size=(5,)))}}
+    flat = [grads["a"].ravel(), grads["b"]["c"].ravel()]
+    norm = math.sqrt(sum(float(x) ** 2 for arr in flat for x in arr))
+    jg = jax.tree_util.tree_map(jnp.asarray, grads)
+    for max_norm in (0.5, norm / 2, norm * 2, math.inf):
+        out, n = clip_by_global_norm(jg, jnp.float32(max_norm))
+        close(n, norm)
+        scale = 1.0 if norm < max_norm else max_norm / norm
+        close(out["a"], grads["a"] * scale)
+        close(out["b"]["c"], grads["b"]["c"] * scale)
+        new_norm = math.sqrt(float(sum(np.sum(np.asarray(x, np.float64) ** 2)
+                                       for x in jax.tree_util.tree_leaves(out))))
+        close(new_norm, min(norm, max_norm))
+    # zero gradients stay zero (no division by zero)
+    zeros = jax.tree_util.tree_map(jnp.zeros_like, jg)
+    out, n = clip_by_global_norm(zeros, jnp.float32(0.5))
+    close(n, 0.0)
+    assert all(np.isfinite(np.asarray(x)).all() and not np.asarray(x).any() for x in jax.tree_util.tree_leaves(out))

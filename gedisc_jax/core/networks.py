@@ -1,5 +1,5 @@
-"""Stage 1a — networks: separate actor and critic MLPs (64, 64, tanh), orthogonal init (spec §1.8) for
-vector observations; a shared CNN trunk with policy and value heads for pixels (Nature CNN, spec §5.1)
+"""Stage 1a — networks: separate actor and critic MLPs (64, 64, tanh), orthogonal init (docs/ALGORITHMS.md §9) for
+vector observations; a shared CNN trunk with policy and value heads for pixels (Nature CNN, docs/ALGORITHMS.md §9)
 and small image grids (MinAtar)."""
 from __future__ import annotations
 
@@ -124,7 +124,7 @@ TRUNKS = {"nature_cnn": NatureCNN, "minatar_cnn": MinAtarCNN}
 
 class SharedActorCritic(nn.Module):
     """One trunk, two heads: (logits, value). The policy head's orthogonal gain is ``policy_gain``
-    (0.1 = √0.01 in the GeDISC Atari code, spec §5.1), the value head's 1."""
+    (0.1 = √0.01 in the GeDISC Atari code, docs/ALGORITHMS.md §9), the value head's 1."""
 
     trunk: str
     num_actions: int

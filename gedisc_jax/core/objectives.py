@@ -22,7 +22,7 @@ def double_clip(ratio, center, eps1, eps2):
 
 
 def normalize_advantages(advantages, trace_weight, mask, eps=1e-8):
-    """Per-minibatch normalisation with c = min(1, ρ_k) (spec §8.6): centre Σc·A/Σc over the
+    """Per-minibatch normalisation with c = min(1, ρ_k) (docs/ALGORITHMS.md §6): centre Σc·A/Σc over the
     masked samples, scale = std of the product c·A (not a weighted std)."""
     w = trace_weight * mask
     centre = jnp.sum(w * advantages) / jnp.maximum(jnp.sum(w), 1e-12)
@@ -47,7 +47,7 @@ def clipped_policy_loss(ratio, center, norm_adv, eps1, eps2, mask, weight=1.0):
 
 
 def disc_policy_loss(ratio_per_dim, norm_adv, eps, mask):
-    """DISC (spec §2.1): dimension-wise clipping with the sign-product rule and self-normalisation.
+    """DISC (docs/ALGORITHMS.md §6, §8): dimension-wise clipping with the sign-product rule and self-normalisation.
 
         r = Π_d sgn(Â)·min(sgn(Â)·ρ_d, sgn(Â)·clip(ρ_d, 1 − ε, 1 + ε))
           (Â > 0: Π_d min(ρ_d, clip ρ_d);  Â < 0: Π_d max(ρ_d, clip ρ_d);  Â = 0: 0)

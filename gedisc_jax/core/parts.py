@@ -51,7 +51,7 @@ CENTERS = {"behaviour": behaviour_centre, "one": unit_centre}
 # Shapes depend only on the config, never on how many batches the filter kept.
 
 def sample_with_replacement(key, included, batch_size: int, steps: int):
-    """GeDISC code (spec §1.5): per step, N/S samples from the newest batch and a fixed
+    """GeDISC code (docs/ALGORITHMS.md §5): per step, N/S samples from the newest batch and a fixed
     K_max = (M−1)·N/S slots from the included old batches, uniform with replacement; slots beyond
     (n_act − 1)·N/S are masked out. Columns: the N/S newest-batch samples first, then the old ones,
     so that the unmasked columns are always the first n_act·N/S (see ``minibatch_widths``)."""
@@ -178,7 +178,7 @@ def adapt_alpha(alpha, mean_j_is, j_target, rule: str):
 
 
 def age_weights(slot_valid, pol_weights):
-    """GePPO's per-batch policy weights (docs/ALGORITHMS.md §7): ``pol_weights`` oldest → newest aligned with
+    """GePPO's per-batch policy weights (docs/ALGORITHMS.md §8): ``pol_weights`` oldest → newest aligned with
     the time-ordered slots, renormalised over the valid ones to average 1 (w·M_act/Σw)."""
     w = jnp.where(slot_valid, jnp.asarray(pol_weights, jnp.float32), 0.0)
     return w / jnp.sum(w) * jnp.sum(slot_valid)

@@ -1,6 +1,6 @@
 """The pipeline, composed: ``make_train(cfg)`` → pure functions of (key, hyperparams).
 
-One iteration (spec §9): rollout → ring buffer → re-normalise → pre-update pass (values, current
+One iteration (docs/ALGORITHMS.md §1): rollout → ring buffer → re-normalise → pre-update pass (values, current
 log-probs, IS weights) → V-trace GAE → batch filter → epochs of minibatch updates → α_IS.
 Iterations run in blocks of ``eval_every`` env steps, each followed by an evaluation; blocks are
 grouped into chunks so that the host can report progress between compiled calls.
@@ -82,7 +82,7 @@ class Trainer:
 
     # -- initialisation ------------------------------------------------------------------------
     def init(self, key: jax.Array, hp: Hyperparams) -> TrainState:
-        """Networks, optimiser, envs, and the warm-up rollout (spec §1.1): one batch collected only
+        """Networks, optimiser, envs, and the warm-up rollout (docs/ALGORITHMS.md §1): one batch collected only
         to initialise the normalisation statistics, then discarded and not counted."""
         cfg = self.cfg
         k_net, k_env, k_warm, key = jax.random.split(key, 4)

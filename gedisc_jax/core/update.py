@@ -46,7 +46,6 @@ def width_index(n_act, widths: tuple[int, ...]):
     return jnp.sum(jnp.asarray(widths) < n_act).astype(jnp.int32)
 
 
-
 # ---------------------------------------------------------------------------------------------
 def minibatch_loss(params, networks: Networks, mb: Samples, mask, hp, alpha, use_is_penalty: bool,
                    objective: Objective = OBJECTIVES["clip"], adv_norm=ADV_NORMS["truncated"],

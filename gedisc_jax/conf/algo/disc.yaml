@@ -1,5 +1,5 @@
 # @package _global_
-# DISC (Han & Sung 2019) as in the GeDISC code (spec §2.2): dimension-wise clipping with the
+# DISC (Han & Sung 2019) as in the GeDISC code (docs/ALGORITHMS.md §8): dimension-wise clipping with the
 # sign-product rule and self-normalisation, per-dimension batch filter, J_IS and α as GeDISC.
 algo: disc
 num_batches: 64

@@ -1,5 +1,5 @@
 # @package _global_
-# GeDISC, Table II (ε_b = 0.45 as in the paper; the authors' code uses 0.4, spec §8.2).
+# GeDISC, Table II (ε_b = 0.45 as in the paper; the authors' code uses 0.4, docs/ALGORITHMS.md §4).
 algo: gedisc
 num_batches: 64
 center: behaviour

@@ -1,5 +1,5 @@
 # @package _global_
-# GePPO (Queeney et al. 2021) as in the GeDISC paper's Table II / the GeDISC code (spec §3.2).
+# GePPO (Queeney et al. 2021) as in the GeDISC paper's Table II / the GeDISC code (docs/ALGORITHMS.md §8).
 algo: geppo
 batch_size: 1024
 num_envs: 32

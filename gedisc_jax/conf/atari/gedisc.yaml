@@ -1,4 +1,4 @@
-# GeDISC on Atari, Table III and the authors' Atari code (spec §5.1). Applied on top of algo/gedisc.yaml
+# GeDISC on Atari, Table III and the authors' Atari code (docs/ALGORITHMS.md §9). Applied on top of algo/gedisc.yaml
 # whenever env=atari/<Game>; any key given on the command line still wins.
 num_envs: 8
 batch_size: 1024      # 8 envs × 128 steps

@@ -1,4 +1,4 @@
-# PPO on Atari, Table III / baselines ppo2 atari defaults (spec §5.2). Applied on top of algo/ppo.yaml
+# PPO on Atari, Table III / baselines ppo2 atari defaults (docs/ALGORITHMS.md §9). Applied on top of algo/ppo.yaml
 # whenever env=atari/<Game>; any key given on the command line still wins.
 num_envs: 8
 batch_size: 1024
