@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers import CHECKPOINT_ARGS as ARGS, final_checkpoint
+from helpers import CARTPOLE_TINY, CHECKPOINT_ARGS as ARGS, final_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -64,9 +64,8 @@ def test_resume_refuses_finished_runs_and_other_overrides(tmp_path):
 
 
 def test_nan_stops_the_run_naming_iteration_and_seed():
-    from gedisc_jax.host.runner import NonFiniteError, run
-
     from gedisc_jax import preset
+    from gedisc_jax.host.runner import NonFiniteError, run
 
     # CartPole: after the overflow MJX's solver would run every remaining step at its iteration limit
     cfg, hp = preset("gedisc", **CARTPOLE_TINY)

@@ -1,7 +1,7 @@
 """Hyperparameter sweeps as one compiled program: a grid of traced hyperparameters × seeds is a ``vmap``.
 
     from gedisc_jax import preset
-    from .sweep import sweep
+    from gedisc_jax.host.sweep import sweep
     cfg, hp = preset("gedisc", env="inverted_double_pendulum")
     result = sweep(cfg, hp, {"eps1": [0.2, 0.4, 0.8], "eps2": [0.4, 0.8]}, seeds=5)
     result.final_return  # [points, seeds]

@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from gedisc_jax import faults
+
 from .results import eval_axis_label
 from .stats import bootstrap_ci, final_return, mean_return, welch_t_test
 
