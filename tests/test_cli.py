@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from gedisc_jax.reporting.results import new_run_dir
-from helpers import GEDISC_SMALL
+from helpers import GEDISC_SMALL, config_from_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,6 +35,7 @@ BAD = [
     (["learning_rate=3"], "'learning_rate'", "valid keys"),
     (["eval_every=1000"], "eval_every=1000", "multiple of batch_size"),
     (["distributed=yes"], "distributed='yes'", "true or false"),
+    (["preset=slow"], "preset='slow'", "quick"),
 ]
 
 
@@ -47,6 +48,14 @@ def test_bad_input_is_one_line_exit_2(tmp_path, args, names, choices):
     assert names in lines[0] and choices in lines[0], lines[0]
     assert "compiling" not in res.stdout
     assert not any(tmp_path.iterdir()), "nothing may be written for bad input"
+
+
+def test_quick_preset_is_the_readme_budget():
+    """README's first command: preset=quick is the five overrides it replaced, and a key beside it wins."""
+    quick = "env=inverted_pendulum seeds=5 num_envs=32 batch_size=1024 eval_every=2048 total_steps=24576".split()
+    assert config_from_overrides(["preset=quick"]) == config_from_overrides(quick)
+    assert config_from_overrides(["preset=quick", "seeds=2", "algo=ppo"]) == config_from_overrides(
+        quick[:1] + quick[2:] + ["seeds=2", "algo=ppo"])
 
 
 def test_run_writes_every_file(tmp_path, capsys, gedisc_small_run):
