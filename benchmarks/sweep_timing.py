@@ -4,7 +4,7 @@
         --total-steps 40960 --out sweep_timing.json
 
 Three ways to train the same 6 points × 5 seeds at the paper preset:
-  sweep       one program for all 30 runs (``gedisc_jax.sweep.sweep``): one compile, one vmap;
+  sweep       one program for all 30 runs (``gedisc_jax.host.sweep.sweep``): one compile, one vmap;
   sequential  the 6 points one after another in one process, 5 seeds each (``runner.run``): the first
               compiles, the other 5 reuse the programs (hyperparameters are traced arguments);
   processes   6 separate ``experiments.run`` invocations: estimated as 6 × (compile + execution) of

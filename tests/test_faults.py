@@ -288,7 +288,7 @@ def test_sigterm_without_checkpoints_saves_one_for_preemption_exits_143_and_resu
         assert (run_dir / name).read_bytes() == (reference / name).read_bytes(), name
 
 
-SLOW_RUN = ("import sys, time; from gedisc_jax.results import RunWriter; w = RunWriter.write_chunk; "
+SLOW_RUN = ("import sys, time; from gedisc_jax.reporting.results import RunWriter; w = RunWriter.write_chunk; "
             "RunWriter.write_chunk = lambda self, *a: (w(self, *a), time.sleep(0.5))[0]; "
             "from experiments.run import main; from gedisc_jax import faults; faults.cli(main)")
 
@@ -357,7 +357,7 @@ def test_sweep_resume_skips_the_finished_groups(tmp_path, capsys, monkeypatch):
     """The sweep's bookkeeping (groups kept exactly, only the unfinished one trained again) with a stand-in
     for the compiled program; a real SIGINT stops it between chunks."""
     import experiments.sweep as sweep_cli
-    import gedisc_jax.runner as runner
+    from gedisc_jax.host import runner
     from helpers import CARTPOLE_TINY
 
     trained = []
