@@ -117,7 +117,7 @@ def plan(argv: list[str]) -> Plan:
 
     ablation = own.get("ablation")
     if ablation is None:
-        algos = _one_of(own, "algo", "algos", ALGOS) or list(ALGOS)
+        algos = _one_of(own, "algo", "algos", ALGOS) or [a for a in ALGOS if a != "acer"]  # acer: discrete only, by name
         variants = [(a, a, []) for a in algos]  # (label, algo, overrides)
         reference = "gedisc" if "gedisc" in algos else None
         title = f"{' vs '.join(algos)} on {', '.join(envs)}"

@@ -35,8 +35,9 @@ def compose(overrides: list[str]) -> dict:
     except Exception as e:  # Hydra's grammar errors are multi-line
         fail(f"cannot parse overrides {' '.join(overrides)!r}: {str(e).splitlines()[0]}")
     base = OmegaConf.load(CONF_DIR / "config.yaml")
-    algo_cfg = OmegaConf.load(CONF_DIR / "algo" / "gedisc.yaml")
-    known = (set(base.keys()) | set(algo_cfg.keys())) - {"defaults"}
+    known = set(base.keys()) - {"defaults"}
+    for path in sorted((CONF_DIR / "algo").glob("*.yaml")):  # keys of one algorithm only (e.g. acer's) too
+        known |= set(OmegaConf.load(path).keys())
     for o in parsed:
         key = o.key_or_group
         if o.package or key.startswith(("+", "~")) or o.is_add() or o.is_delete():

@@ -15,7 +15,7 @@ from flax import struct
 
 from .envs import ENV_NAMES, GYMNAX_ENVS
 
-ALGOS = ("gedisc", "ppo", "disc", "geppo")
+ALGOS = ("gedisc", "ppo", "disc", "geppo", "acer")
 TRUNCATION_MODES = ("bootstrap", "terminal")
 EVAL_POLICIES = ("mode", "sample")  # evaluation actions: most likely / mean, or drawn from the policy
 ALPHA_RULES = ("code", "paper")
@@ -54,6 +54,12 @@ class Hyperparams:
     max_grad_norm: Any = math.inf
     lr_critic: Any = 3e-4  # critic learning rate when optimizer='split' (GePPO)
     lr_scale: Any = 1.0  # multiplies every learning rate (a sweep axis that keeps the schedule's shape)
+    # ACER only (acer.py, spec §5.3)
+    q_coef: Any = 0.5  # weight of the Q loss
+    trunc_c: Any = 10.0  # importance-weight truncation c
+    trust_delta: Any = 1.0  # trust-region δ (max KL to the average policy, linearised)
+    polyak: Any = 0.99  # average policy network θ_avg ← α·θ_avg + (1 − α)·θ
+    replay_ratio: Any = 4.0  # replay calls per on-policy call: n ~ Poisson(replay_ratio)
 
     def as_arrays(self) -> "Hyperparams":
         return Hyperparams(**{f.name: jnp.asarray(getattr(self, f.name), jnp.float32)
@@ -103,6 +109,13 @@ class TrainConfig:
     policy_head_gain: float = 0.1  # shared-trunk policy head's orthogonal gain (√0.01, the GeDISC Atari code)
     obs_norm: bool = True  # running observation normalisation (off for pixels: the CNN scales by 1/255)
     reward_scale: bool = True  # divide rewards by the discounted-return std (off where the env clips rewards)
+    # ACER only (acer.py, spec §5.3)
+    replay_size: int = 50_000  # baselines' buffer_size, steps per env: replay_size // T segments of all E envs
+    replay_start: int = 10_000  # replay once replay_start // T segments are stored (baselines' replay_start)
+    replay_max: int = 12  # static cap on the Poisson replay count (P(Poisson(4) > 12) ≈ 1.1e-4)
+    trust_region: bool = True
+    rmsprop_decay: float = 0.99  # baselines' rprop_alpha
+    rmsprop_eps: float = 1e-5  # baselines' rprop_epsilon (inside the square root, as TF1)
 
     @property
     def num_steps(self) -> int:  # T
@@ -168,6 +181,8 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
     if cfg.algo == "disc" and cfg.env in GYMNAX_ENVS:
         raise ConfigError(f"algo=disc needs a factorised (per-dimension) policy and cannot run on the discrete "
                           f"env={cfg.env!r}; choose gedisc, ppo or geppo, or a continuous env")
+    if cfg.algo == "acer":
+        _validate_acer(cfg, hp)
     if cfg.batch_size % cfg.num_envs:
         raise ConfigError(f"batch_size={cfg.batch_size} is not divisible by num_envs={cfg.num_envs}; "
                           f"choose num_envs among the divisors of {cfg.batch_size}")
@@ -232,6 +247,29 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
     _number("max_grad_norm", hp.max_grad_norm, 0.0, math.inf, low_open=True)
     _number("lr_critic", hp.lr_critic, 0.0, math.inf, low_open=True, high_open=True)
     _number("lr_scale", hp.lr_scale, 0.0, math.inf, low_open=True, high_open=True)
+
+
+def _validate_acer(cfg: TrainConfig, hp: Hyperparams) -> None:
+    discrete = cfg.env in GYMNAX_ENVS or cfg.env.startswith("atari/")
+    if not discrete:
+        raise ConfigError(f"algo=acer needs discrete actions and cannot run on the continuous env={cfg.env!r}; "
+                          f"choose a discrete env: {', '.join(sorted(GYMNAX_ENVS))} or atari/<Game>")
+    for name in ("replay_size", "replay_start", "replay_max"):
+        _positive_int(name, getattr(cfg, name))
+    if cfg.batch_size % cfg.num_envs == 0 and cfg.replay_size < cfg.batch_size // cfg.num_envs:
+        raise ConfigError(f"replay_size={cfg.replay_size} must hold one segment: at least T = batch_size / num_envs "
+                          f"= {cfg.batch_size // cfg.num_envs} steps per env")
+    if cfg.replay_start > cfg.replay_size:
+        raise ConfigError(f"replay_start={cfg.replay_start} must be at most replay_size={cfg.replay_size}")
+    if not isinstance(cfg.trust_region, bool):
+        raise ConfigError(f"trust_region={cfg.trust_region!r} must be true or false")
+    _number("rmsprop_decay", cfg.rmsprop_decay, 0.0, 1.0, high_open=True)
+    _number("rmsprop_eps", cfg.rmsprop_eps, 0.0, math.inf, low_open=True, high_open=True)
+    _number("q_coef", hp.q_coef, 0.0, math.inf, high_open=True)
+    _number("trunc_c", hp.trunc_c, 0.0, math.inf, low_open=True)
+    _number("trust_delta", hp.trust_delta, 0.0, math.inf, low_open=True, high_open=True)
+    _number("polyak", hp.polyak, 0.0, 1.0, high_open=True)
+    _number("replay_ratio", hp.replay_ratio, 0.0, math.inf, high_open=True)
 
 
 def split_config(flat: Mapping[str, Any]) -> tuple[TrainConfig, Hyperparams]:

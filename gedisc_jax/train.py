@@ -241,4 +241,8 @@ class Trainer:
 
 
 def make_train(cfg: TrainConfig, run_axis: str | None = None) -> Trainer:
+    if cfg.algo == "acer":  # its own iteration (acer.py), the same interface for the runner
+        from .acer import AcerTrainer
+
+        return AcerTrainer(cfg, run_axis=run_axis)
     return Trainer(cfg, run_axis=run_axis)

@@ -1,0 +1,13 @@
+# ACER on Atari, Table III / baselines acer defaults.py atari() (spec §5.3). Applied on top of
+# algo/acer.yaml whenever env=atari/<Game>; any key given on the command line still wins.
+num_envs: 8
+batch_size: 160       # 8 envs × 20 steps
+lr_init: 7.0e-4
+lr_floor: 7.0e-4      # lrschedule='constant'
+total_steps: 10000000 # agent steps (40M frames)
+eval_every: 102400    # 640 iterations, as the other Atari presets
+eval_policy: sample
+network: nature_cnn
+obs_norm: false
+reward_scale: false
+truncation: terminal  # baselines: the 108k-frame cut ends the return like a termination (and no final frames are stored)

@@ -1,0 +1,216 @@
+"""ACER (gedisc_jax/acer.py, spec ALGORITHMS.md §5.3): the estimators against NumPy loops, the trust-region
+step against its closed form, the masked Poisson replay count, the continuous-env error, and learning
+CartPole through the CLI (run directory, logs, summary, plot)."""
+import csv
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gedisc_jax import acer
+
+ROOT = Path(__file__).resolve().parents[1]
+EPS = 1e-6  # baselines' ε
+
+
+def _retrace_numpy(rewards, dones, q_taken, values, rho_bar, bootstrap, gamma, truncated=None, trunc_value=None):
+    """The loop of the issue (baselines ``q_retrace``), one env at a time."""
+    T, E = rewards.shape
+    out = np.zeros((T, E))
+    for e in range(E):
+        q_ret = bootstrap[e]
+        for t in reversed(range(T)):
+            if truncated is not None and truncated[t, e]:
+                q_ret = trunc_value[t, e]
+            q_ret = rewards[t, e] + gamma * (1.0 - dones[t, e]) * q_ret
+            out[t, e] = q_ret
+            q_ret = rho_bar[t, e] * (q_ret - q_taken[t, e]) + values[t, e]
+    return out
+
+
+def _retrace_inputs(seed, T=9, E=3):
+    rng = np.random.default_rng(seed)
+    return (rng.normal(size=(T, E)), rng.random((T, E)) < 0.25, rng.normal(size=(T, E)), rng.normal(size=(T, E)),
+            np.minimum(1.0, rng.exponential(size=(T, E))), rng.normal(size=E))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_retrace_targets_match_the_numpy_loop(seed):
+    r, d, q, v, rho_bar, boot = _retrace_inputs(seed)
+    assert d.any() and not d.all()
+    got = acer.retrace_targets(jnp.asarray(r, jnp.float32), jnp.asarray(d), jnp.asarray(q, jnp.float32),
+                               jnp.asarray(v, jnp.float32), jnp.asarray(rho_bar, jnp.float32),
+                               jnp.asarray(boot, jnp.float32), 0.97)
+    np.testing.assert_allclose(np.asarray(got), _retrace_numpy(r, d, q, v, rho_bar, boot, 0.97), rtol=1e-5, atol=1e-5)
+
+
+def test_retrace_targets_bootstrap_at_truncation():
+    r, d, q, v, rho_bar, boot = _retrace_inputs(2)
+    rng = np.random.default_rng(3)
+    truncated = (rng.random(d.shape) < 0.2) & ~d
+    trunc_value = rng.normal(size=d.shape) * 10
+    assert truncated.any()
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    got = acer.retrace_targets(f32(r), jnp.asarray(d), f32(q), f32(v), f32(rho_bar), f32(boot), 0.99,
+                               jnp.asarray(truncated), f32(trunc_value))
+    want = _retrace_numpy(r, d, q, v, rho_bar, boot, 0.99, truncated, trunc_value)
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-5, atol=1e-5)
+    # where truncated, the target is r + γ·V(final obs): nothing of the next episode is carried over
+    np.testing.assert_allclose(np.asarray(got)[truncated], (r + 0.99 * trunc_value)[truncated], rtol=1e-5)
+
+
+@pytest.mark.parametrize("delta", [0.05, 1.0, 1e3])
+def test_trust_region_step_is_the_closed_form_projection(delta):
+    rng = np.random.default_rng(4)
+    g = rng.normal(size=(64, 6)) * 3
+    f_avg = rng.dirichlet(np.ones(6), 64)
+    f = rng.dirichlet(np.ones(6), 64)
+    k = -f_avg / (f + EPS)  # ∇_f KL(f_avg ‖ f), as the trainer uses it
+    z, adj = acer.trust_region_step(jnp.asarray(g, jnp.float32), jnp.asarray(k, jnp.float32), delta)
+    kg = np.sum(k * g, -1)
+    want_adj = np.maximum(0.0, (kg - delta) / np.sum(k * k, -1))
+    want = g - want_adj[:, None] * k
+    np.testing.assert_allclose(np.asarray(adj), want_adj, rtol=1e-4, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(z), want, rtol=1e-4, atol=1e-4)
+    # the constraint kᵀz ≤ δ holds, with equality where it was active, and z = g where it was not
+    kz = np.sum(k * np.asarray(z), -1)
+    active = kg > delta
+    assert np.all(kz <= delta + 1e-3 * np.maximum(1.0, abs(delta)))
+    np.testing.assert_allclose(kz[active], delta, rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(np.asarray(z)[~active], g[~active], rtol=1e-6)
+    if delta == 1.0:
+        assert 0 < active.sum() < len(active), "both cases must occur"
+
+
+def test_bias_correction_gain_and_its_gradient_match_a_numpy_loop():
+    rng = np.random.default_rng(5)
+    n, A, c = 40, 5, 1.5  # a small c so that many actions have ρ > c (a non-zero correction)
+    probs = rng.dirichlet(np.ones(A), n)
+    mu = rng.dirichlet(np.ones(A) * 0.5, n)
+    rho = probs / (mu + EPS)
+    q = rng.normal(size=(n, A))
+    v = np.sum(probs * q, -1)
+    gain = np.zeros(n)
+    grad = np.zeros((n, A))
+    for i in range(n):
+        for a in range(A):
+            w = (q[i, a] - v[i]) * max(0.0, 1.0 - c / (rho[i, a] + EPS)) * probs[i, a]
+            gain[i] += np.log(probs[i, a] + EPS) * w
+            grad[i, a] = w / (probs[i, a] + EPS)  # the weight is held constant
+    assert np.count_nonzero(grad) > n  # the correction is active for many (sample, action) pairs
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    fn = lambda p: acer.bias_correction_gain(p, f32(q), f32(v), f32(rho), c)
+    np.testing.assert_allclose(np.asarray(fn(f32(probs))), gain, rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(jax.grad(lambda p: fn(p).sum())(f32(probs))), grad, rtol=1e-4, atol=1e-4)
+
+
+def test_masked_repeat_runs_each_vmapped_count_capped_at_the_static_max():
+    counts = jnp.asarray([0, 1, 4, 12, 13, 40], jnp.int32)
+    body = lambda i, c: (c[0] + 1, c[1] + i)  # trips, and the sum of the trip indices
+    trips, index_sum = jax.jit(jax.vmap(lambda n: acer.masked_repeat(body, (jnp.int32(0), jnp.int32(0)), n, 12)))(
+        counts)
+    want = np.minimum(np.asarray(counts), 12)
+    np.testing.assert_array_equal(np.asarray(trips), want)
+    np.testing.assert_array_equal(np.asarray(index_sum), want * (want - 1) // 2)
+
+
+def test_replay_calls_are_poisson_capped_and_wait_for_replay_start():
+    keys = jax.random.split(jax.random.PRNGKey(0), 20000)
+    n = np.asarray(jax.vmap(lambda k: acer.replay_calls(k, 4.0, 12, True))(keys))
+    assert n.min() == 0 and n.max() <= 12
+    assert abs(n.mean() - 4.0) < 0.06 and abs(n.var() - 4.0) < 0.25  # Poisson(4): mean = variance = 4
+    capped = np.asarray(jax.vmap(lambda k: acer.replay_calls(k, 4.0, 3, True))(keys))
+    assert capped.max() == 3 and np.mean(capped == 3) > 0.5  # P(n ≥ 3) ≈ 0.76
+    assert not np.asarray(jax.vmap(lambda k: acer.replay_calls(k, 4.0, 12, False))(keys)).any()
+
+
+def _tiny_trainer(**overrides):
+    from gedisc_jax.config import preset
+    from gedisc_jax.train import make_train
+
+    cfg, hp = preset("acer", **{**dict(env="cartpole", total_steps=1600, eval_every=160, replay_size=100,
+                                       replay_start=60), **overrides})
+    return make_train(cfg), hp
+
+
+def test_iteration_updates_once_plus_its_own_replay_count_per_seed():
+    """Vmapped over seeds (as the runner does): each seed makes 1 + its own n updates; no replay before
+    replay_start // T = 3 segments are stored; the ring holds replay_size // T = 5 segments."""
+    trainer, hp = _tiny_trainer(replay_ratio=6.0, replay_max=9)
+    hp = hp.as_arrays()
+    keys = jax.random.split(jax.random.PRNGKey(1), 3)
+    state = jax.jit(jax.vmap(trainer.init, in_axes=(0, None)))(keys, hp)
+    step = jax.jit(jax.vmap(trainer.iteration, in_axes=(0, None)))
+    rows = []
+    for _ in range(8):
+        state, m = step(state, hp)
+        rows.append({k: np.asarray(m[k]) for k in ("updates", "replay_calls", "buffer_segments")})
+    segments = np.stack([r["buffer_segments"] for r in rows])
+    calls = np.stack([r["replay_calls"] for r in rows])
+    np.testing.assert_array_equal(segments[:, 0], [1, 2, 3, 4, 5, 5, 5, 5])
+    np.testing.assert_array_equal(np.stack([r["updates"] for r in rows]), calls + 1)
+    assert not calls[:2].any() and calls[2:].all()  # Poisson(6) is 0 with probability 0.0025
+    assert calls.max() <= 9 and len(np.unique(calls[2:])) > 1  # the seeds' counts differ
+    assert np.asarray(state.buffer.count).tolist() == [5, 5, 5]
+
+
+def test_capped_replay_count_reaches_the_static_max():
+    trainer, hp = _tiny_trainer(replay_ratio=50.0, replay_max=3, replay_start=20)
+    hp = hp.as_arrays()
+    state = jax.jit(trainer.init)(jax.random.PRNGKey(2), hp)
+    step = jax.jit(trainer.iteration)
+    for _ in range(2):
+        state, m = step(state, hp)
+    assert int(m["replay_calls"]) == 3 and int(m["updates"]) == 4
+
+
+def test_continuous_env_is_one_line_exit_2(tmp_path):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONUNBUFFERED="1")
+    res = subprocess.run([sys.executable, "-m", "experiments.run", "algo=acer", "env=hopper", f"out={tmp_path}"],
+                         cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2, res.stderr
+    lines = [line for line in res.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1, res.stderr
+    assert "algo=acer" in lines[0] and "env='hopper'" in lines[0] and "cartpole" in lines[0], lines[0]
+    assert "compiling" not in res.stdout
+    assert not any(tmp_path.iterdir()), "nothing may be written for bad input"
+
+
+# ACER on CartPole: 8 envs × 20 steps, replay from 25 segments (500 steps per env) instead of 500
+ACER_CARTPOLE = ["algo=acer", "env=cartpole", "total_steps=120000", "eval_every=8000", "replay_start=500",
+                 "eval_episodes=5", "seeds=2", "chunks=3", "progress=false"]
+LEARNED = 150.0  # mean eval return over the seeds and the last two evaluations; random play scores ≈ 22
+
+
+def test_acer_learns_cartpole_through_the_cli(tmp_path, capsys):
+    from experiments.plot import main as plot_main
+    from experiments.run import main
+
+    summary = main(ACER_CARTPOLE + [f"out={tmp_path}"])
+    (run_dir,) = list(tmp_path.iterdir())
+    names = {p.name for p in run_dir.iterdir()}
+    assert {"config.yaml", "eval.csv", "metrics.csv", "summary.json", "curve.png", "tb"} <= names
+    assert json.loads((run_dir / "summary.json").read_text())["algo"] == "acer"
+    with open(run_dir / "eval.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    steps = sorted({int(r["env_steps"]) for r in rows})
+    assert steps == list(range(0, 120001, 8000))
+    returns = {(int(r["seed"]), int(r["env_steps"])): float(r["return"]) for r in rows}
+    first = np.mean([returns[(s, 0)] for s in (0, 1)])
+    last = np.mean([returns[(s, t)] for s in (0, 1) for t in steps[-2:]])
+    assert first < 60, first
+    assert last >= LEARNED, (last, rows)
+    with open(run_dir / "metrics.csv") as fh:
+        metrics = list(csv.DictReader(fh))
+    assert len(metrics) == 2 * 120000 // 160
+    replays = np.asarray([float(m["replay_calls"]) for m in metrics])
+    assert replays[:2 * 24].sum() == 0 and 3.5 < replays[2 * 25:].mean() < 4.5
+    assert summary["train_return_last100_mean"] > 100
+    report = plot_main([str(run_dir), "--out", str(tmp_path / "report")])
+    assert (tmp_path / "report" / "curves.png").is_file(), report
