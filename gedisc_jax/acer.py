@@ -9,7 +9,8 @@ One iteration (``AcerTrainer.iteration``, all inside the compiled chunk) is base
 2. then, once the buffer holds ``replay_start`` steps per env, n ~ Poisson(``replay_ratio``) replay calls,
    each on one stored segment per env drawn uniformly (baselines' ``Buffer.get``: an independent slot for
    every env). n is capped at the static ``replay_max`` (default 12: P(Poisson(4) > 12) ≈ 1.1e-4), and
-   the calls run in a ``lax.while_loop`` of min(n, replay_max) trips: under the runner's ``vmap`` over seeds
+   the on-policy call and the replay calls run in one ``lax.while_loop`` of 1 + min(n, replay_max) trips (one
+   copy of the update in the program; trip 0 reads the segment just stored): under the runner's ``vmap`` over seeds
    XLA runs the loop to the largest count among the seeds and masks each seed's extra trips (the batched
    ``while_loop`` keeps a seed's carry unchanged once its own predicate is false), so shapes are fixed and a
    seed's update count is exactly its own n (``masked_repeat``, tested in tests/test_acer.py).
@@ -39,14 +40,18 @@ envs (so 2,500 × 8 × 20 = 400,000 transitions at Table III's settings), and re
 replay_start // T = 500 segments are stored. A segment stores its T + 1 observations (the last one
 bootstraps), actions, raw rewards, termination/truncation flags and the behaviour probabilities μ [T, E, A];
 with ``truncation=bootstrap`` also the true final observations (V of the final observation at a time
-limit). Observations are stored as the env gives them (uint8 on Atari) and normalised at use with the
-current statistics, as the other algorithms' buffers are. **Deviation (not yet done):** Atari observations
-are stored as whole 84×84×4 stacks, not as single frames stored once as baselines' ``enc_obs`` does: the
-buffer is 4× larger than baselines' (≈ 11.9 GB per seed at 2,500 segments; ``replay_size`` scales it).
+limit). Observations are normalised at use with the current statistics, as the other algorithms' buffers are.
+With ``replay_frames_once`` (the Atari preset) every frame of the 84×84×4 uint8 stacks is stored once
+(``FrameSegment``: 27 frames per env and segment instead of 21 × 4; ≈ 3.8 GB per seed at 2,500 segments, where
+whole stacks would take 11.9 GB): a stack is the previous one shifted by one frame except after a new game
+(ale-py keeps the stack through a lost life and starts a new game's stack with zeros, as baselines'
+``VecFrameStack``; checked on Breakout, Pong and SpaceInvaders: every discontinuity was a game over, at most
+one per env in a 20-step segment), so the newest frame of each step, the older frames of s_0 and of one restart
+stack rebuild the segment exactly.
 
 Deviations from baselines, each a config key: ``truncation`` (bootstrap at time limits, the project default;
 ``terminal`` is baselines' treatment, and the Atari preset uses it), ``obs_norm``/``reward_scale`` (off in the
-presets, as in baselines), ``replay_max`` (the static cap on n).
+presets, as in baselines), ``replay_max`` (the static cap on n), ``replay_frames_once`` (off: whole stacks).
 """
 from __future__ import annotations
 
@@ -201,11 +206,58 @@ class AcerNetworks(struct.PyTreeNode):
         return jnp.argmax(logits, axis=-1)
 
 
+# -- frames stored once (Atari) ------------------------------------------------------------------------
+class FrameSegment(struct.PyTreeNode):
+    """The T + 1 stacked observations [T+1, E, H, W, C] of a segment with every frame stored once (baselines'
+    ``enc_obs`` idea): the C − 1 older frames of s_0, the newest frame of each s_t, and, for an episode
+    restart inside the segment (a stack that is not the previous one shifted by a frame: a new game), the C − 1
+    older frames of the restart stack and where it is. Every leaf has the time-like axis first, then E, so the
+    buffer stores and samples it like any other field. Exact when each env restarts at most once in a segment
+    (a whole game in fewer than T = 20 agent steps); ``lost`` counts the extra restarts (logged as
+    ``frame_restarts_lost``; 0 in every run seen)."""
+
+    head: jax.Array  # [C−1, E, H, W] s_0's older frames
+    newest: jax.Array  # [T+1, E, H, W] s_t[..., −1]
+    restart: jax.Array  # [C−1, E, H, W] older frames of s_{r+1} where the stack restarted after step r
+    restart_at: jax.Array  # [1, E] int32: r (−1: none)
+    lost: jax.Array  # [1, E] int32: restarts beyond the one stored
+
+
+def encode_frames(obs) -> FrameSegment:
+    """[T+1, E, H, W, C] stacks → ``FrameSegment`` (C frames per stack, newest last)."""
+    shifted = jnp.all(obs[1:, ..., :-1] == obs[:-1, ..., 1:], axis=(2, 3, 4))  # [T, E]: s_{t+1} continues s_t
+    steps = jnp.arange(obs.shape[0] - 1)[:, None]
+    restart_at = jnp.max(jnp.where(shifted, -1, steps), axis=0)  # the last restart (−1: none)
+    lost = jnp.maximum(jnp.sum(~shifted, axis=0) - 1, 0)
+    env = jnp.arange(obs.shape[1])
+    restart = obs[jnp.maximum(restart_at, 0) + 1, env][..., :-1]  # [E, H, W, C−1]
+    older = lambda x: jnp.moveaxis(x, -1, 0)  # [E, H, W, C−1] → [C−1, E, H, W]
+    return FrameSegment(head=older(obs[0, ..., :-1]), newest=obs[..., -1], restart=older(restart),
+                        restart_at=restart_at[None].astype(jnp.int32), lost=lost[None].astype(jnp.int32))
+
+
+def decode_frames(fs: FrameSegment):
+    """``FrameSegment`` → the [T+1, E, H, W, C] stacks. Channel c of s_t is the frame of time τ = t − (C−1) + c:
+    the newest frame of s_τ (τ ≥ 0), s_0's older frames (τ < 0), or the restart stack's older frames where
+    s_t lies after the restart r and τ ≤ r."""
+    older, steps = fs.head.shape[0], fs.newest.shape[0]
+    pool = jnp.concatenate([fs.head, fs.newest, fs.restart])  # [(C−1) + (T+1) + (C−1), E, H, W]
+    t = jnp.arange(steps)[:, None, None]
+    ch = jnp.arange(older + 1)[None, None, :]
+    r = fs.restart_at[0][None, :, None]  # [1, E, 1]
+    tau = t - older + ch
+    from_restart = (r >= 0) & (t >= r + 1) & (tau <= r)
+    index = jnp.where(from_restart, older + steps + ch + t - r - 1, t + ch)  # [T+1, E, C]
+    env = jnp.arange(fs.newest.shape[1])[None, :, None]
+    return jnp.moveaxis(pool[index, env], 2, -1)  # [T+1, E, C, H, W] → [T+1, E, H, W, C]
+
+
 # -- replay buffer --------------------------------------------------------------------------------------
 class Segment(struct.PyTreeNode):
     """T steps of E envs, time-major. Observations raw (as the env gives them)."""
 
-    obs: jax.Array  # [T + 1, E, *obs]: s_0 … s_T (s_T bootstraps; a reset observation where step T−1 ended)
+    obs: Any  # [T + 1, E, *obs]: s_0 … s_T (s_T bootstraps; a reset observation where step T−1 ended), or a
+    # FrameSegment of them (replay_frames_once)
     final_obs: Any  # [T, E, *obs] true s_{t+1} (truncation=bootstrap), else None
     action: jax.Array  # [T, E] int32
     reward: jax.Array  # [T, E] raw
@@ -282,7 +334,8 @@ class AcerTrainer(Trainer):
         self.start_slots = cfg.replay_start // cfg.num_steps  # baselines ``has_atleast(replay_start)``
 
     def _segment(self, batch, next_obs) -> Segment:
-        return Segment(obs=jnp.concatenate([batch.obs, next_obs[None]]),
+        obs = jnp.concatenate([batch.obs, next_obs[None]])
+        return Segment(obs=encode_frames(obs) if self.cfg.replay_frames_once else obs,
                        final_obs=batch.next_obs if self.cfg.truncation == "bootstrap" else None,
                        action=batch.action.astype(jnp.int32), reward=batch.reward,
                        termination=batch.termination, truncation=batch.truncation,
@@ -302,7 +355,8 @@ class AcerTrainer(Trainer):
         T, E, A = cfg.num_steps, cfg.num_envs, self.env.action_size
         obs = lambda t: jnp.zeros((t, E) + tuple(self.env.obs_shape), env_state.obs.dtype)
         flags = jnp.zeros((T, E), bool)
-        example = Segment(obs=obs(T + 1), final_obs=obs(T) if cfg.truncation == "bootstrap" else None,
+        example = Segment(obs=jax.eval_shape(encode_frames, obs(T + 1)) if cfg.replay_frames_once else obs(T + 1),
+                          final_obs=obs(T) if cfg.truncation == "bootstrap" else None,
                           action=jnp.zeros((T, E), jnp.int32), reward=jnp.zeros((T, E), jnp.float32),
                           termination=flags, truncation=flags, mu=jnp.zeros((T, E, A), jnp.float32))
         return AcerState(params=params, avg_params=params, opt_state=rmsprop(0.0, cfg).init(params),
@@ -314,7 +368,8 @@ class AcerTrainer(Trainer):
     def train_call(self, params, avg_params, opt_state, seg: Segment, normalizer: Normalizer, hp: Hyperparams, lr):
         cfg = self.cfg
         T = cfg.num_steps
-        obs = normalize_obs(normalizer.obs_rms, seg.obs)  # [T+1, E, ...]
+        obs = decode_frames(seg.obs) if cfg.replay_frames_once else seg.obs
+        obs = normalize_obs(normalizer.obs_rms, obs)  # [T+1, E, ...]
         rewards = scale_reward(normalizer.ret_rms, seg.reward)
         net = self.networks.logits_and_q
         probs_q = lambda p: (lambda lq: (jax.nn.softmax(lq[0], axis=-1), lq[1]))(net(p, obs))
@@ -403,6 +458,8 @@ class AcerTrainer(Trainer):
                        updates=updates.astype(jnp.float32),  # RMSProp steps taken: 1 + n (counted in the loop)
                        replay_q_loss=jnp.where(n > 0, replay_q_loss / jnp.maximum(n, 1), jnp.nan),
                        buffer_segments=buffer.count.astype(jnp.float32), lr=lr, train_return=train_return)
+        if cfg.replay_frames_once:
+            metrics["frame_restarts_lost"] = jnp.sum(segment.obs.lost).astype(jnp.float32)
         new_state = AcerState(params, avg_params, opt_state, normalizer, env_state, buffer, k, key, train_return,
                               state.episodes.record(stats))
         return new_state, metrics

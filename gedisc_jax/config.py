@@ -113,6 +113,7 @@ class TrainConfig:
     replay_size: int = 50_000  # baselines' buffer_size, steps per env: replay_size // T segments of all E envs
     replay_start: int = 10_000  # replay once replay_start // T segments are stored (baselines' replay_start)
     replay_max: int = 12  # static cap on the Poisson replay count (P(Poisson(4) > 12) ≈ 1.1e-4)
+    replay_frames_once: bool = False  # store each frame of the stacked Atari observations once (acer.FrameSegment)
     trust_region: bool = True
     rmsprop_decay: float = 0.99  # baselines' rprop_alpha
     rmsprop_eps: float = 1e-5  # baselines' rprop_epsilon (inside the square root, as TF1)
@@ -261,6 +262,11 @@ def _validate_acer(cfg: TrainConfig, hp: Hyperparams) -> None:
                           f"= {cfg.batch_size // cfg.num_envs} steps per env")
     if cfg.replay_start > cfg.replay_size:
         raise ConfigError(f"replay_start={cfg.replay_start} must be at most replay_size={cfg.replay_size}")
+    if not isinstance(cfg.replay_frames_once, bool):
+        raise ConfigError(f"replay_frames_once={cfg.replay_frames_once!r} must be true or false")
+    if cfg.replay_frames_once and not cfg.env.startswith("atari/"):
+        raise ConfigError(f"replay_frames_once=true needs stacked frames (env=atari/<Game>), not env={cfg.env!r}; "
+                          f"use replay_frames_once=false")
     if not isinstance(cfg.trust_region, bool):
         raise ConfigError(f"trust_region={cfg.trust_region!r} must be true or false")
     _number("rmsprop_decay", cfg.rmsprop_decay, 0.0, 1.0, high_open=True)

@@ -214,3 +214,51 @@ def test_acer_learns_cartpole_through_the_cli(tmp_path, capsys):
     assert summary["train_return_last100_mean"] > 100
     report = plot_main([str(run_dir), "--out", str(tmp_path / "report")])
     assert (tmp_path / "report" / "curves.png").is_file(), report
+
+
+def _stacked_frames(seed, steps, envs, restarts, size=5, stack=4):
+    """[steps, envs, size, size, stack] uint8 stacks of a frame stream (newest last) that restarts with an
+    arbitrary stack (new random older frames) after each step listed in ``restarts[e]``."""
+    rng = np.random.default_rng(seed)
+    obs = np.zeros((steps, envs, size, size, stack), np.uint8)
+    for e in range(envs):
+        window = list(rng.integers(0, 256, (stack, size, size), dtype=np.uint8))
+        for t in range(steps):
+            if t > 0:
+                if t - 1 in restarts[e]:
+                    window = list(rng.integers(0, 256, (stack, size, size), dtype=np.uint8))
+                else:
+                    window = window[1:] + [rng.integers(0, 256, (size, size), dtype=np.uint8)]
+            obs[t, e] = np.stack(window, -1)
+    return obs
+
+
+def test_frames_stored_once_decode_to_the_stacks():
+    # env 0 never restarts; the others after step 0, 2, 9, 19 (s_20, the bootstrap observation, is a restart)
+    restarts = [[], [0], [2], [9], [19]]
+    obs = _stacked_frames(0, 21, 5, restarts)
+    fs = jax.jit(acer.encode_frames)(jnp.asarray(obs))
+    assert fs.head.shape == (3, 5, 5, 5) and fs.newest.shape == (21, 5, 5, 5) and fs.restart.shape == (3, 5, 5, 5)
+    np.testing.assert_array_equal(np.asarray(fs.restart_at)[0], [-1, 0, 2, 9, 19])
+    np.testing.assert_array_equal(np.asarray(jax.jit(acer.decode_frames)(fs)), obs)
+    assert not np.asarray(fs.lost).any()
+    # two restarts of one env in a segment: counted as lost (the earlier restart's stacks cannot be rebuilt)
+    obs2 = _stacked_frames(1, 21, 2, [[], [3, 12]])
+    fs2 = jax.jit(acer.encode_frames)(jnp.asarray(obs2))
+    np.testing.assert_array_equal(np.asarray(fs2.lost)[0], [0, 1])
+    decoded = np.asarray(jax.jit(acer.decode_frames)(fs2))
+    np.testing.assert_array_equal(decoded[:, 0], obs2[:, 0])
+    np.testing.assert_array_equal(decoded[13:, 1], obs2[13:, 1])  # from the last restart on: exact
+    assert (decoded[4:7, 1] != obs2[4:7, 1]).any()
+
+
+def test_frames_stored_once_go_through_the_buffer():
+    obs = _stacked_frames(2, 21, 3, [[], [5], [11]])
+    seg = acer.Segment(obs=jax.jit(acer.encode_frames)(jnp.asarray(obs)), final_obs=None,
+                       action=jnp.zeros((20, 3), jnp.int32), reward=jnp.zeros((20, 3)),
+                       termination=jnp.zeros((20, 3), bool), truncation=jnp.zeros((20, 3), bool),
+                       mu=jnp.zeros((20, 3, 4)))
+    buf = acer.AcerBuffer.create(jax.tree_util.tree_map(jnp.zeros_like, seg), 4)
+    buf = buf.add(jax.tree_util.tree_map(jnp.zeros_like, seg)).add(seg)
+    newest = buf.sample(jax.random.PRNGKey(0), newest=True)
+    np.testing.assert_array_equal(np.asarray(jax.jit(acer.decode_frames)(newest.obs)), obs)

@@ -23,5 +23,6 @@ replay_ratio: 4.0      # n ~ Poisson(4) replay calls after each on-policy call
 replay_max: 12         # static cap on n (P(Poisson(4) > 12) ≈ 1.1e-4); not in baselines (fixed shapes)
 replay_size: 50000     # baselines' buffer_size, steps per env: 2,500 segments of 8 × 20
 replay_start: 10000    # steps per env before replay starts (500 segments)
+replay_frames_once: false # Atari: true (each frame of the stacks stored once)
 rmsprop_decay: 0.99    # rprop_alpha
 rmsprop_eps: 1.0e-5    # rprop_epsilon

@@ -11,3 +11,4 @@ network: nature_cnn
 obs_norm: false
 reward_scale: false
 truncation: terminal  # baselines: the 108k-frame cut ends the return like a termination (and no final frames are stored)
+replay_frames_once: true  # each frame stored once: 27 frames per env and segment instead of 21 stacks of 4 (≈ 3.8 GB per seed)
