@@ -365,7 +365,11 @@ class AcerTrainer(Trainer):
                          episodes=EpisodeLog.create())
 
     # -- one call: an RMSProp step on one segment (baselines ``Model.train``) --------------------------
-    def train_call(self, params, avg_params, opt_state, seg: Segment, normalizer: Normalizer, hp: Hyperparams, lr):
+    def gradients(self, params, avg_params, seg: Segment, normalizer: Normalizer, hp: Hyperparams):
+        """Gradients of one call with respect to the params (before clipping), and its metrics: the
+        trust-region-adjusted policy gradient, back-propagated from the policy statistics f, plus the Q loss's
+        (baselines ``grads_policy + grads_q``; without ``trust_region`` the gradient of loss_policy +
+        q_coef·loss_q − ent_coef·entropy)."""
         cfg = self.cfg
         T = cfg.num_steps
         obs = decode_frames(seg.obs) if cfg.replay_frames_once else seg.obs
@@ -409,16 +413,20 @@ class AcerTrainer(Trainer):
         ct_q = jnp.concatenate([jax.nn.one_hot(seg.action, q.shape[-1]) * ct_q_taken[..., None],
                                 jnp.zeros_like(q_all[:1])])
         (grads,) = vjp((ct_f, ct_q))
+        metrics = dict(policy_loss=-jnp.mean(gain), q_loss=0.5 * jnp.mean((q_ret - q_taken) ** 2),
+                       entropy=jnp.mean(entropy_of_probs(f)), trust_region_adj=jnp.mean(jnp.abs(adj)),
+                       mean_rho=jnp.mean(rho_taken),
+                       explained_variance=explained_variance(q_taken, q_ret, jnp.ones_like(q_taken)))
+        return grads, metrics
+
+    def train_call(self, params, avg_params, opt_state, seg: Segment, normalizer: Normalizer, hp: Hyperparams, lr):
+        """``gradients``, clipped to ``max_grad_norm``, one RMSProp step, then the average network's update."""
+        grads, metrics = self.gradients(params, avg_params, seg, normalizer, hp)
         grads, grad_norm = clip_by_global_norm(grads, hp.max_grad_norm)
-        updates, opt_state = rmsprop(lr, cfg).update(grads, opt_state, params)
+        updates, opt_state = rmsprop(lr, self.cfg).update(grads, opt_state, params)
         params = optax.apply_updates(params, updates)
         avg_params = jax.tree_util.tree_map(lambda a, p: hp.polyak * a + (1.0 - hp.polyak) * p, avg_params, params)
-        ones = jnp.ones_like(q_taken)
-        metrics = dict(policy_loss=-jnp.mean(gain), q_loss=0.5 * jnp.mean((q_ret - q_taken) ** 2),
-                       entropy=jnp.mean(entropy_of_probs(f)), grad_norm=grad_norm,
-                       trust_region_adj=jnp.mean(jnp.abs(adj)), mean_rho=jnp.mean(rho_taken),
-                       explained_variance=explained_variance(q_taken, q_ret, ones))
-        return params, avg_params, opt_state, metrics
+        return params, avg_params, opt_state, dict(metrics, grad_norm=grad_norm)
 
     # -- one iteration: an on-policy call, then n ~ Poisson(replay_ratio) replay calls ------------------
     def iteration(self, state: AcerState, hp: Hyperparams):

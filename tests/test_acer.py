@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from gedisc_jax import acer
+from gedisc_jax.normalization import Normalizer
 
 ROOT = Path(__file__).resolve().parents[1]
 EPS = 1e-6  # baselines' ε
@@ -262,3 +263,55 @@ def test_frames_stored_once_go_through_the_buffer():
     buf = buf.add(jax.tree_util.tree_map(jnp.zeros_like, seg)).add(seg)
     newest = buf.sample(jax.random.PRNGKey(0), newest=True)
     np.testing.assert_array_equal(np.asarray(jax.jit(acer.decode_frames)(newest.obs)), obs)
+
+
+def _baselines_loss(trainer, params, seg, hp):
+    """baselines' ``loss = loss_policy + q_coef·loss_q − ent_coef·entropy`` written out (``acer/acer.py``)."""
+    T = seg.action.shape[0]
+    logits, q_all = trainer.networks.logits_and_q(params, seg.obs)
+    f_all = jax.nn.softmax(logits, -1)
+    v_all = jnp.sum(f_all * q_all, -1)
+    f, q, v = f_all[:T], q_all[:T], v_all[:T]
+    take = lambda x: jnp.take_along_axis(x, seg.action[..., None], -1)[..., 0]
+    rho = f / (seg.mu + EPS)
+    rho_i, q_i, f_i = take(rho), take(q), take(f)
+    qret, qrets = v_all[T], []
+    dones = (seg.termination | seg.truncation).astype(jnp.float32)
+    for t in reversed(range(T)):
+        qret = seg.reward[t] + hp.gamma * qret * (1.0 - dones[t])
+        qrets.append(qret)
+        qret = jnp.minimum(1.0, rho_i[t]) * (qret - q_i[t]) + v[t]
+    qret = jax.lax.stop_gradient(jnp.stack(qrets[::-1]))
+    sg = jax.lax.stop_gradient
+    loss_f = -jnp.mean(jnp.log(f_i + EPS) * sg((qret - v) * jnp.minimum(hp.trunc_c, rho_i)))
+    loss_bc = -jnp.mean(jnp.sum(jnp.log(f + EPS) * sg((q - v[..., None]) * jax.nn.relu(1.0 - hp.trunc_c / (rho + EPS))
+                                                       * f), -1))
+    loss_q = jnp.mean(jnp.square(qret - q_i) * 0.5)
+    entropy = jnp.mean(-jnp.sum(f * jnp.log(f + 1e-6), -1))
+    return loss_f + loss_bc + hp.q_coef * loss_q - hp.ent_coef * entropy
+
+
+@pytest.mark.parametrize("trust_region,delta", [(False, 1.0), (True, 1e9), (True, 1e-3)])
+def test_gradients_are_baselines_loss_gradient_unless_the_trust_region_binds(trust_region, delta):
+    trainer, hp = _tiny_trainer(trust_region=trust_region, trust_delta=delta, truncation="terminal", trunc_c=1.3)
+    hp = hp.as_arrays()
+    T, E, A = 20, 8, 2
+    ks = jax.random.split(jax.random.PRNGKey(3), 8)
+    params = trainer.networks.init(ks[0], (4,))
+    params = jax.tree_util.tree_map(lambda x: x + 0.3 * jax.random.normal(ks[1], x.shape), params)  # sharper π
+    avg_params = jax.tree_util.tree_map(lambda x: x + 0.2 * jax.random.normal(ks[2], x.shape), params)
+    seg = acer.Segment(obs=jax.random.normal(ks[3], (T + 1, E, 4)), final_obs=None,
+                       action=jax.random.randint(ks[4], (T, E), 0, A), reward=jax.random.normal(ks[5], (T, E)),
+                       termination=jax.random.uniform(ks[6], (T, E)) < 0.1, truncation=jnp.zeros((T, E), bool),
+                       mu=jax.random.dirichlet(ks[7], jnp.ones(A) * 0.7, (T, E)))
+    normalizer = Normalizer.create((4,), E, False, False)  # the preset's: no normalisation
+    grads, metrics = jax.jit(trainer.gradients)(params, avg_params, seg, normalizer, hp)
+    want = jax.jit(jax.grad(lambda p: _baselines_loss(trainer, p, seg, hp)))(params)
+    flat = lambda tree: np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(tree)])
+    assert float(metrics["mean_rho"]) != pytest.approx(1.0, abs=0.05)
+    if delta < 1:  # the constraint binds on many samples: the step is pulled towards the average policy
+        assert float(metrics["trust_region_adj"]) > 0
+        assert not np.allclose(flat(grads), flat(want), rtol=1e-2, atol=1e-4)
+    else:
+        assert float(metrics["trust_region_adj"]) == 0
+        np.testing.assert_allclose(flat(grads), flat(want), rtol=2e-4, atol=1e-6)
