@@ -315,3 +315,20 @@ def test_gradients_are_baselines_loss_gradient_unless_the_trust_region_binds(tru
     else:
         assert float(metrics["trust_region_adj"]) == 0
         np.testing.assert_allclose(flat(grads), flat(want), rtol=2e-4, atol=1e-6)
+
+
+def test_compare_plans_acer_by_name_with_its_presets(capsys):
+    from experiments.compare import main, plan
+
+    p = plan(["envs=[cartpole,atari/Breakout]", "algos=[ppo,acer]", "seeds=2"])
+    acer_programs = {q.env: q for q in p.programs if q.algo == "acer"}
+    assert set(acer_programs) == {"cartpole", "atari/Breakout"}
+    assert all(q.cfg.batch_size == 160 and q.cfg.num_envs == 8 for q in acer_programs.values())
+    assert acer_programs["atari/Breakout"].cfg.replay_frames_once and acer_programs["atari/Breakout"].hp.lr_floor == 7e-4
+    assert not acer_programs["cartpole"].cfg.replay_frames_once
+    assert "acer" not in {q.algo for q in plan(["envs=[inverted_pendulum]", "seeds=2"]).programs}  # by name only
+    with pytest.raises(SystemExit) as e:
+        main(["envs=[hopper]", "algos=[acer]"])
+    assert e.value.code == 2
+    lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
+    assert len(lines) == 1 and "algo=acer" in lines[0] and "cartpole" in lines[0], lines
