@@ -464,7 +464,7 @@ class AcerTrainer(Trainer):
         finite &= jnp.all(jnp.asarray([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(params)]))
         metrics = dict(metrics, nonfinite=(~finite).astype(jnp.float32), replay_calls=n.astype(jnp.float32),
                        updates=updates.astype(jnp.float32),  # RMSProp steps taken: 1 + n (counted in the loop)
-                       replay_q_loss=jnp.where(n > 0, replay_q_loss / jnp.maximum(n, 1), jnp.nan),
+                       replay_q_loss=replay_q_loss / jnp.maximum(n, 1),  # mean over the replay calls (0: none)
                        buffer_segments=buffer.count.astype(jnp.float32), lr=lr, train_return=train_return)
         if cfg.replay_frames_once:
             metrics["frame_restarts_lost"] = jnp.sum(segment.obs.lost).astype(jnp.float32)

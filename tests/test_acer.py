@@ -332,3 +332,40 @@ def test_compare_plans_acer_by_name_with_its_presets(capsys):
     assert e.value.code == 2
     lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert len(lines) == 1 and "algo=acer" in lines[0] and "cartpole" in lines[0], lines
+
+
+ACER_CKPT = ["algo=acer", "env=cartpole", "total_steps=6400", "eval_every=1600", "replay_start=200",
+             "replay_size=600", "eval_episodes=2", "seeds=2", "chunks=4", "checkpoint_every=10", "progress=false"]
+
+
+def test_resumed_acer_run_is_bit_identical(tmp_path):
+    """The whole ACER state (replay buffer, average network, RMSProp moments, env and key) is checkpointed:
+    a run resumed from its chunk-2 checkpoint ends with the same logs and state as the uninterrupted one."""
+    import shutil
+
+    from experiments.run import main
+
+    main(ACER_CKPT + [f"out={tmp_path / 'ref'}"])
+    (ref_dir,) = (tmp_path / "ref").iterdir()
+    assert sorted(p.name for p in (ref_dir / "checkpoints").iterdir() if p.name.isdigit()) == ["2", "3"]
+    cut_dir = tmp_path / "cut"
+    shutil.copytree(ref_dir, cut_dir)
+    shutil.rmtree(cut_dir / "checkpoints" / "3")  # as if killed during chunk 3
+    (cut_dir / "summary.json").unlink()
+    main([f"resume={cut_dir}", "progress=false"])
+    for name in ("eval.csv", "metrics.csv"):
+        assert (cut_dir / name).read_bytes() == (ref_dir / name).read_bytes(), name
+    import orbax.checkpoint as ocp
+
+    def final(run_dir):
+        with ocp.CheckpointManager(run_dir / "checkpoints") as manager:
+            restored = manager.restore(3, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
+                                                                 logs=ocp.args.StandardRestore()))
+        return jax.tree_util.tree_map(np.asarray, restored["state"])
+
+    ref_state, state = final(ref_dir), final(cut_dir)
+    leaves = jax.tree_util.tree_leaves_with_path(ref_state)
+    # the replay buffer's observations, [seeds, replay_size // T slots, T + 1, E, 4], are in the checkpoint
+    assert any(np.shape(a) == (2, 30, 21, 8, 4) for _, a in leaves)
+    for (path, a), b in zip(leaves, jax.tree_util.tree_leaves(state)):
+        np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
