@@ -352,7 +352,8 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
         return run_follower(cfg, hp, run_opts, checkpoints, resume=resume_dir is not None)
     seeds = run_opts["seeds"]
     print(f"{cfg.algo} on {cfg.env}: {seeds} seeds × {cfg.env_steps:,} env steps "
-          f"(N = {cfg.num_envs} envs × {cfg.num_steps} steps, M = {cfg.num_batches}) → {run_dir}", flush=True)
+          f"(N = {cfg.num_envs} envs × {cfg.num_steps} steps, " + (f"replay {cfg.replay_size // cfg.num_steps} segments"
+          if cfg.algo == "acer" else f"M = {cfg.num_batches}") + f") → {run_dir}", flush=True)
     import jax
 
     for note in (steps_note(cfg), autotune_note(cfg, jax.default_backend(), os.environ.get("XLA_FLAGS", ""))):

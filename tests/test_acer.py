@@ -140,35 +140,42 @@ def _tiny_trainer(**overrides):
     return make_train(cfg), hp
 
 
-def test_iteration_updates_once_plus_its_own_replay_count_per_seed():
-    """Vmapped over seeds (as the runner does): each seed makes 1 + its own n updates; no replay before
-    replay_start // T = 3 segments are stored; the ring holds replay_size // T = 5 segments."""
-    trainer, hp = _tiny_trainer(replay_ratio=6.0, replay_max=9)
-    hp = hp.as_arrays()
-    keys = jax.random.split(jax.random.PRNGKey(1), 3)
-    state = jax.jit(jax.vmap(trainer.init, in_axes=(0, None)))(keys, hp)
+@pytest.fixture(scope="module")
+def tiny_vmapped():
+    """A tiny ACER config's init and iteration, jitted and vmapped over 3 seeds as the runner does: replay from
+    replay_start // T = 3 segments, a ring of replay_size // T = 5, at most replay_max = 9 replay calls."""
+    trainer, hp = _tiny_trainer(replay_max=9)
+    init = jax.jit(jax.vmap(trainer.init, in_axes=(0, None)))
     step = jax.jit(jax.vmap(trainer.iteration, in_axes=(0, None)))
+    return init, step, hp
+
+
+def _iterate(tiny_vmapped, replay_ratio, iterations):
+    init, step, hp = tiny_vmapped
+    hp = hp.replace(replay_ratio=replay_ratio).as_arrays()  # traced: the same compiled program
+    state = init(jax.random.split(jax.random.PRNGKey(1), 3), hp)
     rows = []
-    for _ in range(8):
+    for _ in range(iterations):
         state, m = step(state, hp)
         rows.append({k: np.asarray(m[k]) for k in ("updates", "replay_calls", "buffer_segments")})
-    segments = np.stack([r["buffer_segments"] for r in rows])
-    calls = np.stack([r["replay_calls"] for r in rows])
-    np.testing.assert_array_equal(segments[:, 0], [1, 2, 3, 4, 5, 5, 5, 5])
-    np.testing.assert_array_equal(np.stack([r["updates"] for r in rows]), calls + 1)
+    return state, {k: np.stack([r[k] for r in rows]) for k in rows[0]}
+
+
+def test_iteration_updates_once_plus_its_own_replay_count_per_seed(tiny_vmapped):
+    """Each seed makes 1 + its own n updates; no replay before 3 segments are stored; the ring holds 5."""
+    state, m = _iterate(tiny_vmapped, 6.0, 8)
+    np.testing.assert_array_equal(m["buffer_segments"][:, 0], [1, 2, 3, 4, 5, 5, 5, 5])
+    np.testing.assert_array_equal(m["updates"], m["replay_calls"] + 1)
+    calls = m["replay_calls"]
     assert not calls[:2].any() and calls[2:].all()  # Poisson(6) is 0 with probability 0.0025
     assert calls.max() <= 9 and len(np.unique(calls[2:])) > 1  # the seeds' counts differ
     assert np.asarray(state.buffer.count).tolist() == [5, 5, 5]
 
 
-def test_capped_replay_count_reaches_the_static_max():
-    trainer, hp = _tiny_trainer(replay_ratio=50.0, replay_max=3, replay_start=20)
-    hp = hp.as_arrays()
-    state = jax.jit(trainer.init)(jax.random.PRNGKey(2), hp)
-    step = jax.jit(trainer.iteration)
-    for _ in range(2):
-        state, m = step(state, hp)
-    assert int(m["replay_calls"]) == 3 and int(m["updates"]) == 4
+def test_capped_replay_count_reaches_the_static_max(tiny_vmapped):
+    _, m = _iterate(tiny_vmapped, 50.0, 4)  # Poisson(50) exceeds replay_max = 9 with probability ≈ 1
+    np.testing.assert_array_equal(m["replay_calls"][2:], 9)
+    np.testing.assert_array_equal(m["updates"][2:], 10)
 
 
 def test_continuous_env_is_one_line_exit_2(tmp_path):
