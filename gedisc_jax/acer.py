@@ -8,7 +8,7 @@ One iteration (``AcerTrainer.iteration``, all inside the compiled chunk) is base
    buffer, and trained on at once;
 2. then, once the buffer holds ``replay_start`` steps per env, n ~ Poisson(``replay_ratio``) replay calls,
    each on one stored segment per env drawn uniformly (baselines' ``Buffer.get``: an independent slot for
-   every env). n is capped at the static ``replay_max`` (default 12: P(Poisson(4) > 12) ≈ 1.1e-4), and
+   every env). n is capped at the static ``replay_max`` (default 12: P(Poisson(4) > 12) ≈ 2.7e-4), and
    the on-policy call and the replay calls run in one ``lax.while_loop`` of 1 + min(n, replay_max) trips (one
    copy of the update in the program; trip 0 reads the segment just stored): under the runner's ``vmap`` over seeds
    XLA runs the loop to the largest count among the seeds and masks each seed's extra trips (the batched
@@ -31,8 +31,8 @@ Every call (``AcerTrainer.train_call``) is one RMSProp step on the segment:
   through the network together with the Q loss ``q_coef``·½(Q_ret − Q(s,a))²;
 * gradients clipped to global norm ``max_grad_norm`` = 10; ``optax.rmsprop`` with TF1's RMSProp settings
   (decay ``rmsprop_decay`` = 0.99, ε = ``rmsprop_eps`` = 1e-5 inside the square root, the mean square
-  started at 1 as TF1's slot is); lr 7e-4 constant (``lr_floor = lr_init``; baselines' atari default
-  ``lrschedule='constant'``).
+  started at 1 as TF1's slot is); lr 7e-4, constant on Atari (``lr_floor = lr_init``: baselines' atari
+  default ``lrschedule='constant'``), annealed linearly to 0 elsewhere (``learn()``'s default ``'linear'``).
 
 Replay buffer (``AcerBuffer``): baselines' layout. ``replay_size`` = 50,000 is baselines' ``buffer_size``,
 counted in steps *per env*: it keeps replay_size // T = 2,500 segments, each holding the T steps of all E

@@ -112,7 +112,7 @@ class TrainConfig:
     # ACER only (acer.py, spec §5.3)
     replay_size: int = 50_000  # baselines' buffer_size, steps per env: replay_size // T segments of all E envs
     replay_start: int = 10_000  # replay once replay_start // T segments are stored (baselines' replay_start)
-    replay_max: int = 12  # static cap on the Poisson replay count (P(Poisson(4) > 12) ≈ 1.1e-4)
+    replay_max: int = 12  # static cap on the Poisson replay count (P(Poisson(4) > 12) ≈ 2.7e-4)
     replay_frames_once: bool = False  # store each frame of the stacked Atari observations once (acer.FrameSegment)
     trust_region: bool = True
     rmsprop_decay: float = 0.99  # baselines' rprop_alpha

@@ -20,7 +20,7 @@ trust_region: true
 trust_delta: 1.0       # δ
 polyak: 0.99           # α of the average policy network
 replay_ratio: 4.0      # n ~ Poisson(4) replay calls after each on-policy call
-replay_max: 12         # static cap on n (P(Poisson(4) > 12) ≈ 1.1e-4); not in baselines (fixed shapes)
+replay_max: 12         # static cap on n (P(Poisson(4) > 12) ≈ 2.7e-4); not in baselines (fixed shapes)
 replay_size: 50000     # baselines' buffer_size, steps per env: 2,500 segments of 8 × 20
 replay_start: 10000    # steps per env before replay starts (500 segments)
 replay_frames_once: false # Atari: true (each frame of the stacks stored once)
