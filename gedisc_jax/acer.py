@@ -55,6 +55,7 @@ presets, as in baselines), ``replay_max`` (the static cap on n), ``replay_frames
 """
 from __future__ import annotations
 
+import math
 from typing import Any, Sequence
 
 import flax.linen as nn
@@ -295,6 +296,24 @@ class AcerBuffer(struct.PyTreeNode):
         env = jnp.arange(num_envs)
         # leaf [slots, T(+1), E, ...] → [E, T(+1), ...] → time-major [T(+1), E, ...]
         return jax.tree_util.tree_map(lambda x: jnp.swapaxes(x[slot, :, env], 0, 1), self.data)
+
+
+def estimate_run_bytes(cfg: TrainConfig, obs_shape, action_size: int, obs_itemsize: int = 4) -> int:
+    """Device memory one ACER run needs (the sweep's memory plan, ``sweep.estimate_run_bytes`` for the other
+    algorithms): the replay buffer of replay_size // T segments (observations as stored, with
+    ``replay_frames_once`` T + 1 + 2(C − 1) frames per env; final observations with ``truncation=bootstrap``;
+    actions, rewards, flags, μ), plus 10 % for the rest (one segment's activations are small next to it)."""
+    T, E = cfg.num_steps, cfg.num_envs
+    obs_bytes = math.prod(obs_shape) * obs_itemsize
+    if cfg.replay_frames_once:
+        frames = T + 1 + 2 * (obs_shape[-1] - 1)
+        stored_obs = frames * E * (obs_bytes // obs_shape[-1]) + 8 * E
+    else:
+        stored_obs = (T + 1) * E * obs_bytes
+    if cfg.truncation == "bootstrap":
+        stored_obs += T * E * obs_bytes
+    per_segment = stored_obs + T * E * (4 * action_size + 4 + 4 + 2)
+    return int(1.1 * (cfg.replay_size // T) * per_segment)
 
 
 # -- trainer --------------------------------------------------------------------------------------------

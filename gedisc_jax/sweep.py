@@ -143,7 +143,12 @@ def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float
     for hp in hps:
         validate(cfg, hp)
     env = make_env(cfg.env, cfg.episode_length)
-    run_bytes = estimate_run_bytes(cfg, env.obs_size, env.action_size, 1 if cfg.network == "nature_cnn" else 4)
+    if cfg.algo == "acer":  # a replay buffer of segments, not M batches
+        from .acer import estimate_run_bytes as acer_run_bytes
+
+        run_bytes = acer_run_bytes(cfg, env.obs_shape, env.action_size, 1 if cfg.network == "nature_cnn" else 4)
+    else:
+        run_bytes = estimate_run_bytes(cfg, env.obs_size, env.action_size, 1 if cfg.network == "nature_cnn" else 4)
     budget = int(MEMORY_FRACTION * (memory_bytes or device_memory_bytes()))
     import jax
 

@@ -376,3 +376,19 @@ def test_resumed_acer_run_is_bit_identical(tmp_path):
     assert any(np.shape(a) == (2, 30, 21, 8, 4) for _, a in leaves)
     for (path, a), b in zip(leaves, jax.tree_util.tree_leaves(state)):
         np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
+
+
+@pytest.mark.parametrize("overrides", [dict(env="cartpole"), dict(env="atari/Breakout"),
+                                       dict(env="atari/Breakout", replay_frames_once=False)])
+def test_sweep_memory_estimate_is_the_replay_buffer(overrides):
+    """The sweep's memory plan for ACER (``acer.estimate_run_bytes``) against the buffer ``init`` builds."""
+    from gedisc_jax.config import preset
+    from gedisc_jax.envs import make_env
+
+    cfg, hp = preset("acer", **{**overrides, "replay_size": 2000, "replay_start": 1000})
+    env = make_env(cfg.env)
+    trainer = acer.AcerTrainer(cfg, env=env)
+    state = jax.eval_shape(trainer.init, jax.random.PRNGKey(0), hp.as_arrays())
+    buffer_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(state.buffer))
+    estimate = acer.estimate_run_bytes(cfg, env.obs_shape, env.action_size, 1 if cfg.network == "nature_cnn" else 4)
+    assert buffer_bytes <= estimate <= 1.15 * buffer_bytes, (estimate, buffer_bytes)
