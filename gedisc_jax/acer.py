@@ -78,7 +78,7 @@ EPS = 1e-6  # baselines' ε in ρ = f/(μ + ε), log(f + ε), relu(1 − c/(ρ +
 # -- the estimators (public, tested against NumPy loops) ------------------------------------------------
 def retrace_targets(rewards, dones, q_taken, values, rho_bar, bootstrap_value, gamma,
                     truncated=None, truncation_value=None):
-    """Retrace Q targets (Munos et al. 2016; ACER eq. 5; baselines ``q_retrace``), time-major ``[T, ...]``::
+    """Retrace Q targets (Munos et al. 2016; ACER §3.1; baselines ``q_retrace``), time-major ``[T, ...]``::
 
         Q_ret ← bootstrap_value
         for t = T−1 … 0:
@@ -127,7 +127,7 @@ def entropy_of_probs(probs):
 
 
 def trust_region_step(g, k, delta):
-    """ACER's efficient trust-region update (eq. 12): the z closest to ``g`` with kᵀz ≤ δ, in closed form
+    """ACER's efficient trust-region update (§3.3): the z closest to ``g`` with kᵀz ≤ δ, in closed form
     z* = g − max(0, (kᵀg − δ)/‖k‖²)·k, per sample over the last axis (baselines adds ε to ‖k‖²).
     Returns (z*, the coefficient max(0, …) [...])."""
     adj = jnp.maximum(0.0, (jnp.sum(k * g, axis=-1) - delta) / (jnp.sum(k * k, axis=-1) + EPS))
