@@ -190,18 +190,27 @@ def test_continuous_env_is_one_line_exit_2(tmp_path):
     assert not any(tmp_path.iterdir()), "nothing may be written for bad input"
 
 
-# ACER on CartPole: 8 envs × 20 steps, replay from 25 segments (500 steps per env) instead of 500
+# ACER on CartPole: 8 envs × 20 steps, replay from 25 segments (500 steps per env) instead of 500; a checkpoint
+# after each of the 3 chunks (250 iterations), the last 2 kept
 ACER_CARTPOLE = ["algo=acer", "env=cartpole", "total_steps=120000", "eval_every=8000", "replay_start=500",
-                 "eval_episodes=5", "seeds=2", "chunks=3", "progress=false"]
-LEARNED = 150.0  # mean eval return over the seeds and the last two evaluations; random play scores ≈ 22
+                 "eval_episodes=5", "seeds=2", "chunks=3", "checkpoint_every=250", "progress=false"]
+LEARNED = 150.0  # mean eval return over the seeds and the last two evaluations; seed 0 starts at 9
 
 
-def test_acer_learns_cartpole_through_the_cli(tmp_path, capsys):
-    from experiments.plot import main as plot_main
+@pytest.fixture(scope="module")
+def cartpole_run(tmp_path_factory):
     from experiments.run import main
 
-    summary = main(ACER_CARTPOLE + [f"out={tmp_path}"])
-    (run_dir,) = list(tmp_path.iterdir())
+    out = tmp_path_factory.mktemp("acer_cartpole")
+    summary = main(ACER_CARTPOLE + [f"out={out}"])
+    (run_dir,) = list(out.iterdir())
+    return run_dir, summary
+
+
+def test_acer_learns_cartpole_through_the_cli(cartpole_run, tmp_path):
+    from experiments.plot import main as plot_main
+
+    run_dir, summary = cartpole_run
     names = {p.name for p in run_dir.iterdir()}
     assert {"config.yaml", "eval.csv", "metrics.csv", "summary.json", "curve.png", "tb"} <= names
     assert json.loads((run_dir / "summary.json").read_text())["algo"] == "acer"
@@ -222,6 +231,39 @@ def test_acer_learns_cartpole_through_the_cli(tmp_path, capsys):
     assert summary["train_return_last100_mean"] > 100
     report = plot_main([str(run_dir), "--out", str(tmp_path / "report")])
     assert (tmp_path / "report" / "curves.png").is_file(), report
+
+
+def test_resumed_acer_run_is_bit_identical(cartpole_run, tmp_path):
+    """The whole ACER state (replay buffer, average network, RMSProp moments, env and key) is checkpointed:
+    the CartPole run resumed from its chunk-1 checkpoint ends with the same logs and state (the same
+    compiled programs: the config is the same)."""
+    import shutil
+
+    import orbax.checkpoint as ocp
+    from experiments.run import main
+
+    ref_dir, _ = cartpole_run
+    assert sorted(p.name for p in (ref_dir / "checkpoints").iterdir() if p.name.isdigit()) == ["1", "2"]
+    cut_dir = tmp_path / "cut"
+    shutil.copytree(ref_dir, cut_dir)
+    shutil.rmtree(cut_dir / "checkpoints" / "2")  # as if killed during the last chunk
+    (cut_dir / "summary.json").unlink()
+    main([f"resume={cut_dir}", "progress=false"])
+    for name in ("eval.csv", "metrics.csv"):
+        assert (cut_dir / name).read_bytes() == (ref_dir / name).read_bytes(), name
+
+    def final(run_dir):
+        with ocp.CheckpointManager(run_dir / "checkpoints") as manager:
+            restored = manager.restore(2, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
+                                                                 logs=ocp.args.StandardRestore()))
+        return jax.tree_util.tree_map(np.asarray, restored["state"])
+
+    ref_state, state = final(ref_dir), final(cut_dir)
+    leaves = jax.tree_util.tree_leaves_with_path(ref_state)
+    # the replay buffer's observations, [seeds, replay_size // T slots, T + 1, E, 4], are in the checkpoint
+    assert any(np.shape(a) == (2, 2500, 21, 8, 4) for _, a in leaves)
+    for (path, a), b in zip(leaves, jax.tree_util.tree_leaves(state)):
+        np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
 
 
 def _stacked_frames(seed, steps, envs, restarts, size=5, stack=4):
@@ -339,43 +381,6 @@ def test_compare_plans_acer_by_name_with_its_presets(capsys):
     assert e.value.code == 2
     lines = [line for line in capsys.readouterr().err.splitlines() if line.strip()]
     assert len(lines) == 1 and "algo=acer" in lines[0] and "cartpole" in lines[0], lines
-
-
-ACER_CKPT = ["algo=acer", "env=cartpole", "total_steps=6400", "eval_every=1600", "replay_start=200",
-             "replay_size=600", "eval_episodes=2", "seeds=2", "chunks=4", "checkpoint_every=10", "progress=false"]
-
-
-def test_resumed_acer_run_is_bit_identical(tmp_path):
-    """The whole ACER state (replay buffer, average network, RMSProp moments, env and key) is checkpointed:
-    a run resumed from its chunk-2 checkpoint ends with the same logs and state as the uninterrupted one."""
-    import shutil
-
-    from experiments.run import main
-
-    main(ACER_CKPT + [f"out={tmp_path / 'ref'}"])
-    (ref_dir,) = (tmp_path / "ref").iterdir()
-    assert sorted(p.name for p in (ref_dir / "checkpoints").iterdir() if p.name.isdigit()) == ["2", "3"]
-    cut_dir = tmp_path / "cut"
-    shutil.copytree(ref_dir, cut_dir)
-    shutil.rmtree(cut_dir / "checkpoints" / "3")  # as if killed during chunk 3
-    (cut_dir / "summary.json").unlink()
-    main([f"resume={cut_dir}", "progress=false"])
-    for name in ("eval.csv", "metrics.csv"):
-        assert (cut_dir / name).read_bytes() == (ref_dir / name).read_bytes(), name
-    import orbax.checkpoint as ocp
-
-    def final(run_dir):
-        with ocp.CheckpointManager(run_dir / "checkpoints") as manager:
-            restored = manager.restore(3, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
-                                                                 logs=ocp.args.StandardRestore()))
-        return jax.tree_util.tree_map(np.asarray, restored["state"])
-
-    ref_state, state = final(ref_dir), final(cut_dir)
-    leaves = jax.tree_util.tree_leaves_with_path(ref_state)
-    # the replay buffer's observations, [seeds, replay_size // T slots, T + 1, E, 4], are in the checkpoint
-    assert any(np.shape(a) == (2, 30, 21, 8, 4) for _, a in leaves)
-    for (path, a), b in zip(leaves, jax.tree_util.tree_leaves(state)):
-        np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
 
 
 @pytest.mark.parametrize("overrides", [dict(env="cartpole"), dict(env="atari/Breakout"),
