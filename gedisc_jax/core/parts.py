@@ -194,6 +194,7 @@ class Algorithm:
 
     trainer: str = "gedisc_jax.core.train:Trainer"
     factorised_policy: bool = False  # needs per-dimension policy ratios (DISC): continuous actions only
+    discrete_only: bool = False  # a Q head over the actions (ACER): discrete actions only
 
 
 ALGORITHMS = {
@@ -201,6 +202,7 @@ ALGORITHMS = {
     "ppo": Algorithm(),
     "disc": Algorithm(factorised_policy=True),
     "geppo": Algorithm(),
+    "acer": Algorithm(trainer="gedisc_jax.core.acer:AcerTrainer", discrete_only=True),  # its own iteration
 }
 
 

@@ -42,8 +42,10 @@ class Progress:
 
 def run_header(cfg, seeds: int, run_dir) -> str:
     """The line a run starts with: what trains, on what batch shape, into which directory."""
+    memory = (f"replay {cfg.replay_size // cfg.num_steps} segments" if cfg.algo == "acer"
+              else f"M = {cfg.num_batches}")
     return (f"{cfg.algo} on {cfg.env}: {seeds} seeds × {cfg.env_steps:,} env steps "
-            f"(N = {cfg.num_envs} envs × {cfg.num_steps} steps, M = {cfg.num_batches}) → {run_dir}")
+            f"(N = {cfg.num_envs} envs × {cfg.num_steps} steps, {memory}) → {run_dir}")
 
 
 def print_table(summary: dict) -> None:
