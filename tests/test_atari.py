@@ -106,3 +106,71 @@ def test_compare_expands_atari49_with_table_iii_presets():
     assert len(p.programs) == 98 and [q.env for q in p.programs[:2]] == ["atari/Alien", "atari/Alien"]
     assert {(q.algo, q.cfg.num_batches, q.cfg.network) for q in p.programs} == {("gedisc", 16, "nature_cnn"),
                                                                                ("ppo", 1, "nature_cnn")}
+
+
+CAP_FRAMES = 600  # a small stand-in for the 108,000-frame cap (MAX_FRAMES), so the cut happens within T steps
+
+
+def test_frame_cap_truncates_and_final_obs_at_life_and_game_ends(monkeypatch):
+    """The cap is a module constant (no config key reaches it), so the test lowers it; the adapter reads it
+    when it builds its engine. The reference is a plain ale-py vector env in whole-game mode
+    (life_loss_info=False): its own terminated/truncated flags say where a game ended and why, and its
+    info["final_obs"] is the true last frame, independent of the adapter's frame-counter rule. A second
+    plain env with life_loss_info=True gives the life-loss terminations."""
+    from ale_py.vector_env import AtariVectorEnv
+
+    from gedisc_jax.envs import atari
+    from gedisc_jax.envs.host import instance_keys, seeds_from_keys
+
+    monkeypatch.setattr(atari, "MAX_FRAMES", CAP_FRAMES)
+    monkeypatch.setattr(atari, "_SETS", {})  # engines built with the real cap are not reused
+    env = make_env("atari/Breakout")
+    keys = jnp.stack([jax.random.PRNGKey(11), jax.random.PRNGKey(12)])
+    steps = 300
+    actions = jax.random.randint(jax.random.PRNGKey(13), (2, steps, E), 0, env.action_size)
+
+    def one(key, acts):
+        state = env.reset(key, E)
+
+        def body(st, a):
+            st, res = env.step(st, a)
+            return st, (res.obs, res.final_obs, res.termination, res.truncation, res.episode_end)
+
+        return jax.lax.scan(body, state, acts)[1]
+
+    obs, final_obs, term, trunc, game_end = map(np.asarray, jax.jit(jax.vmap(one))(keys, actions))
+    n = 2 * E
+    seeds = np.asarray([s % 2 ** 31 for k in keys for s in seeds_from_keys(np.asarray(instance_keys(k, E)))])
+    plain = dict(autoreset_mode="SameStep", reward_clipping=False, repeat_action_probability=0.0,
+                 max_num_frames_per_episode=CAP_FRAMES)
+    games = AtariVectorEnv("breakout", n, life_loss_info=False, **plain)
+    lives = AtariVectorEnv("breakout", n, life_loss_info=True, **plain)
+    first_obs, _ = games.reset(seed=seeds)
+    lives.reset(seed=seeds)
+    acts = np.asarray(actions).transpose(1, 0, 2).reshape(steps, n)
+    got = lambda x, t: x[:, t].reshape(n, *x.shape[3:])
+    counts = np.zeros(3, int)  # game over, truncation, life lost with the game going on
+    for t in range(steps):
+        g_obs, _, g_term, g_trunc, g_info = games.step(acts[t])
+        l_obs, _, l_term, _, _ = lives.step(acts[t])
+        np.testing.assert_array_equal(g_obs, l_obs)  # life-loss reporting does not change the game
+        g_term, g_trunc = np.asarray(g_term, bool), np.asarray(g_trunc, bool)
+        ended = g_term | g_trunc
+        np.testing.assert_array_equal(got(game_end, t), ended, err_msg=f"step {t}")
+        # the cap is a truncation (bootstrapped), never a termination; a lost life or game over terminates
+        np.testing.assert_array_equal(got(trunc, t), g_trunc & ~g_term, err_msg=f"step {t}")
+        np.testing.assert_array_equal(got(term, t), np.asarray(l_term, bool) | g_term, err_msg=f"step {t}")
+        np.testing.assert_array_equal(got(obs, t), np.moveaxis(g_obs, 1, -1))  # the new game's first frame
+        # s_{t+1} continues s_t's frame stack (its 3 oldest frames are s_t's 3 newest), also where the game
+        # ended and obs is the new game's first frame; a check that needs no engine's word on final obs
+        before = got(obs, t - 1) if t else np.moveaxis(first_obs, 1, -1)
+        np.testing.assert_array_equal(got(final_obs, t)[..., :3], before[..., 1:], err_msg=f"step {t}")
+        want_final = np.moveaxis(g_obs, 1, -1).copy()  # the game goes on after a lost life: s_{t+1} is obs
+        for i in np.flatnonzero(ended):  # the engine's last frame of a game it reset in this step
+            want_final[i] = np.moveaxis(g_info["final_obs"][i], 0, -1)
+        np.testing.assert_array_equal(got(final_obs, t), want_final, err_msg=f"step {t}")
+        assert not (got(obs, t)[ended][..., :3] == before[ended][..., 1:]).all(axis=(1, 2, 3)).any()  # reset
+        counts += [(g_term & ~g_trunc).sum(), (g_trunc & ~g_term).sum(), (np.asarray(l_term, bool) & ~ended).sum()]
+    assert (counts > 0).all(), counts  # every kind of end happened, so each comparison above was exercised
+    ends = game_end.reshape(-1)
+    assert (final_obs.reshape(-1, 84 * 84 * 4)[ends] != obs.reshape(-1, 84 * 84 * 4)[ends]).any(axis=1).all()

@@ -87,11 +87,13 @@ class AtariSet:
             # same-step auto-reset: a new game started where the episode frame counter went back
             game_over = frame < self.episode_frame
             self.episode_frame = frame
-            final_obs = obs.copy()
-            if "_final_obs" in info:  # whole-game mode reports the true last frame of a finished game
-                ended = np.asarray(info["_final_obs"], bool)
-                if ended.any():
-                    final_obs[ended] = self._channels_last(np.stack(info["final_obs"][ended]))
+            final_obs = obs.copy()  # a lost life: the game goes on, the next obs is the true s_{t+1}
+            if game_over.any():
+                # a finished game was reset in this step: info["final_obs"] holds its true last frame (ale-py
+                # 0.12 reports it as an array over all envs, valid only where an episode ended, with no
+                # "_final_obs" mask; the old check for that mask never fired, so final_obs was the reset frame)
+                last = info["final_obs"]
+                final_obs[game_over] = self._channels_last(np.stack([last[i] for i in np.flatnonzero(game_over)]))
             raw = np.asarray(reward, np.float64)
             self.game_return += raw
             finished = np.where(game_over, self.game_return, 0.0)
