@@ -48,3 +48,48 @@ def test_grouped_evaluations_equal_per_chunk_evaluations():
         assert seen["metric_rows"] == per_chunk.cfg.num_iterations
         assert seen["trained"] == sorted(seen["trained"]) and seen["trained"][-1] == 8
     assert dataclasses.replace(grouped.cfg, eval_batch=1) == per_chunk.cfg
+
+
+def _read_csv(path):
+    import csv
+
+    with open(path) as f:
+        return list(csv.reader(f))
+
+
+def _train_dir(args, out):
+    from experiments.run import main
+
+    main(args + [f"out={out}"])
+    (run_dir,) = out.iterdir()
+    return run_dir
+
+
+def test_chunks_do_not_change_the_run_and_each_eval_sees_exactly_its_steps(tmp_path, checkpoint_reference):
+    """checkpoint_reference is CHECKPOINT_ARGS in 8 chunks (a program the session already holds). The same run
+    in one chunk must write the same eval.csv and metrics.csv, value for value. And the evaluation logged at
+    step s must be of the parameters after exactly s env steps: a run of total_steps = s (the lr annealed
+    over the reference's horizon) evaluated only at its end must log the reference's step-s returns and its
+    first s / N iterations' metrics. An eval point taken a block early or late, or a chunk boundary that
+    skipped or repeated an iteration, breaks one of the two."""
+    from helpers import CHECKPOINT_ARGS
+
+    ref_eval = _read_csv(checkpoint_reference / "eval.csv")
+    ref_metrics = _read_csv(checkpoint_reference / "metrics.csv")
+    one = _train_dir(CHECKPOINT_ARGS + ["chunks=1", "checkpoint_every=0"], tmp_path / "one_chunk")
+    assert _read_csv(one / "eval.csv") == ref_eval
+    assert _read_csv(one / "metrics.csv") == ref_metrics
+    header, rows = ref_eval[0], ref_eval[1:]
+    assert header == ["seed", "env_steps", "return"] and len(rows) == 2 * 9  # 2 seeds × (step 0 + 8 evals)
+    assert len({r[2] for r in rows}) > 3  # the returns vary: equal files mean something
+
+    s = 16384  # 4 of the reference's 8 eval periods (64 iterations of N = 256)
+    cut = _train_dir(CHECKPOINT_ARGS + ["chunks=1", "checkpoint_every=0", f"total_steps={s}", f"eval_every={s}",
+                                        "lr_horizon_steps=32768"], tmp_path / "cut")
+    cut_eval = _read_csv(cut / "eval.csv")[1:]
+    assert [r[1] for r in cut_eval] == ["0", "0", str(s), str(s)]
+    assert cut_eval == [r for r in rows if int(r[1]) in (0, s)]
+    cut_metrics = _read_csv(cut / "metrics.csv")
+    assert cut_metrics[0] == ref_metrics[0]
+    assert cut_metrics[1:] == [r for r in ref_metrics[1:] if int(r[1]) <= s // 256]
+    assert len(cut_metrics) == 1 + 2 * 64
