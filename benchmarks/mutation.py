@@ -179,6 +179,29 @@ MUTANTS = [
      "filter_input = log_rho_per_dim if batch_filter.per_dim else log_rho",
      "filter_input = log_rho",
      "DISC's per-dimension filter fed the joint log-ratios"),
+    # issue 22's remaining points: runner, Atari adapter, sweeps (killed by the slower tests named in
+    # docs/TESTING.md, outside FAST_TESTS: run them with --tests)
+    ("eval_point_before_block", "core/train.py",
+     "        state, metrics = jax.lax.scan(lambda s, _: self.iteration(s, hp), state, None,\n"
+     "                                      length=self.cfg.iters_per_eval)\n"
+     "        return state, (metrics, self.eval_point(state))",
+     "        before = state\n"
+     "        state, metrics = jax.lax.scan(lambda s, _: self.iteration(s, hp), state, None,\n"
+     "                                      length=self.cfg.iters_per_eval)\n"
+     "        return state, (metrics, self.eval_point(before))",
+     "evaluation of the state a block early (the eval logged at step s sees s − eval_every steps)"),
+    ("atari_final_obs_is_reset", "envs/atari.py",
+     "            if game_over.any():",
+     "            if False:",
+     "Atari final_obs at a game end (and the frame-cap truncation) is the new game's first frame"),
+    ("sweep_groups_reversed", "host/sweep.py",
+     "r = run_sweep(cfg, hps[g * k:(g + 1) * k],",
+     "r = run_sweep(cfg, hps[(plan.programs - 1 - g) * k:(plan.programs - g) * k],",
+     "a split sweep trains its groups' points in reverse order (results filed under the wrong points)"),
+    ("sweep_final_last4", "host/sweep.py",
+     "return self.eval_returns[..., -5:].mean(-1)",
+     "return self.eval_returns[..., -4:].mean(-1)",
+     "sweep's final return over the last 4 evaluations instead of the documented 5"),
 ]
 
 
@@ -233,10 +256,13 @@ def main(argv=None):
     ap.add_argument("--tests", nargs="*", default=FAST_TESTS)
     ap.add_argument("--tests-dir", type=Path, default=None,
                     help="copy the tests from here instead (e.g. an older revision's, to compare suites)")
+    ap.add_argument("--timeout", type=float, default=240, help="seconds per mutant (the learning tests "
+                    "compile MJX programs: give them 900)")
     ap.add_argument("--check", action="store_true", help="only check that every snippet applies once")
     ap.add_argument("--no-baseline", action="store_true", help="skip the unmutated run")
     args = ap.parse_args(argv)
-    global TESTS_DIR
+    global TESTS_DIR, TIMEOUT_S
+    TIMEOUT_S = args.timeout
     if args.tests_dir is not None:
         TESTS_DIR = args.tests_dir.resolve()
         args.tests = [t for t in args.tests if (TESTS_DIR / Path(t).name).exists()]

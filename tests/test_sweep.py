@@ -76,7 +76,7 @@ def test_sweep_point_equals_a_separate_run(small_sweep, gedisc_small_run):
     assert not np.allclose(result.metrics["inner_clip_frac"][0], result.metrics["inner_clip_frac"][1])
 
 
-def test_sweep_cli_writes_one_directory_and_rejects_bad_grids(tmp_path):
+def test_sweep_cli_writes_one_directory_and_rejects_bad_grids(tmp_path, small_sweep):
     env = {"PYTHONPATH": str(ROOT)}
     import os
 
@@ -97,14 +97,59 @@ def test_sweep_cli_writes_one_directory_and_rejects_bad_grids(tmp_path):
         assert (sweep_dir / name).exists(), name
     rows = list(csv.DictReader(open(sweep_dir / "sweep.csv")))
     assert [float(r["eps1"]) for r in rows] == [0.2, 0.4]
+    _, _, in_process = small_sweep  # the same program in this process: the CLI must write its numbers
     for i in range(2):
         summary = json.loads((sweep_dir / f"point_{i}" / "summary.json").read_text())
         assert summary["point"] == {"eps1": GRID["eps1"][i]} and len(summary["per_seed"]) == SEEDS
-        np.testing.assert_allclose(float(rows[i]["final_mean"]),
-                                   np.mean([np.mean(_last5(sweep_dir / f"point_{i}", s)) for s in range(SEEDS)]),
-                                   rtol=1e-5)
+        evals = list(csv.DictReader(open(sweep_dir / f"point_{i}" / "eval.csv")))
+        steps = np.array([int(r["env_steps"]) for r in evals])
+        returns = np.array([float(r["return"]) for r in evals])
+        np.testing.assert_array_equal(steps, 2048 * np.arange(9))  # step 0, then every eval_every
+        np.testing.assert_allclose(returns, in_process.eval_returns[i, 0], rtol=1e-6)
+        # sweep.csv's columns from eval.csv, as documented: final = mean of each seed's last 5 evaluations,
+        # mean = mean over all of them; over seeds their mean and std; with one seed every resample of the
+        # bootstrap is that seed, so the CI is the point
+        final, whole = returns[-5:].mean(), returns.mean()
+        row = rows[i]
+        assert int(row["seeds"]) == SEEDS and int(row["point"]) == i
+        for name, value in (("final", final), ("mean", whole)):
+            np.testing.assert_allclose([float(row[f"{name}_{c}"]) for c in ("mean", "ci_low", "ci_high")],
+                                       [value] * 3, rtol=1e-6, err_msg=name)
+            assert float(row[f"{name}_std"]) == 0.0
+    assert float(rows[0]["final_mean"]) != float(rows[1]["final_mean"])  # the points differ: a real check
 
 
-def _last5(point_dir, seed):
-    rows = [r for r in csv.DictReader(open(point_dir / "eval.csv")) if int(r["seed"]) == seed]
-    return [float(r["return"]) for r in rows[-5:]]
+
+
+def test_sweep_over_lr_scale_gamma_lam_equals_separate_runs_and_a_split_sweep():
+    """Keys other than ε: each point of a 2 × 2 × 1 grid over lr_scale, γ, λ (every key away from its default)
+    must be a plain run with those values, and the sweep split into two programs (a memory budget that
+    fits two points) must equal the one-program sweep value for value. Tiny CartPole: three small compiles."""
+    from gedisc_jax import preset
+    from gedisc_jax.host.runner import run
+    from gedisc_jax.host.sweep import MEMORY_FRACTION
+    from helpers import CARTPOLE_TINY
+
+    cfg, hp = preset("gedisc", **CARTPOLE_TINY)
+    grid = {"lr_scale": [0.5, 3.0], "gamma": [0.9, 0.97], "lam": [0.8]}
+    whole = sweep(cfg, hp, grid, seeds=1, chunks=2, on_plan=None)
+    assert whole.plan.programs == 1
+    run_bytes = estimate_run_bytes(cfg, obs_size=4, action_size=2)
+    # a budget for 2 of the 4 points (per device: 2 devices share the run axis)
+    split = sweep(cfg, hp, grid, seeds=1, chunks=2, on_plan=None,
+                  memory_bytes=int(2 * run_bytes / 2 / MEMORY_FRACTION) + 1)
+    assert (split.plan.points_per_program, split.plan.programs) == (2, 2)
+    np.testing.assert_array_equal(split.eval_returns, whole.eval_returns)
+    for k in whole.metrics:  # 2 vs 4 runs per call: XLA's float32 sums may round differently (seen: 6e-6)
+        np.testing.assert_allclose(split.metrics[k], whole.metrics[k], rtol=1e-4, atol=1e-7, err_msg=k)
+    for g, point in enumerate(grid_points(grid)):
+        assert whole.hps[g] == hp.replace(**point)
+        alone = run(cfg, hp.replace(**point), seeds=1, chunks=2)
+        # to float32 rounding (the programs differ in their run axis)
+        np.testing.assert_allclose(whole.eval_returns[g], alone.eval_returns, rtol=1e-3, atol=1e-2)
+        for k in ("value_loss", "policy_loss", "lr", "explained_variance"):
+            np.testing.assert_allclose(whole.metrics[k][g], alone.metrics[k], rtol=2e-3, atol=1e-5, err_msg=k)
+    # the points differ where their keys act: lr (lr_scale), the value targets (γ)
+    lr = whole.metrics["lr"][:, 0, 0]
+    np.testing.assert_allclose(lr, hp.lr_init * np.array([0.5, 0.5, 3.0, 3.0]), rtol=1e-6)  # iteration 1: lr_init
+    assert not np.allclose(whole.metrics["value_loss"][0], whole.metrics["value_loss"][1])

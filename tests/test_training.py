@@ -6,6 +6,20 @@ from gedisc_jax.host.runner import run
 from helpers import DISC_SMALL, GEDISC_SMALL, GEPPO_SMALL, config_from_overrides
 
 
+# Each algorithm's own bar (issue 22: one shared bar of 900 at the last evaluation let everything pass, as
+# all four reach 1000 here). Measured on these configs (2 seeds, CPU, 2026-12-17): every final evaluation is
+# 1000, and the mean eval return over the 8 evaluations after step 0 (how fast each learns) is GeDISC 557.9,
+# PPO 598.7, DISC 427.4, GePPO 740.2. The bar: final mean ≥ 900 and the mean over training ≥ 75 % of the
+# measured value — room for a new XLA or jax version to move the curve, not for a much slower learner.
+MEASURED_MEAN_RETURN = {"gedisc": 557.9, "ppo": 598.7, "disc": 427.4, "geppo": 740.2}
+MARGIN = 0.75
+
+
+def assert_learns(r, algo):
+    final, during = r.eval_returns[:, -1].mean(), r.eval_returns[:, 1:].mean()
+    assert final >= 900 and during >= MARGIN * MEASURED_MEAN_RETURN[algo], (algo, final, during, r.eval_returns)
+
+
 def _run(overrides, seeds):
     cfg, hp, opts = config_from_overrides(overrides)
     return run(cfg, hp, seeds=seeds, seed=opts["seed"], chunks=opts["chunks"])
@@ -20,7 +34,7 @@ def test_gedisc_learns_inverted_pendulum(gedisc_two_seeds):
     r = gedisc_two_seeds
     assert r.eval_returns.shape == (2, r.cfg.num_evals + 1)
     assert r.eval_returns[:, 0].max() < 200  # an untrained policy falls quickly
-    assert r.eval_returns[:, -1].mean() >= 900, r.eval_returns
+    assert_learns(r, "gedisc")
 
 
 def test_gedisc_diagnostics_are_sane(gedisc_two_seeds):
@@ -61,21 +75,21 @@ def test_same_seed_twice_is_identical(gedisc_two_seeds):
 
 def test_ppo_learns_inverted_pendulum(ppo_small_run):
     r = ppo_small_run
-    assert r.eval_returns[:, -1].mean() >= 900, r.eval_returns
+    assert_learns(r, "ppo")
     assert (r.metrics["n_act"] == 1).all()  # PPO never reuses
     assert (r.metrics["outer_clip_frac"] == 0).all()  # eps2 = inf: no second clip
 
 
 def test_disc_learns_inverted_pendulum():
     r = _run(DISC_SMALL + ["seeds=2"], seeds=2)
-    assert r.eval_returns[:, -1].mean() >= 900, r.eval_returns
+    assert_learns(r, "disc")
     assert r.metrics["n_act"].max() > 1  # the per-dimension filter lets old batches in
     assert (r.metrics["outer_clip_frac"] == 0).all()
 
 
 def test_geppo_learns_inverted_pendulum():
     r = _run(GEPPO_SMALL + ["seeds=2"], seeds=2)
-    assert r.eval_returns[:, -1].mean() >= 900, r.eval_returns
+    assert_learns(r, "geppo")
     assert r.metrics["n_act"].max() == 4 and (r.metrics["n_act"][:, 3:] == 4).all()  # no filter: all M = 4 batches
     tv = r.metrics["total_variation"]
     lr = r.metrics["lr"]
