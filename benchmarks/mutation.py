@@ -30,7 +30,7 @@ FAST_TESTS = ["tests/test_advantage.py", "tests/test_objectives.py", "tests/test
               "tests/test_rollout.py", "tests/test_chunks.py"]
 TIMEOUT_S = 240
 
-# (name, file, old snippet, new snippet, what the mutant breaks)
+# (name, file, old snippet, new snippet, what the mutant breaks[, its own tests instead of FAST_TESTS])
 MUTANTS = [
     ("adv_sign", "core/update.py",
      "norm_adv = normalize_advantages(mb.advantage, adv_norm(center, weight), mask)",
@@ -189,19 +189,23 @@ MUTANTS = [
      "        state, metrics = jax.lax.scan(lambda s, _: self.iteration(s, hp), state, None,\n"
      "                                      length=self.cfg.iters_per_eval)\n"
      "        return state, (metrics, self.eval_point(before))",
-     "evaluation of the state a block early (the eval logged at step s sees s − eval_every steps)"),
+     "evaluation of the state a block early (the eval logged at step s sees s − eval_every steps)",
+     ["tests/test_runner.py::test_chunks_do_not_change_the_run_and_each_eval_sees_exactly_its_steps"]),
     ("atari_final_obs_is_reset", "envs/atari.py",
      "            if game_over.any():",
      "            if False:",
-     "Atari final_obs at a game end (and the frame-cap truncation) is the new game's first frame"),
+     "Atari final_obs at a game end (and the frame-cap truncation) is the new game's first frame",
+     ["tests/test_atari.py::test_frame_cap_truncates_and_final_obs_at_life_and_game_ends"]),
     ("sweep_groups_reversed", "host/sweep.py",
      "r = run_sweep(cfg, hps[g * k:(g + 1) * k],",
      "r = run_sweep(cfg, hps[(plan.programs - 1 - g) * k:(plan.programs - g) * k],",
-     "a split sweep trains its groups' points in reverse order (results filed under the wrong points)"),
+     "a split sweep trains its groups' points in reverse order (results filed under the wrong points)",
+     ["tests/test_sweep.py::test_sweep_over_lr_scale_gamma_lam_equals_separate_runs_and_a_split_sweep"]),
     ("sweep_final_last4", "host/sweep.py",
      "return self.eval_returns[..., -5:].mean(-1)",
      "return self.eval_returns[..., -4:].mean(-1)",
-     "sweep's final return over the last 4 evaluations instead of the documented 5"),
+     "sweep's final return over the last 4 evaluations instead of the documented 5",
+     ["tests/test_sweep.py::test_sweep_cli_writes_one_directory_and_rejects_bad_grids"]),
 ]
 
 
@@ -271,11 +275,11 @@ def main(argv=None):
     if unknown:
         raise SystemExit(f"unknown mutants: {', '.join(sorted(unknown))}")
     if args.list:
-        for name, file, *_, what in chosen:
+        for name, file, _, _, what, *_ in chosen:
             print(f"{name:28s} {file:18s} {what}")
         return 0
     if args.check:
-        for name, file, old, new, _ in chosen:
+        for name, file, old, new, *_ in chosen:
             n = (ROOT / "gedisc_jax" / file).read_text().count(old)
             if n != 1:
                 raise SystemExit(f"{name}: snippet occurs {n} times in {file}")
@@ -291,11 +295,13 @@ def main(argv=None):
         if result != "survived":
             return 2
     survivors = 0
-    for name, file, old, new, what in chosen:
+    for name, file, old, new, what, *own in chosen:
         if time.time() - t0 > args.budget:
             print(f"| {name} | {file} | {what} | not run (budget) | | |", flush=True)
             continue
-        result, elapsed, first = run_one(name, file, old, new, args.tests)
+        # a mutant with its own tests (a 6th item) runs them unless --tests names others
+        tests = own[0] if own and args.tests == FAST_TESTS else args.tests
+        result, elapsed, first = run_one(name, file, old, new, tests)
         survivors += result == "survived"
         print(f"| {name} | {file} | {what} | {result} | {first} | {elapsed:.0f} |", flush=True)
     return 1 if survivors else 0
