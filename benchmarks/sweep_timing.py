@@ -4,7 +4,7 @@
         --total-steps 40960 --out sweep_timing.json
 
 Three ways to train the same 6 points × 5 seeds at the paper preset:
-  sweep       one program for all 30 runs (``gedisc_jax.sweep.sweep``): one compile, one vmap;
+  sweep       one program for all 30 runs (``gedisc_jax.host.sweep.sweep``): one compile, one vmap;
   sequential  the 6 points one after another in one process, 5 seeds each (``runner.run``): the first
               compiles, the other 5 reuse the programs (hyperparameters are traced arguments);
   processes   6 separate ``experiments.run`` invocations: estimated as 6 × (compile + execution) of
@@ -36,9 +36,9 @@ import numpy as np  # noqa: E402
 
 from gedisc_jax import preset  # noqa: E402
 from gedisc_jax.config import load_defaults  # noqa: E402
-from gedisc_jax.envs import make_env  # noqa: E402
-from gedisc_jax.runner import run  # noqa: E402
-from gedisc_jax.sweep import grid_points, sweep  # noqa: E402
+from gedisc_jax.envs.registry import make_env  # noqa: E402
+from gedisc_jax.host.runner import run  # noqa: E402
+from gedisc_jax.host.sweep import grid_points, sweep  # noqa: E402
 
 
 def floats(text: str) -> list[float]:

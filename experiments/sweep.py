@@ -21,9 +21,11 @@ import sys
 import types
 from pathlib import Path
 
-from experiments.run import fail, join_processes, resolve, resume_dir_arg, steps_note
 from gedisc_jax import faults
 from gedisc_jax.config import HYPERPARAM_KEYS
+from gedisc_jax.host.cli import fail, resolve, resume_dir_arg, steps_note
+from gedisc_jax.host.startup import join_processes
+from gedisc_jax.reporting.console import sweep_progress_line
 
 MANIFEST = "sweep.json"  # the command, the groups and which of them finished (what resume= reads)
 GROUPS_DIR = "groups"  # group_<g>.npz: a finished group's results, exact
@@ -73,11 +75,11 @@ def write_sweep(sweep_dir, result, run_opts: dict, flat: dict) -> list[dict]:
     """sweep.csv, sweep.md, curves.png, returns.png and a run directory per point. Returns the rows."""
     from omegaconf import OmegaConf
 
-    from gedisc_jax.report import load_run, plot_curves
-    from gedisc_jax.results import RunWriter, eval_axis_label, plot_curve, summarize, write_summary
-    from gedisc_jax.runner import RunResult
-    from gedisc_jax.stats import bootstrap_ci
-    from gedisc_jax.sweep import point_label
+    from gedisc_jax.reporting.report import load_run, plot_curves
+    from gedisc_jax.reporting.results import RunWriter, eval_axis_label, plot_curve, summarize, write_summary
+    from gedisc_jax.host.runner import RunResult
+    from gedisc_jax.reporting.stats import bootstrap_ci
+    from gedisc_jax.host.sweep import point_label
 
     rows, point_dirs = [], []
     for i, (point, hp) in enumerate(zip(result.points, result.hps)):
@@ -234,7 +236,7 @@ def main(argv: list[str] | None = None) -> list[dict]:
 def _sweep(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, sweep_dir, manifest) -> list[dict]:
     follows = flat.get("value_clip") is None and "value_clip" not in grid
     from gedisc_jax.config import ConfigError, validate
-    from gedisc_jax.sweep import grid_points
+    from gedisc_jax.host.sweep import grid_points
 
     try:
         for p in grid_points(grid):  # every point is checked before anything compiles
@@ -243,8 +245,8 @@ def _sweep(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, sweep_dir, mani
         fail(str(e))
     from omegaconf import OmegaConf
 
-    from gedisc_jax.results import new_run_dir
-    from gedisc_jax.sweep import sweep
+    from gedisc_jax.reporting.results import new_run_dir
+    from gedisc_jax.host.sweep import sweep
 
     memory_bytes = None if memory_gb is None else int(memory_gb * 1024 ** 3)
     sweep_args = dict(seeds=run_opts["seeds"], seed=run_opts["seed"], chunks=run_opts["chunks"],
@@ -289,8 +291,7 @@ def _sweep(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, sweep_dir, mani
             latest_eval[group] = (int(steps[-1]), float(evals[:, -1].mean()))
         if run_opts["progress"] and metrics:  # one line per chunk trained
             step, value = latest_eval.get(group, (0, float("nan")))
-            print(f"group {group + 1}: steps {done_evals * cfg.eval_every:,}/{cfg.env_steps:,} | "
-                  f"eval return (mean over the group's runs) {value:.1f} at {step:,}", flush=True)
+            print(sweep_progress_line(group, done_evals * cfg.eval_every, cfg.env_steps, step, value), flush=True)
 
     def on_plan(text):
         print(text, flush=True)

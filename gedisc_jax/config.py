@@ -13,22 +13,28 @@ from typing import Any, Mapping
 import jax.numpy as jnp
 from flax import struct
 
-from .envs import ENV_NAMES, GYMNAX_ENVS
+from gedisc_jax.core import parts
+from gedisc_jax.core.batch_filter import BATCH_FILTERS
+from gedisc_jax.core.objectives import ADV_NORMS as _ADV_NORMS, OBJECTIVES as _OBJECTIVES
+from gedisc_jax.envs.gymnax import GYMNAX_ENVS
+from gedisc_jax.envs.host import HOST_VECTOR_MODES
+from gedisc_jax.envs.registry import ENV_NAMES
 
-ALGOS = ("gedisc", "ppo", "disc", "geppo")
+# Valid choices: the keys of the registries the trainer looks its parts up in (core.parts).
+ALGOS = tuple(parts.ALGORITHMS)
+CENTERS = tuple(parts.CENTERS)
+SAMPLERS = tuple(parts.SAMPLERS)
+FILTERS = tuple(BATCH_FILTERS)
+OBJECTIVES = tuple(_OBJECTIVES)
+ADV_NORMS = tuple(_ADV_NORMS)
+LR_RULES = tuple(parts.LR_RULES)
+ALPHA_RULES = tuple(parts.ALPHA_RULES)
 TRUNCATION_MODES = ("bootstrap", "terminal")
 EVAL_POLICIES = ("mode", "sample")  # evaluation actions: most likely / mean, or drawn from the policy
-ALPHA_RULES = ("code", "paper")
-CENTERS = ("behaviour", "one")
-SAMPLERS = ("replacement", "shuffle")
-FILTERS = ("joint", "per_dim", "none")
-OBJECTIVES = ("clip", "disc")
-ADV_NORMS = ("truncated", "untruncated", "weighted")
 OPTIMIZERS = ("joint", "split")
-LR_RULES = ("anneal", "tv")
 SAMPLE_WEIGHTS = ("uniform", "age")
 NETWORKS = ("auto", "mlp", "nature_cnn", "minatar_cnn")  # see networks.choose_network
-HOST_VECTORS = ("auto", "sync", "async")  # host_envs.HOST_VECTOR_MODES
+HOST_VECTORS = HOST_VECTOR_MODES
 
 
 class ConfigError(ValueError):
@@ -54,6 +60,12 @@ class Hyperparams:
     max_grad_norm: Any = math.inf
     lr_critic: Any = 3e-4  # critic learning rate when optimizer='split' (GePPO)
     lr_scale: Any = 1.0  # multiplies every learning rate (a sweep axis that keeps the schedule's shape)
+    # ACER only (core/acer.py, docs/ALGORITHMS.md §11)
+    q_coef: Any = 0.5  # weight of the Q loss
+    trunc_c: Any = 10.0  # importance-weight truncation c
+    trust_delta: Any = 1.0  # trust-region δ (max KL to the average policy, linearised)
+    polyak: Any = 0.99  # average policy network θ_avg ← α·θ_avg + (1 − α)·θ
+    replay_ratio: Any = 4.0  # replay calls per on-policy call: n ~ Poisson(replay_ratio)
 
     def as_arrays(self) -> "Hyperparams":
         return Hyperparams(**{f.name: jnp.asarray(getattr(self, f.name), jnp.float32)
@@ -103,6 +115,14 @@ class TrainConfig:
     policy_head_gain: float = 0.1  # shared-trunk policy head's orthogonal gain (√0.01, the GeDISC Atari code)
     obs_norm: bool = True  # running observation normalisation (off for pixels: the CNN scales by 1/255)
     reward_scale: bool = True  # divide rewards by the discounted-return std (off where the env clips rewards)
+    # ACER only (core/acer.py, docs/ALGORITHMS.md §11)
+    replay_size: int = 50_000  # baselines' buffer_size, steps per env: replay_size // T segments of all E envs
+    replay_start: int = 10_000  # replay once replay_start // T segments are stored (baselines' replay_start)
+    replay_max: int = 12  # static cap on the Poisson replay count (P(Poisson(4) > 12) ≈ 2.7e-4)
+    replay_frames_once: bool = False  # store each frame of the stacked Atari observations once (acer.FrameSegment)
+    trust_region: bool = True
+    rmsprop_decay: float = 0.99  # baselines' rprop_alpha
+    rmsprop_eps: float = 1e-5  # baselines' rprop_epsilon (inside the square root, as TF1)
 
     @property
     def num_steps(self) -> int:  # T
@@ -165,9 +185,17 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
         _positive_int(name, getattr(cfg, name))
     if cfg.episode_length is not None:
         _positive_int("episode_length", cfg.episode_length)
-    if cfg.algo == "disc" and cfg.env in GYMNAX_ENVS:
-        raise ConfigError(f"algo=disc needs a factorised (per-dimension) policy and cannot run on the discrete "
-                          f"env={cfg.env!r}; choose gedisc, ppo or geppo, or a continuous env")
+    if parts.ALGORITHMS[cfg.algo].factorised_policy and cfg.env in GYMNAX_ENVS:
+        others = [a for a in ALGOS if not parts.ALGORITHMS[a].factorised_policy]
+        raise ConfigError(f"algo={cfg.algo} needs a factorised (per-dimension) policy and cannot run on the discrete "
+                          f"env={cfg.env!r}; choose {', '.join(others[:-1])} or {others[-1]}, or a continuous env")
+    if parts.ALGORITHMS[cfg.algo].discrete_only and not (cfg.env in GYMNAX_ENVS or cfg.env.startswith("atari/")):
+        others = [a for a in ALGOS if not parts.ALGORITHMS[a].discrete_only]
+        raise ConfigError(f"algo={cfg.algo} needs discrete actions and cannot run on the continuous env={cfg.env!r}; "
+                          f"choose a discrete env: {', '.join(sorted(GYMNAX_ENVS))} or atari/<Game>, "
+                          f"or algo {', '.join(others)}")
+    if cfg.algo == "acer":
+        _validate_acer(cfg, hp)
     if cfg.batch_size % cfg.num_envs:
         raise ConfigError(f"batch_size={cfg.batch_size} is not divisible by num_envs={cfg.num_envs}; "
                           f"choose num_envs among the divisors of {cfg.batch_size}")
@@ -234,6 +262,30 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
     _number("lr_scale", hp.lr_scale, 0.0, math.inf, low_open=True, high_open=True)
 
 
+def _validate_acer(cfg: TrainConfig, hp: Hyperparams) -> None:
+    for name in ("replay_size", "replay_start", "replay_max"):
+        _positive_int(name, getattr(cfg, name))
+    if cfg.batch_size % cfg.num_envs == 0 and cfg.replay_size < cfg.batch_size // cfg.num_envs:
+        raise ConfigError(f"replay_size={cfg.replay_size} must hold one segment: at least T = batch_size / num_envs "
+                          f"= {cfg.batch_size // cfg.num_envs} steps per env")
+    if cfg.replay_start > cfg.replay_size:
+        raise ConfigError(f"replay_start={cfg.replay_start} must be at most replay_size={cfg.replay_size}")
+    if not isinstance(cfg.replay_frames_once, bool):
+        raise ConfigError(f"replay_frames_once={cfg.replay_frames_once!r} must be true or false")
+    if cfg.replay_frames_once and not cfg.env.startswith("atari/"):
+        raise ConfigError(f"replay_frames_once=true needs stacked frames (env=atari/<Game>), not env={cfg.env!r}; "
+                          f"use replay_frames_once=false")
+    if not isinstance(cfg.trust_region, bool):
+        raise ConfigError(f"trust_region={cfg.trust_region!r} must be true or false")
+    _number("rmsprop_decay", cfg.rmsprop_decay, 0.0, 1.0, high_open=True)
+    _number("rmsprop_eps", cfg.rmsprop_eps, 0.0, math.inf, low_open=True, high_open=True)
+    _number("q_coef", hp.q_coef, 0.0, math.inf, high_open=True)
+    _number("trunc_c", hp.trunc_c, 0.0, math.inf, low_open=True)
+    _number("trust_delta", hp.trust_delta, 0.0, math.inf, low_open=True, high_open=True)
+    _number("polyak", hp.polyak, 0.0, 1.0, high_open=True)
+    _number("replay_ratio", hp.replay_ratio, 0.0, math.inf, high_open=True)
+
+
 def split_config(flat: Mapping[str, Any]) -> tuple[TrainConfig, Hyperparams]:
     """Build (TrainConfig, Hyperparams) from one flat mapping (e.g. a resolved Hydra config)."""
     static_keys = {f.name for f in dataclasses.fields(TrainConfig)}
@@ -258,6 +310,7 @@ def _to_float(v):
 
 
 CONF_DIR = Path(__file__).parent / "conf"
+PRESETS = tuple(sorted(p.stem for p in (CONF_DIR / "preset").glob("*.yaml")))  # named budgets: preset=quick
 RUN_KEYS = ("seeds", "seed", "out", "progress", "chunks", "checkpoint_every", "keep_checkpoints",
             "resume", "distributed", "compile_cache", "preempt_checkpoint")  # keys of the CLI, not of the train config
 
@@ -284,17 +337,55 @@ def suite_overlay(algo: str, env: str) -> dict[str, Any]:
     return OmegaConf.to_container(OmegaConf.load(path)) if path and path.exists() else {}
 
 
-def load_defaults(algo: str = "gedisc", env: str | None = None) -> dict[str, Any]:
-    """The flat default config for ``algo`` (config.yaml merged with algo/<algo>.yaml and, for an env of
-    a suite such as Atari, that suite's preset), run keys dropped."""
+def compose(overrides: list[str]) -> dict[str, Any]:
+    """The one place a flat config is composed: conf/config.yaml, the algorithm's preset (``algo=``, from
+    conf/algo/), a named budget (``preset=``, from conf/preset/), Hydra-style ``key=value`` overrides, and
+    for an env of a suite such as Atari that suite's preset, which replaces the algorithm's defaults but
+    never a key given in ``overrides``. Every override key is checked first; a bad one raises ConfigError
+    (one line). Run keys (``RUN_KEYS``) are included."""
+    from hydra import compose as hydra_compose, initialize_config_dir
+    from hydra.core.override_parser.overrides_parser import OverridesParser
     from omegaconf import OmegaConf
 
-    _choice("algo", algo, ALGOS)
+    try:
+        parsed = OverridesParser.create().parse_overrides(overrides)
+    except Exception as e:  # Hydra's grammar errors are multi-line
+        raise ConfigError(f"cannot parse overrides {' '.join(overrides)!r}: {str(e).splitlines()[0]}") from None
     base = OmegaConf.load(CONF_DIR / "config.yaml")
-    base.pop("defaults", None)
-    merged = OmegaConf.to_container(OmegaConf.merge(base, OmegaConf.load(CONF_DIR / "algo" / f"{algo}.yaml")))
-    merged.update(suite_overlay(algo, env or merged["env"]))
-    return {k: v for k, v in merged.items() if k not in RUN_KEYS}
+    known = (set(base.keys()) | {"preset"}) - {"defaults"}
+    for path in sorted((CONF_DIR / "algo").glob("*.yaml")):  # keys of one algorithm only (e.g. acer's) too
+        known |= set(OmegaConf.load(path).keys())
+    for o in parsed:
+        key = o.key_or_group
+        if o.package or key.startswith(("+", "~")) or o.is_add() or o.is_delete():
+            raise ConfigError(f"override {o.input_line!r} adds or deletes keys; only key=value of existing keys "
+                              f"is allowed")
+        if key not in known:
+            raise ConfigError(f"unknown config key {key!r}; valid keys: {', '.join(sorted(known))}")
+        if key == "algo" and o.value() not in ALGOS:
+            raise ConfigError(f"algo={o.value()!r} is not valid; choose one of: {', '.join(ALGOS)}")
+        if key == "preset" and o.value() not in PRESETS:
+            raise ConfigError(f"preset={o.value()!r} is not valid; choose one of: {', '.join(PRESETS)}")
+        if o.is_sweep_override():
+            raise ConfigError(f"{o.input_line!r} is a sweep; use python -m experiments.sweep for grids")
+    with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
+        try:
+            cfg = hydra_compose(config_name="config", overrides=overrides)
+        except Exception as e:
+            raise ConfigError(str(e).splitlines()[0]) from None
+    flat = OmegaConf.to_container(cfg, resolve=True)
+    # a suite preset (Table III for atari/<Game>) replaces the algo's defaults, not the user's overrides
+    given = {o.key_or_group for o in parsed}
+    flat.update({k: v for k, v in suite_overlay(flat["algo"], flat["env"]).items() if k not in given})
+    return flat
+
+
+def load_defaults(algo: str = "gedisc", env: str | None = None) -> dict[str, Any]:
+    """The flat default config for ``algo`` (``compose``: config.yaml, algo/<algo>.yaml and, for an env of
+    a suite such as Atari, that suite's preset), run keys dropped."""
+    _choice("algo", algo, ALGOS)
+    flat = compose([f"algo={algo}"] + ([f"env={env}"] if env is not None else []))
+    return {k: v for k, v in flat.items() if k not in RUN_KEYS}
 
 
 def preset(algo: str, **overrides) -> tuple[TrainConfig, Hyperparams]:

@@ -8,8 +8,8 @@ from pathlib import Path
 
 import pytest
 
-from gedisc_jax.results import new_run_dir
-from helpers import GEDISC_SMALL
+from gedisc_jax.reporting.results import new_run_dir
+from helpers import GEDISC_SMALL, config_from_overrides
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -35,6 +35,7 @@ BAD = [
     (["learning_rate=3"], "'learning_rate'", "valid keys"),
     (["eval_every=1000"], "eval_every=1000", "multiple of batch_size"),
     (["distributed=yes"], "distributed='yes'", "true or false"),
+    (["preset=slow"], "preset='slow'", "quick"),
 ]
 
 
@@ -49,8 +50,16 @@ def test_bad_input_is_one_line_exit_2(tmp_path, args, names, choices):
     assert not any(tmp_path.iterdir()), "nothing may be written for bad input"
 
 
-def test_run_writes_every_file(tmp_path, capsys):
-    # In-process, with the overrides of the learning test: the compiled programs are reused.
+def test_quick_preset_is_the_readme_budget():
+    """README's first command: preset=quick is the five overrides it replaced, and a key beside it wins."""
+    quick = "env=inverted_pendulum seeds=5 num_envs=32 batch_size=1024 eval_every=2048 total_steps=24576".split()
+    assert config_from_overrides(["preset=quick"]) == config_from_overrides(quick)
+    assert config_from_overrides(["preset=quick", "seeds=2", "algo=ppo"]) == config_from_overrides(
+        quick[:1] + quick[2:] + ["seeds=2", "algo=ppo"])
+
+
+def test_run_writes_every_file(tmp_path, capsys, gedisc_small_run):
+    # In-process, with the overrides of the learning test: its compiled program (conftest) is reused.
     from experiments.run import main
 
     main(GEDISC_SMALL + ["seeds=2", f"out={tmp_path}", "progress=true"])
@@ -106,7 +115,7 @@ def test_unwritable_out_is_a_clean_error(tmp_path):
 
 def test_rounding_total_steps_down_is_said():
     """total_steps trains whole eval periods; a remainder is announced with the steps actually trained."""
-    from experiments.run import resolve, steps_note
+    from gedisc_jax.host.cli import resolve, steps_note
 
     cfg = resolve(["env=atari/Breakout", "total_steps=200000"])[0]  # Atari evaluates every 102,400 steps
     assert cfg.env_steps == 102400
@@ -118,7 +127,7 @@ def test_rounding_total_steps_down_is_said():
 
 def test_gpu_autotuning_off_for_a_cnn_is_said():
     """--xla_gpu_autotune_level=0 with convolutions on the GPU gets a note; MLPs, the CPU and other levels do not."""
-    from experiments.run import autotune_note, resolve
+    from gedisc_jax.host.cli import autotune_note, resolve
 
     atari = resolve(["env=atari/Breakout"])[0]
     off = "--xla_force_host_platform_device_count=2 --xla_gpu_autotune_level=0"

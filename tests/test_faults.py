@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from gedisc_jax import faults
-from gedisc_jax.checkpoint import CHECKPOINT_DIR, DAMAGED_DIR, MANIFEST, verify, write_manifest
-from test_checkpoint import ARGS, _final_checkpoint
+from gedisc_jax.host.checkpoint import CHECKPOINT_DIR, DAMAGED_DIR, MANIFEST, verify, write_manifest
+from helpers import CHECKPOINT_ARGS as ARGS, final_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 # orbax leaves an asyncio loop behind after a failed read or write, which Python reports when collecting it
@@ -25,15 +25,10 @@ pytestmark = pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptio
 PER_CHUNK = 16  # ARGS: 8 chunks of 16 iterations, a checkpoint after each (keep_checkpoints=2)
 
 
-@pytest.fixture(scope="module")
-def reference(tmp_path_factory):
-    """An uninterrupted run of ARGS (test_checkpoint's program, compiled once per session)."""
-    from experiments.run import main
-
-    out = tmp_path_factory.mktemp("reference")
-    main(ARGS + [f"out={out}"])
-    (run_dir,) = out.iterdir()
-    return run_dir
+@pytest.fixture
+def reference(checkpoint_reference):
+    """An uninterrupted run of ARGS (conftest: one per session, its program shared with test_checkpoint)."""
+    return checkpoint_reference
 
 
 def _unfinished_copy(reference: Path, dest: Path) -> Path:
@@ -48,7 +43,7 @@ def _unfinished_copy(reference: Path, dest: Path) -> Path:
 def _assert_same_run(run_dir: Path, reference: Path):
     for name in ("eval.csv", "metrics.csv"):
         assert (run_dir / name).read_bytes() == (reference / name).read_bytes(), name
-    ref_state, state = _final_checkpoint(reference), _final_checkpoint(run_dir)
+    ref_state, state = final_checkpoint(reference), final_checkpoint(run_dir)
     assert ref_state.keys() == state.keys()
     for k in ref_state:
         np.testing.assert_array_equal(state[k], ref_state[k], err_msg=k)
@@ -200,7 +195,7 @@ def test_a_checkpoint_write_refused_by_the_os_is_one_line(reference, tmp_path, c
     """A real OS failure inside orbax's and tensorstore's threads (a file-size limit: EFBIG, as a full disk
     fails them with ENOSPC): one line, the earlier checkpoint intact, nothing left of the failed one."""
     from experiments.run import main
-    from gedisc_jax.checkpoint import Checkpoints
+    from gedisc_jax.host.checkpoint import Checkpoints
 
     save = Checkpoints.save
 
@@ -228,7 +223,7 @@ def test_a_checkpoint_write_refused_by_the_os_is_one_line(reference, tmp_path, c
 def test_sigint_saves_a_checkpoint_exits_130_and_the_resumed_run_is_bit_identical(reference, tmp_path, capsys,
                                                                                  monkeypatch):
     from experiments.run import main
-    from gedisc_jax.results import RunWriter
+    from gedisc_jax.reporting.results import RunWriter
 
     write_chunk = RunWriter.write_chunk
     calls = []
@@ -293,7 +288,7 @@ def test_sigterm_without_checkpoints_saves_one_for_preemption_exits_143_and_resu
         assert (run_dir / name).read_bytes() == (reference / name).read_bytes(), name
 
 
-SLOW_RUN = ("import sys, time; from gedisc_jax.results import RunWriter; w = RunWriter.write_chunk; "
+SLOW_RUN = ("import sys, time; from gedisc_jax.reporting.results import RunWriter; w = RunWriter.write_chunk; "
             "RunWriter.write_chunk = lambda self, *a: (w(self, *a), time.sleep(0.5))[0]; "
             "from experiments.run import main; from gedisc_jax import faults; faults.cli(main)")
 
@@ -315,7 +310,7 @@ def test_a_second_ctrl_c_stops_at_once_and_the_saved_checkpoints_stay(tmp_path):
 
 def test_compare_interrupted_in_its_second_program_resumes_only_that_one(reference, tmp_path, capsys, monkeypatch):
     import experiments.compare as compare
-    from gedisc_jax.results import RunWriter
+    from gedisc_jax.reporting.results import RunWriter
 
     # two variants of one program (eps_b is traced): the compiled program of the reference, whose config
     # (eps_b=0.45, GeDISC's default) is the second variant's
@@ -362,7 +357,7 @@ def test_sweep_resume_skips_the_finished_groups(tmp_path, capsys, monkeypatch):
     """The sweep's bookkeeping (groups kept exactly, only the unfinished one trained again) with a stand-in
     for the compiled program; a real SIGINT stops it between chunks."""
     import experiments.sweep as sweep_cli
-    import gedisc_jax.runner as runner
+    from gedisc_jax.host import runner
     from helpers import CARTPOLE_TINY
 
     trained = []

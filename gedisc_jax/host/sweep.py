@@ -1,7 +1,7 @@
 """Hyperparameter sweeps as one compiled program: a grid of traced hyperparameters × seeds is a ``vmap``.
 
     from gedisc_jax import preset
-    from gedisc_jax.sweep import sweep
+    from gedisc_jax.host.sweep import sweep
     cfg, hp = preset("gedisc", env="inverted_double_pendulum")
     result = sweep(cfg, hp, {"eps1": [0.2, 0.4, 0.8], "eps2": [0.4, 0.8]}, seeds=5)
     result.final_return  # [points, seeds]
@@ -20,8 +20,8 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from . import faults
-from .config import HYPERPARAM_KEYS, ConfigError, Hyperparams, TrainConfig, validate
+from gedisc_jax import faults
+from gedisc_jax.config import HYPERPARAM_KEYS, ConfigError, Hyperparams, TrainConfig, validate
 
 MEMORY_FRACTION = 0.7  # of the device's memory that a sweep's programs may plan to use
 
@@ -133,7 +133,7 @@ def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float
     group finishes (to keep it); ``on_start(plan)`` before the first. A SIGINT/SIGTERM (``faults``) stops after the chunk in flight."""
     import time
 
-    from .envs import make_env
+    from gedisc_jax.envs.registry import make_env
     from .runner import run_sweep
 
     points = grid_points(grid)
@@ -143,7 +143,12 @@ def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float
     for hp in hps:
         validate(cfg, hp)
     env = make_env(cfg.env, cfg.episode_length)
-    run_bytes = estimate_run_bytes(cfg, env.obs_size, env.action_size, 1 if cfg.network == "nature_cnn" else 4)
+    if cfg.algo == "acer":  # a replay buffer of segments, not M batches
+        from gedisc_jax.core.acer import estimate_run_bytes as acer_run_bytes
+
+        run_bytes = acer_run_bytes(cfg, env.obs_shape, env.action_size, 1 if cfg.network == "nature_cnn" else 4)
+    else:
+        run_bytes = estimate_run_bytes(cfg, env.obs_size, env.action_size, 1 if cfg.network == "nature_cnn" else 4)
     budget = int(MEMORY_FRACTION * (memory_bytes or device_memory_bytes()))
     import jax
 

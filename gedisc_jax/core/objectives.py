@@ -5,6 +5,8 @@ minibatches keep one fixed shape while the number of reused batches changes.
 """
 from __future__ import annotations
 
+from typing import Callable, NamedTuple
+
 import jax
 import jax.numpy as jnp
 
@@ -20,7 +22,7 @@ def double_clip(ratio, center, eps1, eps2):
 
 
 def normalize_advantages(advantages, trace_weight, mask, eps=1e-8):
-    """Per-minibatch normalisation with c = min(1, ρ_k) (spec §8.6): centre Σc·A/Σc over the
+    """Per-minibatch normalisation with c = min(1, ρ_k) (docs/ALGORITHMS.md §6): centre Σc·A/Σc over the
     masked samples, scale = std of the product c·A (not a weighted std)."""
     w = trace_weight * mask
     centre = jnp.sum(w * advantages) / jnp.maximum(jnp.sum(w), 1e-12)
@@ -45,7 +47,7 @@ def clipped_policy_loss(ratio, center, norm_adv, eps1, eps2, mask, weight=1.0):
 
 
 def disc_policy_loss(ratio_per_dim, norm_adv, eps, mask):
-    """DISC (spec §2.1): dimension-wise clipping with the sign-product rule and self-normalisation.
+    """DISC (docs/ALGORITHMS.md §6, §8): dimension-wise clipping with the sign-product rule and self-normalisation.
 
         r = Π_d sgn(Â)·min(sgn(Â)·ρ_d, sgn(Â)·clip(ρ_d, 1 − ε, 1 + ε))
           (Â > 0: Π_d min(ρ_d, clip ρ_d);  Â < 0: Π_d max(ρ_d, clip ρ_d);  Â = 0: 0)
@@ -72,3 +74,38 @@ def clipped_value_loss(values, old_values, targets, value_clip, mask, weight=1.0
     (weighted) MSE of GePPO."""
     clipped = old_values + jnp.clip(values - old_values, -value_clip, value_clip)
     return 0.5 * masked_mean(weight * jnp.maximum((values - targets) ** 2, (clipped - targets) ** 2), mask)
+
+
+# ---------------------------------------------------------------------------------------------
+# Registries (``parts.parts_of``): the policy objective and the advantage-normalisation weight.
+
+def clip_objective(ratio, logp_per_dim, mb, center, norm_adv, hp, mask, weight):
+    """'clip': the double clip around ρ_k and 1, eq. (6); PPO (centre 1, ε₂ = ∞) and GePPO (ε₂ = ∞) are
+    its special cases."""
+    return clipped_policy_loss(ratio, center, norm_adv, hp.eps1, hp.eps2, mask, weight)
+
+
+def disc_objective(ratio, logp_per_dim, mb, center, norm_adv, hp, mask, weight):
+    """'disc': DISC's dimension-wise clip of the per-dimension ratios π_θ,d/μ_d."""
+    ratio_per_dim = jnp.exp(logp_per_dim - mb.behaviour_log_prob_per_dim)
+    return disc_policy_loss(ratio_per_dim, norm_adv, hp.eps1, mask)
+
+
+class Objective(NamedTuple):
+    """A policy objective: ``loss(ratio, logp_per_dim, mb, centre, Â, hp, mask, w)`` → (L_π, inner clip
+    fraction, outer clip fraction); ``per_dim``: it reads the per-dimension behaviour log-probs."""
+
+    loss: Callable
+    per_dim: bool
+
+
+OBJECTIVES = {"clip": Objective(clip_objective, per_dim=False), "disc": Objective(disc_objective, per_dim=True)}
+
+# The weight c of the advantage normalisation (``normalize_advantages``), from the centre ρ_k and the
+# per-sample policy weight w: 'truncated' min(1, ρ_k) (GeDISC, DISC), 'untruncated' ρ_k (GePPO in the
+# GeDISC code), 'weighted' ρ_k·w (the original GePPO).
+ADV_NORMS = {
+    "truncated": lambda center, weight: jnp.minimum(1.0, center),
+    "untruncated": lambda center, weight: center,
+    "weighted": lambda center, weight: center * weight,
+}

@@ -1,5 +1,5 @@
-"""Stage 1a — networks: separate actor and critic MLPs (64, 64, tanh), orthogonal init (spec §1.8) for
-vector observations; a shared CNN trunk with policy and value heads for pixels (Nature CNN, spec §5.1)
+"""Stage 1a — networks: separate actor and critic MLPs (64, 64, tanh), orthogonal init (docs/ALGORITHMS.md §9) for
+vector observations; a shared CNN trunk with policy and value heads for pixels (Nature CNN, docs/ALGORITHMS.md §9)
 and small image grids (MinAtar)."""
 from __future__ import annotations
 
@@ -43,7 +43,7 @@ def orthogonal(gain: float):
     return init
 
 
-def _dense(features: int, gain: float) -> nn.Dense:
+def dense(features: int, gain: float) -> nn.Dense:
     return nn.Dense(features, kernel_init=orthogonal(gain), bias_init=nn.initializers.zeros)
 
 
@@ -55,8 +55,8 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x):
         for h in self.hidden:
-            x = jnp.tanh(_dense(h, np.sqrt(2.0))(x))
-        return _dense(self.out, self.out_gain)(x)
+            x = jnp.tanh(dense(h, np.sqrt(2.0))(x))
+        return dense(self.out, self.out_gain)(x)
 
 
 class GaussianActor(nn.Module):
@@ -106,7 +106,7 @@ class NatureCNN(nn.Module):
         for features, kernel, stride in ((32, 8, 4), (64, 4, 2), (64, 3, 1)):
             x = nn.relu(_conv(features, kernel, stride)(x))
         x = x.reshape(x.shape[:-3] + (-1,))
-        return nn.relu(_dense(512, np.sqrt(2.0))(x))
+        return nn.relu(dense(512, np.sqrt(2.0))(x))
 
 
 class MinAtarCNN(nn.Module):
@@ -116,7 +116,7 @@ class MinAtarCNN(nn.Module):
     def __call__(self, obs):
         x = nn.relu(_conv(16, 3, 1)(obs.astype(jnp.float32)))
         x = x.reshape(x.shape[:-3] + (-1,))
-        return nn.relu(_dense(128, np.sqrt(2.0))(x))
+        return nn.relu(dense(128, np.sqrt(2.0))(x))
 
 
 TRUNKS = {"nature_cnn": NatureCNN, "minatar_cnn": MinAtarCNN}
@@ -124,7 +124,7 @@ TRUNKS = {"nature_cnn": NatureCNN, "minatar_cnn": MinAtarCNN}
 
 class SharedActorCritic(nn.Module):
     """One trunk, two heads: (logits, value). The policy head's orthogonal gain is ``policy_gain``
-    (0.1 = √0.01 in the GeDISC Atari code, spec §5.1), the value head's 1."""
+    (0.1 = √0.01 in the GeDISC Atari code, docs/ALGORITHMS.md §9), the value head's 1."""
 
     trunk: str
     num_actions: int
@@ -133,7 +133,7 @@ class SharedActorCritic(nn.Module):
     @nn.compact
     def __call__(self, obs):
         h = TRUNKS[self.trunk]()(obs)
-        return _dense(self.num_actions, self.policy_gain)(h), _dense(1, 1.0)(h)[..., 0]
+        return dense(self.num_actions, self.policy_gain)(h), dense(1, 1.0)(h)[..., 0]
 
 
 def policy_distribution(mean: jax.Array, log_std: jax.Array) -> distrax.Normal:
