@@ -5,6 +5,7 @@ import math
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from gedisc_jax.core.advantage import vtrace_gae
 from helpers import close, f32
@@ -44,27 +45,17 @@ def _vtrace_reference(rewards, values, next_values, terminations, dones, log_rho
     return adv, tgt
 
 
-def test_vtrace_gae_matches_loop_reference():
-    rng = np.random.default_rng(0)
-    inputs = _vtrace_inputs(rng, 37, (3, 2))
-    r, v, nv, term, done, lr = inputs
+@pytest.mark.parametrize("seed, gamma, lam, float_flags", [(0, 0.99, 0.95, False), (1, 0.9, 0.7, True)],
+                         ids=["bool_flags", "float_flags_other_gamma_lam"])
+def test_vtrace_gae_matches_loop_reference(seed, gamma, lam, float_flags):
+    rng = np.random.default_rng(seed)
+    r, v, nv, term, done, lr = _vtrace_inputs(rng, 37, (3, 2))
     # the case must exercise everything: cuts, terminations without/with truncation, c < 1 and c = 1
     assert term.any() and (done & ~term).any() and (lr > 0).any() and (lr < 0).any()
-    gamma, lam = 0.99, 0.95
-    adv, tgt = vtrace_gae(jnp.asarray(r), jnp.asarray(v), jnp.asarray(nv), jnp.asarray(term),
-                          jnp.asarray(done), jnp.asarray(lr), gamma, lam)
+    flag = f32 if float_flags else (lambda x: x)
+    adv, tgt = vtrace_gae(jnp.asarray(r), jnp.asarray(v), jnp.asarray(nv), jnp.asarray(flag(term)),
+                          jnp.asarray(flag(done)), jnp.asarray(lr), jnp.float32(gamma), jnp.float32(lam))
     assert adv.shape == (37, 3, 2) and tgt.shape == (37, 3, 2)
-    ref_adv, ref_tgt = _vtrace_reference(r, v, nv, term, done, lr, gamma, lam)
-    close(adv, ref_adv, atol=1e-5)
-    close(tgt, ref_tgt, atol=1e-5)
-
-
-def test_vtrace_gae_float_flags_and_other_gamma_lam():
-    rng = np.random.default_rng(1)
-    r, v, nv, term, done, lr = _vtrace_inputs(rng, 37, (3, 2))
-    gamma, lam = 0.9, 0.7
-    adv, tgt = vtrace_gae(jnp.asarray(r), jnp.asarray(v), jnp.asarray(nv), jnp.asarray(f32(term)),
-                          jnp.asarray(f32(done)), jnp.asarray(lr), jnp.float32(gamma), jnp.float32(lam))
     ref_adv, ref_tgt = _vtrace_reference(r, v, nv, term, done, lr, gamma, lam)
     close(adv, ref_adv, atol=1e-5)
     close(tgt, ref_tgt, atol=1e-5)

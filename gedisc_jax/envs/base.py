@@ -9,6 +9,7 @@ envs already reset by their engine and only book the step (``record_step``).
 """
 from __future__ import annotations
 
+import abc
 from typing import Any, Protocol
 
 import jax
@@ -129,7 +130,7 @@ def auto_reset(state: EnvState, next_physics, final_obs, reward, termination, ep
     return record_step(state, physics, final_obs, reward, termination, truncation)
 
 
-class PooledEnv:
+class PooledEnv(abc.ABC):
     """Reset and reset pool of the jitted adapters (``BraxEnv``, ``GymnaxEnv``): a subclass provides
     ``_reset_many(key, n)``, n fresh physics states from one batched reset.
 
@@ -137,8 +138,9 @@ class PooledEnv:
     (``refresh_reset_pool``): one reset per env per rollout instead of a reset computed at every step,
     which would cost a physics forward pass per step."""
 
+    @abc.abstractmethod
     def _reset_many(self, key: jax.Array, num_envs: int):
-        raise NotImplementedError
+        """n fresh physics states from one batched reset (the adapter's own reset, vmapped)."""
 
     def reset(self, key: jax.Array, num_envs: int, with_pool: bool = True) -> EnvState:
         """E fresh envs and (``with_pool``) a reset pool of E more, from one batched reset: one copy of the
