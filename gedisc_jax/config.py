@@ -15,6 +15,7 @@ from flax import struct
 
 from gedisc_jax.core import parts
 from gedisc_jax.core.batch_filter import BATCH_FILTERS
+from gedisc_jax.core.networks import ACTIVATIONS as _ACTIVATIONS
 from gedisc_jax.core.objectives import ADV_NORMS as _ADV_NORMS, OBJECTIVES as _OBJECTIVES
 from gedisc_jax.envs.gymnax import GYMNAX_ENVS
 from gedisc_jax.envs.host import HOST_VECTOR_MODES
@@ -34,6 +35,7 @@ EVAL_POLICIES = ("mode", "sample")  # evaluation actions: most likely / mean, or
 OPTIMIZERS = ("joint", "split")
 SAMPLE_WEIGHTS = ("uniform", "age")
 NETWORKS = ("auto", "mlp", "nature_cnn", "minatar_cnn")  # see networks.choose_network
+ACTIVATIONS = tuple(_ACTIVATIONS)
 HOST_VECTORS = HOST_VECTOR_MODES
 
 
@@ -60,6 +62,7 @@ class Hyperparams:
     max_grad_norm: Any = math.inf
     lr_critic: Any = 3e-4  # critic learning rate when optimizer='split' (GePPO)
     lr_scale: Any = 1.0  # multiplies every learning rate (a sweep axis that keeps the schedule's shape)
+    reward_multiplier: Any = 1.0  # rewards × this after reward_scale (Brax's reward_scaling; 1 in the paper)
     # ACER only (core/acer.py, docs/ALGORITHMS.md §11)
     q_coef: Any = 0.5  # weight of the Q loss
     trunc_c: Any = 10.0  # importance-weight truncation c
@@ -110,7 +113,9 @@ class TrainConfig:
     sample_weights: str = "uniform"  # 'age': GePPO policy weights by batch age
     policy_weights: tuple = (0.1, 0.2, 0.3, 0.4)  # oldest → newest, for sample_weights='age'
     adam_eps: float = 1e-5
-    hidden: tuple = (64, 64)
+    hidden: tuple = (64, 64)  # the actor's layer widths (and the critic's unless critic_hidden is set)
+    critic_hidden: tuple | None = None  # None: as hidden (the paper); preset=fast: Brax's 5 × 256
+    activation: str = "tanh"  # hidden-layer activation of the MLPs: tanh (the paper) | swish (Brax) | relu
     network: str = "auto"  # auto (from the observation shape) | mlp | nature_cnn | minatar_cnn
     policy_head_gain: float = 0.1  # shared-trunk policy head's orthogonal gain (√0.01, the GeDISC Atari code)
     obs_norm: bool = True  # running observation normalisation (off for pixels: the CNN scales by 1/255)
@@ -243,8 +248,18 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
         raise ConfigError(f"filter_inclusive={cfg.filter_inclusive!r} must be true or false")
     if not isinstance(cfg.is_penalty, bool):
         raise ConfigError(f"is_penalty={cfg.is_penalty!r} must be true or false")
-    if not cfg.hidden or any(not isinstance(h, int) or h <= 0 for h in cfg.hidden):
-        raise ConfigError(f"hidden={list(cfg.hidden)!r} must be a non-empty list of positive integers")
+    for name in ("hidden", "critic_hidden"):
+        widths = getattr(cfg, name)
+        if name == "critic_hidden" and widths is None:
+            continue
+        if not widths or any(not isinstance(h, int) or isinstance(h, bool) or h <= 0 for h in widths):
+            raise ConfigError(f"{name}={list(widths)!r} must be a non-empty list of positive integers"
+                              + (" or null (as hidden)" if name == "critic_hidden" else ""))
+    _choice("activation", cfg.activation, ACTIVATIONS)
+    if cfg.algo == "acer" and (cfg.critic_hidden is not None or cfg.activation != "tanh"):
+        raise ConfigError(f"algo=acer has one network with policy and Q heads (a tanh MLP of hidden); "
+                          f"critic_hidden={cfg.critic_hidden!r} and activation={cfg.activation!r} are not defined "
+                          f"for it: use critic_hidden=null activation=tanh")
     _number("gamma", hp.gamma, 0.0, 1.0, low_open=True)
     _number("lam", hp.lam, 0.0, 1.0)
     _number("eps1", hp.eps1, 0.0, math.inf, low_open=True)
@@ -260,6 +275,7 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
     _number("max_grad_norm", hp.max_grad_norm, 0.0, math.inf, low_open=True)
     _number("lr_critic", hp.lr_critic, 0.0, math.inf, low_open=True, high_open=True)
     _number("lr_scale", hp.lr_scale, 0.0, math.inf, low_open=True, high_open=True)
+    _number("reward_multiplier", hp.reward_multiplier, 0.0, math.inf, low_open=True, high_open=True)
 
 
 def _validate_acer(cfg: TrainConfig, hp: Hyperparams) -> None:
@@ -294,8 +310,8 @@ def split_config(flat: Mapping[str, Any]) -> tuple[TrainConfig, Hyperparams]:
         valid = ", ".join(sorted(static_keys | set(HYPERPARAM_KEYS)))
         raise ConfigError(f"unknown config key(s) {', '.join(sorted(unknown))}; valid: {valid}")
     static = {k: v for k, v in flat.items() if k in static_keys}
-    for k in ("hidden", "policy_weights"):
-        if k in static:
+    for k in ("hidden", "critic_hidden", "policy_weights"):
+        if k in static and static[k] is not None:
             static[k] = tuple(static[k])
     hp = Hyperparams(**{k: _to_float(v) for k, v in flat.items() if k in HYPERPARAM_KEYS})
     if hp.value_clip is None:
@@ -337,9 +353,26 @@ def suite_overlay(algo: str, env: str) -> dict[str, Any]:
     return OmegaConf.to_container(OmegaConf.load(path)) if path and path.exists() else {}
 
 
+def preset_overlay(preset: str | None, algo: str) -> dict[str, Any]:
+    """conf/<preset>/<algo>.yaml: the part of a named preset that differs per algorithm (preset=fast's M for
+    GeDISC; PPO's clip as Brax's), or {} for a preset without such a folder. A preset with the folder is defined
+    only for the algorithms it has a file for: any other raises ConfigError naming them."""
+    from omegaconf import OmegaConf
+
+    folder = CONF_DIR / preset if preset else None
+    if folder is None or not folder.is_dir():
+        return {}
+    path = folder / f"{algo}.yaml"
+    if not path.exists():
+        defined = ", ".join(sorted(p.stem for p in folder.glob("*.yaml")))
+        raise ConfigError(f"preset={preset} is not defined for algo={algo}; choose algo among: {defined}")
+    return OmegaConf.to_container(OmegaConf.load(path))
+
+
 def compose(overrides: list[str]) -> dict[str, Any]:
     """The one place a flat config is composed: conf/config.yaml, the algorithm's preset (``algo=``, from
-    conf/algo/), a named budget (``preset=``, from conf/preset/), Hydra-style ``key=value`` overrides, and
+    conf/algo/), a named preset (``preset=``, from conf/preset/, with its per-algorithm part from
+    conf/<preset>/<algo>.yaml where that folder exists), Hydra-style ``key=value`` overrides, and
     for an env of a suite such as Atari that suite's preset, which replaces the algorithm's defaults but
     never a key given in ``overrides``. Every override key is checked first; a bad one raises ConfigError
     (one line). Run keys (``RUN_KEYS``) are included."""
@@ -374,8 +407,11 @@ def compose(overrides: list[str]) -> dict[str, Any]:
         except Exception as e:
             raise ConfigError(str(e).splitlines()[0]) from None
     flat = OmegaConf.to_container(cfg, resolve=True)
-    # a suite preset (Table III for atari/<Game>) replaces the algo's defaults, not the user's overrides
     given = {o.key_or_group for o in parsed}
+    # a preset's per-algorithm part ranks with the preset: over the algo's defaults, under the user's overrides
+    preset = next((o.value() for o in parsed if o.key_or_group == "preset"), None)
+    flat.update({k: v for k, v in preset_overlay(preset, flat["algo"]).items() if k not in given})
+    # a suite preset (Table III for atari/<Game>) replaces the algo's defaults, not the user's overrides
     flat.update({k: v for k, v in suite_overlay(flat["algo"], flat["env"]).items() if k not in given})
     return flat
 

@@ -58,6 +58,39 @@ def test_quick_preset_is_the_readme_budget():
         quick[:1] + quick[2:] + ["seeds=2", "algo=ppo"])
 
 
+def test_fast_preset_is_brax_recipe_with_per_algorithm_parts():
+    """preset=fast (conf/preset/fast.yaml + conf/fast/<algo>.yaml): Brax's PPO recipe for both algorithms, PPO
+    with Brax's loss, GeDISC with its own loss and M = 4; a key on the command line wins over both parts."""
+    from gedisc_jax.config import ConfigError, validate
+
+    for algo in ("ppo", "gedisc"):
+        cfg, hp, run_opts = config_from_overrides(["preset=fast", f"algo={algo}"])
+        validate(cfg, hp)
+        assert (cfg.env, cfg.num_envs, cfg.num_steps, cfg.epochs, cfg.minibatches) == ("humanoid", 2048, 160, 8, 32)
+        assert (cfg.hidden, cfg.critic_hidden, cfg.activation) == ((32,) * 4, (256,) * 5, "swish")
+        assert (hp.gamma, hp.lr_init, hp.lr_floor, hp.ent_coef, hp.reward_multiplier) == (0.97, 3e-4, 3e-4, 1e-3, 0.1)
+        assert (cfg.reward_scale, cfg.eval_policy, cfg.eval_episodes, cfg.eval_batch) == (False, "sample", 128, 1)
+        assert cfg.env_steps == 18 * 1_638_400 and run_opts["seeds"] == 1
+    ppo, ppo_hp, _ = config_from_overrides(["preset=fast", "algo=ppo"])
+    assert (ppo.num_batches, ppo_hp.eps1, ppo_hp.value_clip, ppo_hp.max_grad_norm) == (1, 0.3, float("inf"), float("inf"))
+    ged, ged_hp, _ = config_from_overrides(["preset=fast", "algo=gedisc"])
+    assert (ged.num_batches, ged_hp.eps1, ged_hp.eps2, ged_hp.value_clip, ged.is_penalty) == (4, 0.4, 0.8, 0.4, True)
+    ged, ged_hp, _ = config_from_overrides(["preset=fast", "algo=gedisc", "num_batches=8", "eps1=0.2", "gamma=0.99"])
+    assert (ged.num_batches, ged_hp.eps1, ged_hp.value_clip, ged_hp.gamma) == (8, 0.2, 0.2, 0.99)
+    # without the preset nothing changes: the paper's networks and rewards
+    paper, paper_hp, _ = config_from_overrides(["algo=gedisc"])
+    assert (paper.critic_hidden, paper.activation, paper_hp.reward_multiplier) == (None, "tanh", 1.0)
+    with pytest.raises(ConfigError, match=r"preset=fast is not defined for algo=disc; choose algo among: gedisc, ppo"):
+        config_from_overrides(["preset=fast", "algo=disc"])
+    bad = [(["activation=gelu"], r"activation='gelu' is not valid; choose one of: tanh, swish, relu"),
+           (["critic_hidden=[0]"], r"critic_hidden=\[0\] must be a non-empty list of positive integers or null"),
+           (["reward_multiplier=0"], r"reward_multiplier=0 is out of range")]
+    for overrides, message in bad:
+        cfg, hp, _ = config_from_overrides(overrides)
+        with pytest.raises(ConfigError, match=message):
+            validate(cfg, hp)
+
+
 def test_run_writes_every_file(tmp_path, capsys, gedisc_small_run):
     # In-process, with the overrides of the learning test: its compiled program (conftest) is reused.
     from experiments.run import main

@@ -87,3 +87,37 @@ def test_make_networks_init_structure_and_forward():
     value = nets.value(params, jnp.asarray(obs))
     assert value.shape == (7,)
     close(value, mlp(c, obs.astype(np.float64))[:, 0], atol=1e-5)
+
+
+@pytest.mark.parametrize("activation,np_act", [("swish", lambda x: x / (1.0 + np.exp(-x))), ("relu", lambda x: np.maximum(x, 0.0))])
+def test_separate_critic_widths_and_activation_match_numpy(activation, np_act):
+    """preset=fast's networks (Brax's PPO): actor 4 × 32 and critic 5 × 256 hidden layers, swish; forward
+    passes against a NumPy MLP of any depth on the same parameters."""
+    D, obs_size = 2, 6
+    nets = make_networks(D, (32,) * 4, critic_hidden=(256,) * 5, activation=activation)
+    params = nets.init(jax.random.PRNGKey(1), obs_size)
+    a = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), params["actor"]["params"]["MLP_0"])
+    c = jax.tree_util.tree_map(lambda x: np.asarray(x, np.float64), params["critic"]["params"]["MLP_0"])
+    assert [a[f"Dense_{i}"]["kernel"].shape for i in range(5)] == [(6, 32)] + [(32, 32)] * 3 + [(32, D)]
+    assert [c[f"Dense_{i}"]["kernel"].shape for i in range(6)] == [(6, 256)] + [(256, 256)] * 4 + [(256, 1)]
+
+    def mlp(layers, x):
+        n = len(layers)
+        for i in range(n - 1):
+            x = np_act(x @ layers[f"Dense_{i}"]["kernel"] + layers[f"Dense_{i}"]["bias"])
+        return x @ layers[f"Dense_{n - 1}"]["kernel"] + layers[f"Dense_{n - 1}"]["bias"]
+
+    obs = np.random.default_rng(17).normal(size=(9, obs_size))
+    mean, _ = nets.policy(params, jnp.asarray(obs, jnp.float32))
+    close(mean, mlp(a, obs), atol=1e-6)
+    close(nets.value(params, jnp.asarray(obs, jnp.float32)), mlp(c, obs)[:, 0], atol=1e-4)
+    # not tanh: a tanh MLP on the same parameters gives other values
+    assert np.abs(np.asarray(nets.value(params, jnp.asarray(obs, jnp.float32)))
+                  - _tanh_mlp(c, obs)[:, 0]).max() > 1e-3
+
+
+def _tanh_mlp(layers, x):
+    n = len(layers)
+    for i in range(n - 1):
+        x = np.tanh(x @ layers[f"Dense_{i}"]["kernel"] + layers[f"Dense_{i}"]["bias"])
+    return x @ layers[f"Dense_{n - 1}"]["kernel"] + layers[f"Dense_{n - 1}"]["bias"]

@@ -54,7 +54,8 @@ def _np_gauss_logp(mean, log_std, action):
     return per_dim.sum(-1), per_dim
 
 
-def _reference(trainer, params, batches, truncation, center, eps_b, policy_weights, per_dim=False):
+def _reference(trainer, params, batches, truncation, center, eps_b, policy_weights, per_dim=False,
+               reward_multiplier=1.0):
     """The loop: rows of the valid batches in time order, A = 0 past the newest row."""
     d = {k: np.concatenate([b[k] for b in batches], axis=0) for k in batches[0]}
     norm = lambda o: np.clip((o - OBS_MEAN) / np.sqrt(OBS_VAR + 1e-8), -10, 10)
@@ -68,7 +69,7 @@ def _reference(trainer, params, batches, truncation, center, eps_b, policy_weigh
         log_rho_dim = logp_dim - d["behaviour_log_prob_per_dim"]
     else:
         log_rho, log_rho_dim = np.zeros_like(logp), np.zeros_like(logp_dim)
-    r = np.clip(d["reward"] / np.sqrt(RET_VAR + 1e-8), -10, 10)
+    r = reward_multiplier * np.clip(d["reward"] / np.sqrt(RET_VAR + 1e-8), -10, 10)
     rows = r.shape[0]
     adv = np.zeros((rows, E))
     tgt = np.zeros((rows, E))
@@ -105,12 +106,15 @@ CASES = {
     "wrapped_disc_per_dim": (5, "bootstrap", "behaviour", "per_dim"),
     # PPO: centre 1, no V-trace (c = 1)
     "wrapped_ppo": (4, "bootstrap", "one", "joint"),
+    # preset=fast's reward_multiplier (Brax's reward_scaling), applied after the return scaling
+    "wrapped_reward_multiplier": (4, "bootstrap", "behaviour", "joint", 0.1),
 }
 
 
 @pytest.mark.parametrize("case", list(CASES))
 def test_pre_update_matches_numpy_loop_over_time_ordered_rows(case):
-    n_added, truncation, center, batch_filter = CASES[case]
+    n_added, truncation, center, batch_filter, *multiplier = CASES[case]
+    reward_multiplier = multiplier[0] if multiplier else 1.0
     per_dim = batch_filter == "per_dim"
     weights = (1.0, 2.0, 4.0)
     cfg = TrainConfig(num_envs=E, batch_size=T * E, num_batches=M, hidden=(8,), truncation=truncation,
@@ -128,12 +132,12 @@ def test_pre_update_matches_numpy_loop_over_time_ordered_rows(case):
     normalizer = Normalizer(RunningMeanStd(jnp.asarray(OBS_MEAN), jnp.asarray(OBS_VAR), jnp.asarray(10.0)),
                             RunningMeanStd(jnp.zeros(()), jnp.asarray(RET_VAR), jnp.asarray(10.0)), jnp.zeros(E))
     # ε_b between the slots' mean ρ' so that the filter keeps some old slots and drops others
-    hp = Hyperparams(gamma=GAMMA, lam=LAM, eps_b=0.0, value_clip=0.2).as_arrays()
+    hp = Hyperparams(gamma=GAMMA, lam=LAM, eps_b=0.0, value_clip=0.2, reward_multiplier=reward_multiplier).as_arrays()
     kept = batches[-M:]
-    ref0 = _reference(trainer, params, kept, truncation, center, 0.0, weights, per_dim)
+    ref0 = _reference(trainer, params, kept, truncation, center, 0.0, weights, per_dim, reward_multiplier)
     eps_b = float(np.median(ref0["m"][:-1])) - 1.0 if center == "behaviour" else 0.0
     hp = hp.replace(eps_b=jnp.float32(eps_b))
-    ref = _reference(trainer, params, kept, truncation, center, eps_b, weights, per_dim)
+    ref = _reference(trainer, params, kept, truncation, center, eps_b, weights, per_dim, reward_multiplier)
     pre = jax.jit(trainer.pre_update)(params, normalizer, buf, hp)
     s = pre.samples
     n_invalid = M - len(kept)

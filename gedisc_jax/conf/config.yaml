@@ -3,7 +3,7 @@
 defaults:
   - _self_
   - algo: gedisc
-  - preset: null  # preset=quick: a named budget from preset/ (applied over the algo's preset)
+  - preset: null  # preset=quick | fast: a named preset from preset/ (applied over the algo's preset; its per-algo part in <preset>/<algo>.yaml)
 
 # --- run ----------------------------------------------------------------------------------------
 env: inverted_pendulum
@@ -36,7 +36,9 @@ stagger_starts: true    # env i starts its first episode at step floor(i·L/E) (
 host_vector: auto       # host envs (gym/<id>): async (one slice per CPU core: slice 0 in this process, the rest in worker processes) | sync (one SyncVectorEnv in this process) | auto (async if > 1 core)
 truncation: bootstrap   # bootstrap | terminal (the authors' code treats time limits as terminal)
 alpha_rule: code        # code (×2/÷2, clip [2^-10, 64]) | paper (eq. 7)
-hidden: [64, 64]
+hidden: [64, 64]        # the actor's layer widths (and the critic's unless critic_hidden is set)
+critic_hidden: null     # null: as hidden (the paper); preset=fast: Brax's [256, 256, 256, 256, 256]
+activation: tanh        # hidden-layer activation of the MLPs: tanh (the paper) | swish (Brax's PPO) | relu
 network: auto           # auto (from the obs shape: vectors → mlp, 84×84 frames → nature_cnn) | mlp | nature_cnn | minatar_cnn
 policy_head_gain: 0.1   # shared-trunk policy head gain (√0.01 as in the GeDISC Atari code; the issue text says 0.01)
 obs_norm: true          # running observation normalisation
@@ -53,6 +55,7 @@ vf_coef: 0.5
 ent_coef: 0.0
 lr_critic: 3.0e-4   # critic lr when optimizer=split (GePPO)
 lr_scale: 1.0       # multiplies every learning rate (sweepable)
+reward_multiplier: 1.0  # rewards × this, after reward_scale (Brax's reward_scaling; preset=fast: 0.1)
 
 # --- pluggable parts (each algo preset sets its own) --------------------------------------------------
 batch_filter: joint       # joint (GeDISC eq. 4) | per_dim (DISC) | none

@@ -396,7 +396,7 @@ class AcerTrainer(Trainer):
         T = cfg.num_steps
         obs = decode_frames(seg.obs) if cfg.replay_frames_once else seg.obs
         obs = normalize_obs(normalizer.obs_rms, obs)  # [T+1, E, ...]
-        rewards = scale_reward(normalizer.ret_rms, seg.reward)
+        rewards = hp.reward_multiplier * scale_reward(normalizer.ret_rms, seg.reward)
         net = self.networks.logits_and_q
         probs_q = lambda p: (lambda lq: (jax.nn.softmax(lq[0], axis=-1), lq[1]))(net(p, obs))
         (f_all, q_all), vjp = jax.vjp(probs_q, params)  # [T+1, E, A] each

@@ -47,15 +47,22 @@ def dense(features: int, gain: float) -> nn.Dense:
     return nn.Dense(features, kernel_init=orthogonal(gain), bias_init=nn.initializers.zeros)
 
 
+# Hidden-layer activations by config name (``activation=``): tanh is the paper's (docs/ALGORITHMS.md §9),
+# swish Brax's PPO default (preset=fast)
+ACTIVATIONS = {"tanh": jnp.tanh, "swish": nn.swish, "relu": nn.relu}
+
+
 class MLP(nn.Module):
     hidden: Sequence[int]
     out: int
     out_gain: float
+    activation: str = "tanh"
 
     @nn.compact
     def __call__(self, x):
+        act = ACTIVATIONS[self.activation]
         for h in self.hidden:
-            x = jnp.tanh(dense(h, np.sqrt(2.0))(x))
+            x = act(dense(h, np.sqrt(2.0))(x))
         return dense(self.out, self.out_gain)(x)
 
 
@@ -64,10 +71,11 @@ class GaussianActor(nn.Module):
 
     action_size: int
     hidden: Sequence[int] = (64, 64)
+    activation: str = "tanh"
 
     @nn.compact
     def __call__(self, obs):
-        mean = MLP(self.hidden, self.action_size, 0.01)(obs)
+        mean = MLP(self.hidden, self.action_size, 0.01, self.activation)(obs)
         log_std = self.param("log_std", nn.initializers.zeros, (self.action_size,))
         return mean, jnp.broadcast_to(log_std, mean.shape)
 
@@ -77,18 +85,20 @@ class CategoricalActor(nn.Module):
 
     num_actions: int
     hidden: Sequence[int] = (64, 64)
+    activation: str = "tanh"
 
     @nn.compact
     def __call__(self, obs):
-        return MLP(self.hidden, self.num_actions, 0.01)(obs)
+        return MLP(self.hidden, self.num_actions, 0.01, self.activation)(obs)
 
 
 class Critic(nn.Module):
     hidden: Sequence[int] = (64, 64)
+    activation: str = "tanh"
 
     @nn.compact
     def __call__(self, obs):
-        return MLP(self.hidden, 1, 1.0)(obs)[..., 0]
+        return MLP(self.hidden, 1, 1.0, self.activation)(obs)[..., 0]
 
 
 def _conv(features: int, kernel: int, stride: int) -> nn.Conv:
@@ -221,10 +231,15 @@ def choose_network(obs_shape, requested: str = "auto") -> str:
 
 
 def make_networks(action_size: int, hidden: Sequence[int] = (64, 64), discrete: bool = False,
-                  obs_ndim: int = 1, network: str = "mlp", policy_gain: float = 0.1) -> Networks:
+                  obs_ndim: int = 1, network: str = "mlp", policy_gain: float = 0.1,
+                  critic_hidden: Sequence[int] | None = None, activation: str = "tanh") -> Networks:
+    """``hidden``: the actor's layer widths, and the critic's unless ``critic_hidden`` is given (Brax's PPO:
+    4 × 32 for the policy, 5 × 256 for the value, swish; preset=fast)."""
     if network in TRUNKS:
         if not discrete:
             raise ValueError(f"network={network!r} has a categorical head; it needs a discrete env")
         return Networks(None, None, True, obs_ndim, SharedActorCritic(network, action_size, policy_gain))
-    actor = CategoricalActor(action_size, tuple(hidden)) if discrete else GaussianActor(action_size, tuple(hidden))
-    return Networks(actor, Critic(tuple(hidden)), discrete, obs_ndim)
+    actor_cls = CategoricalActor if discrete else GaussianActor
+    actor = actor_cls(action_size, tuple(hidden), activation)
+    critic = Critic(tuple(hidden if critic_hidden is None else critic_hidden), activation)
+    return Networks(actor, critic, discrete, obs_ndim)

@@ -78,7 +78,7 @@ class Trainer:
         self.env = env or make_env(cfg.env, cfg.episode_length, cfg.host_vector)
         self.networks: Networks = make_networks(self.env.action_size, cfg.hidden, self.env.discrete,
                                                 len(self.env.obs_shape), choose_network(self.env.obs_shape, cfg.network),
-                                                cfg.policy_head_gain)
+                                                cfg.policy_head_gain, cfg.critic_hidden, cfg.activation)
 
     # -- initialisation ------------------------------------------------------------------------
     def init(self, key: jax.Array, hp: Hyperparams) -> TrainState:
@@ -115,7 +115,7 @@ class Trainer:
         behaviour policy (the centre), V-trace advantages and targets, and the batch filter."""
         data, slot_valid = time_ordered(buffer)  # [M·T, E, ...], oldest slot first
         row_valid = jnp.repeat(slot_valid, self.cfg.num_steps)[:, None]  # [M·T, 1]
-        obs, next_obs, rewards = self._renormalise(normalizer, data)
+        obs, next_obs, rewards = self._renormalise(normalizer, data, hp)
         values, next_values, logp_k, logp_k_per_dim = self._evaluate_buffer(params, obs, next_obs, data.action)
         log_rho, log_rho_per_dim = self.parts.centre(row_valid, logp_k, logp_k_per_dim, data)
         advantages, targets = self._advantages(data, rewards, values, next_values, log_rho, hp)
@@ -125,10 +125,11 @@ class Trainer:
         return PreUpdate(samples, included, rho_prime, slot_valid, ev)
 
     @staticmethod
-    def _renormalise(normalizer: Normalizer, data):
-        """Observations and rewards of every stored row under the current statistics."""
+    def _renormalise(normalizer: Normalizer, data, hp: Hyperparams):
+        """Observations and rewards of every stored row under the current statistics; the rewards then times
+        ``reward_multiplier`` (1 in the paper's presets; Brax's ``reward_scaling`` 0.1 in preset=fast)."""
         return (normalize_obs(normalizer.obs_rms, data.obs), normalize_obs(normalizer.obs_rms, data.next_obs),
-                scale_reward(normalizer.ret_rms, data.reward))
+                hp.reward_multiplier * scale_reward(normalizer.ret_rms, data.reward))
 
     def _evaluate_buffer(self, params, obs, next_obs, action):
         """V(s_t), V(s_{t+1}) and log π_k(a_t|s_t) (joint and per action dimension) on every row."""
