@@ -236,10 +236,11 @@ def test_sigint_saves_a_checkpoint_exits_130_and_the_resumed_run_is_bit_identica
 
     monkeypatch.setattr(RunWriter, "write_chunk", ctrl_c_in_chunk_4)
     capsys.readouterr()
+    before = signal.getsignal(signal.SIGINT)  # default_int_handler, or SIG_IGN in a shell's background job
     with pytest.raises(SystemExit) as e:
         main(ARGS + [f"out={tmp_path}", "checkpoint_every=48"])  # due at chunks 2 and 5: chunk 4 is saved for the stop
     assert e.value.code == 130
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # handlers restored
+    assert signal.getsignal(signal.SIGINT) is before  # handlers restored
     (run_dir,) = tmp_path.iterdir()
     err = capsys.readouterr().err.splitlines()
     stopped = sorted(int(p.name) for p in (run_dir / CHECKPOINT_DIR).iterdir())
