@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> str:
     args = parser.parse_args(argv)
 
     from gedisc_jax.reporting.report import MANIFEST, ReportError, load_runs, write_report
-    from gedisc_jax.reporting.results import new_run_dir
+    from gedisc_jax.reporting.results import CONFIG_FILE, new_run_dir
 
     try:
         runs, info = load_runs(args.run_dirs)
@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> str:
         elif len(args.run_dirs) == 1 and (first / MANIFEST).is_file():
             out = first
         else:  # next to the run directories given, or inside the one folder of runs given
-            base = first if len(args.run_dirs) == 1 and not (first / "config.yaml").is_file() else first.parent
+            base = first if len(args.run_dirs) == 1 and not (first / CONFIG_FILE).is_file() else first.parent
             out = new_run_dir(base.resolve(), "report")
     except OSError as e:
         fail(f"cannot write the report: {e.strerror or e}")

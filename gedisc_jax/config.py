@@ -120,7 +120,7 @@ class TrainConfig:
     policy_head_gain: float = 0.1  # shared-trunk policy head's orthogonal gain (√0.01, the GeDISC Atari code)
     obs_norm: bool = True  # running observation normalisation (off for pixels: the CNN scales by 1/255)
     reward_scale: bool = True  # divide rewards by the discounted-return std (off where the env clips rewards)
-    # ACER only (core/acer.py, docs/ALGORITHMS.md §11)
+    # ACER only (core/acer.py, docs/ALGORITHMS.md §11; checked by acer.AcerTrainer.validate_config)
     replay_size: int = 50_000  # baselines' buffer_size, steps per env: replay_size // T segments of all E envs
     replay_start: int = 10_000  # replay once replay_start // T segments are stored (baselines' replay_start)
     replay_max: int = 12  # static cap on the Poisson replay count (P(Poisson(4) > 12) ≈ 2.7e-4)
@@ -164,12 +164,14 @@ def _choice(name, value, choices):
         raise ConfigError(f"{name}={value!r} is not valid; choose one of: {', '.join(map(str, choices))}")
 
 
-def _positive_int(name, value):
+def check_positive_int(name, value):
+    """ConfigError unless ``value`` is a positive int (an algorithm's own checks use it too)."""
     if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
         raise ConfigError(f"{name}={value!r} must be a positive integer")
 
 
-def _number(name, value, low, high, low_open=False, high_open=False):
+def check_number(name, value, low, high, low_open=False, high_open=False):
+    """ConfigError unless ``value`` is a number in [low, high] (``low_open``/``high_open``: that end excluded)."""
     ok = isinstance(value, (int, float)) and not isinstance(value, bool) and not math.isnan(value)
     if ok:
         ok = (value > low if low_open else value >= low) and (value < high if high_open else value <= high)
@@ -187,9 +189,9 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
     _choice("algo", cfg.algo, ALGOS)
     for name in ("num_envs", "batch_size", "num_batches", "epochs", "minibatches", "total_steps",
                  "eval_every", "eval_episodes", "minibatch_buckets", "eval_batch"):
-        _positive_int(name, getattr(cfg, name))
+        check_positive_int(name, getattr(cfg, name))
     if cfg.episode_length is not None:
-        _positive_int("episode_length", cfg.episode_length)
+        check_positive_int("episode_length", cfg.episode_length)
     if parts.ALGORITHMS[cfg.algo].factorised_policy and cfg.env in GYMNAX_ENVS:
         others = [a for a in ALGOS if not parts.ALGORITHMS[a].factorised_policy]
         raise ConfigError(f"algo={cfg.algo} needs a factorised (per-dimension) policy and cannot run on the discrete "
@@ -199,8 +201,7 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
         raise ConfigError(f"algo={cfg.algo} needs discrete actions and cannot run on the continuous env={cfg.env!r}; "
                           f"choose a discrete env: {', '.join(sorted(GYMNAX_ENVS))} or atari/<Game>, "
                           f"or algo {', '.join(others)}")
-    if cfg.algo == "acer":
-        _validate_acer(cfg, hp)
+    parts.ALGORITHMS[cfg.algo].trainer_class().validate_config(cfg, hp)  # the algorithm's own checks (ACER's)
     if cfg.batch_size % cfg.num_envs:
         raise ConfigError(f"batch_size={cfg.batch_size} is not divisible by num_envs={cfg.num_envs}; "
                           f"choose num_envs among the divisors of {cfg.batch_size}")
@@ -211,7 +212,7 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
     if cfg.total_steps < cfg.eval_every:
         raise ConfigError(f"total_steps={cfg.total_steps} must be at least eval_every={cfg.eval_every}")
     if cfg.lr_horizon_steps is not None:
-        _positive_int("lr_horizon_steps", cfg.lr_horizon_steps)
+        check_positive_int("lr_horizon_steps", cfg.lr_horizon_steps)
         if cfg.lr_horizon_steps < cfg.eval_every:  # a horizon stands for a run's total_steps: one eval period at least
             raise ConfigError(f"lr_horizon_steps={cfg.lr_horizon_steps} must be null (= total_steps) or at least "
                               f"eval_every={cfg.eval_every} (it is the total_steps of the run whose lr schedule to follow)")
@@ -238,12 +239,12 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
         if cfg.optimizer == "split":
             raise ConfigError(f"network={cfg.network!r} shares its trunk between policy and value, so "
                               f"optimizer='split' (separate actor/critic Adam) is not defined; use optimizer=joint")
-    _number("policy_head_gain", cfg.policy_head_gain, 0.0, math.inf, low_open=True, high_open=True)
+    check_number("policy_head_gain", cfg.policy_head_gain, 0.0, math.inf, low_open=True, high_open=True)
     _choice("host_vector", cfg.host_vector, HOST_VECTORS)
     for flag in ("obs_norm", "reward_scale", "stagger_starts"):
         if not isinstance(getattr(cfg, flag), bool):
             raise ConfigError(f"{flag}={getattr(cfg, flag)!r} must be true or false")
-    _number("adam_eps", cfg.adam_eps, 0.0, math.inf, low_open=True, high_open=True)
+    check_number("adam_eps", cfg.adam_eps, 0.0, math.inf, low_open=True, high_open=True)
     if not isinstance(cfg.filter_inclusive, bool):
         raise ConfigError(f"filter_inclusive={cfg.filter_inclusive!r} must be true or false")
     if not isinstance(cfg.is_penalty, bool):
@@ -256,50 +257,26 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
             raise ConfigError(f"{name}={list(widths)!r} must be a non-empty list of positive integers"
                               + (" or null (as hidden)" if name == "critic_hidden" else ""))
     _choice("activation", cfg.activation, ACTIVATIONS)
-    if cfg.algo == "acer" and (cfg.critic_hidden is not None or cfg.activation != "tanh"):
+    if parts.ALGORITHMS[cfg.algo].one_network and (cfg.critic_hidden is not None or cfg.activation != "tanh"):
         raise ConfigError(f"algo=acer has one network with policy and Q heads (a tanh MLP of hidden); "
                           f"critic_hidden={cfg.critic_hidden!r} and activation={cfg.activation!r} are not defined "
                           f"for it: use critic_hidden=null activation=tanh")
-    _number("gamma", hp.gamma, 0.0, 1.0, low_open=True)
-    _number("lam", hp.lam, 0.0, 1.0)
-    _number("eps1", hp.eps1, 0.0, math.inf, low_open=True)
-    _number("eps2", hp.eps2, 0.0, math.inf, low_open=True)
-    _number("eps_b", hp.eps_b, 0.0, math.inf)
-    _number("lr_init", hp.lr_init, 0.0, math.inf, low_open=True, high_open=True)
-    _number("lr_floor", hp.lr_floor, 0.0, math.inf, high_open=True)
-    _number("j_target", hp.j_target, 0.0, math.inf, low_open=True, high_open=True)
-    _number("alpha_init", hp.alpha_init, 0.0, math.inf, high_open=True)
-    _number("vf_coef", hp.vf_coef, 0.0, math.inf, high_open=True)
-    _number("ent_coef", hp.ent_coef, 0.0, math.inf, high_open=True)
-    _number("value_clip", hp.value_clip, 0.0, math.inf, low_open=True)
-    _number("max_grad_norm", hp.max_grad_norm, 0.0, math.inf, low_open=True)
-    _number("lr_critic", hp.lr_critic, 0.0, math.inf, low_open=True, high_open=True)
-    _number("lr_scale", hp.lr_scale, 0.0, math.inf, low_open=True, high_open=True)
-    _number("reward_multiplier", hp.reward_multiplier, 0.0, math.inf, low_open=True, high_open=True)
-
-
-def _validate_acer(cfg: TrainConfig, hp: Hyperparams) -> None:
-    for name in ("replay_size", "replay_start", "replay_max"):
-        _positive_int(name, getattr(cfg, name))
-    if cfg.batch_size % cfg.num_envs == 0 and cfg.replay_size < cfg.batch_size // cfg.num_envs:
-        raise ConfigError(f"replay_size={cfg.replay_size} must hold one segment: at least T = batch_size / num_envs "
-                          f"= {cfg.batch_size // cfg.num_envs} steps per env")
-    if cfg.replay_start > cfg.replay_size:
-        raise ConfigError(f"replay_start={cfg.replay_start} must be at most replay_size={cfg.replay_size}")
-    if not isinstance(cfg.replay_frames_once, bool):
-        raise ConfigError(f"replay_frames_once={cfg.replay_frames_once!r} must be true or false")
-    if cfg.replay_frames_once and not cfg.env.startswith("atari/"):
-        raise ConfigError(f"replay_frames_once=true needs stacked frames (env=atari/<Game>), not env={cfg.env!r}; "
-                          f"use replay_frames_once=false")
-    if not isinstance(cfg.trust_region, bool):
-        raise ConfigError(f"trust_region={cfg.trust_region!r} must be true or false")
-    _number("rmsprop_decay", cfg.rmsprop_decay, 0.0, 1.0, high_open=True)
-    _number("rmsprop_eps", cfg.rmsprop_eps, 0.0, math.inf, low_open=True, high_open=True)
-    _number("q_coef", hp.q_coef, 0.0, math.inf, high_open=True)
-    _number("trunc_c", hp.trunc_c, 0.0, math.inf, low_open=True)
-    _number("trust_delta", hp.trust_delta, 0.0, math.inf, low_open=True, high_open=True)
-    _number("polyak", hp.polyak, 0.0, 1.0, high_open=True)
-    _number("replay_ratio", hp.replay_ratio, 0.0, math.inf, high_open=True)
+    check_number("gamma", hp.gamma, 0.0, 1.0, low_open=True)
+    check_number("lam", hp.lam, 0.0, 1.0)
+    check_number("eps1", hp.eps1, 0.0, math.inf, low_open=True)
+    check_number("eps2", hp.eps2, 0.0, math.inf, low_open=True)
+    check_number("eps_b", hp.eps_b, 0.0, math.inf)
+    check_number("lr_init", hp.lr_init, 0.0, math.inf, low_open=True, high_open=True)
+    check_number("lr_floor", hp.lr_floor, 0.0, math.inf, high_open=True)
+    check_number("j_target", hp.j_target, 0.0, math.inf, low_open=True, high_open=True)
+    check_number("alpha_init", hp.alpha_init, 0.0, math.inf, high_open=True)
+    check_number("vf_coef", hp.vf_coef, 0.0, math.inf, high_open=True)
+    check_number("ent_coef", hp.ent_coef, 0.0, math.inf, high_open=True)
+    check_number("value_clip", hp.value_clip, 0.0, math.inf, low_open=True)
+    check_number("max_grad_norm", hp.max_grad_norm, 0.0, math.inf, low_open=True)
+    check_number("lr_critic", hp.lr_critic, 0.0, math.inf, low_open=True, high_open=True)
+    check_number("lr_scale", hp.lr_scale, 0.0, math.inf, low_open=True, high_open=True)
+    check_number("reward_multiplier", hp.reward_multiplier, 0.0, math.inf, low_open=True, high_open=True)
 
 
 def split_config(flat: Mapping[str, Any]) -> tuple[TrainConfig, Hyperparams]:

@@ -2,8 +2,9 @@
 SIGTERM: finish the chunk in flight, save a checkpoint, stop), a write that fails (a full disk: the path
 and the OS error, nothing half-written) and, in ``checkpoint.py``, a damaged checkpoint (skipped).
 
-The entry points (``experiments.run``, ``.sweep``, ``.compare``) run their ``main`` under ``cli`` and
-``StopSignals``; the runner asks ``stop_requested()`` after each chunk and raises ``interrupt(...)``.
+The entry points (``experiments.run``, ``.sweep``, ``.compare``) run their ``main`` under ``cli``, and the
+host functions they call (``host.cli.run_main``, ``host.sweep_cli.sweep_main``, ``host.compare.compare_main``)
+under ``StopSignals``; the runner asks ``stop_requested()`` after each chunk and raises ``interrupt(...)``.
 """
 from __future__ import annotations
 

@@ -367,7 +367,8 @@ def test_gradients_are_baselines_loss_gradient_unless_the_trust_region_binds(tru
 
 
 def test_compare_plans_acer_by_name_with_its_presets(capsys):
-    from experiments.compare import main, plan
+    from experiments.compare import main
+    from gedisc_jax.host.compare import plan
 
     p = plan(["envs=[cartpole,atari/Breakout]", "algos=[ppo,acer]", "seeds=2"])
     acer_programs = {q.env: q for q in p.programs if q.algo == "acer"}
@@ -397,3 +398,28 @@ def test_sweep_memory_estimate_is_the_replay_buffer(overrides):
     buffer_bytes = sum(x.size * x.dtype.itemsize for x in jax.tree_util.tree_leaves(state.buffer))
     estimate = acer.estimate_run_bytes(cfg, env.obs_shape, env.action_size, 1 if cfg.network == "nature_cnn" else 4)
     assert buffer_bytes <= estimate <= 1.15 * buffer_bytes, (estimate, buffer_bytes)
+    # what host.sweep plans with: the registry's trainer class answers for its algorithm
+    from gedisc_jax.core.parts import ALGORITHMS
+
+    assert ALGORITHMS["acer"].trainer_class().run_bytes(cfg, env, 1 if cfg.network == "nature_cnn" else 4) == estimate
+
+
+def test_the_registry_asks_acers_trainer_for_its_checks_and_run_header():
+    """No module outside core/acer.py tests for algo=acer: config.validate and the run header ask the trainer
+    class parts.ALGORITHMS names (train.Trainer's answers for the other algorithms)."""
+    import dataclasses
+
+    from gedisc_jax.config import ConfigError, preset, validate
+    from gedisc_jax.core.parts import ALGORITHMS
+    from gedisc_jax.core.train import Trainer
+    from gedisc_jax.reporting.console import run_header
+
+    assert ALGORITHMS["acer"].trainer_class() is acer.AcerTrainer and ALGORITHMS["gedisc"].trainer_class() is Trainer
+    cfg, hp = preset("acer", env="cartpole")
+    assert "(N = 8 envs × 20 steps, replay 2500 segments) → d" in run_header(cfg, 2, "d")
+    late = dataclasses.replace(cfg, replay_start=60_000)
+    with pytest.raises(ConfigError, match="^replay_start=60000 must be at most replay_size=50000$"):
+        validate(late, hp)
+    cfg, hp = preset("gedisc", env="cartpole")
+    assert f"steps, M = {cfg.num_batches}) → d" in run_header(cfg, 2, "d")
+    validate(dataclasses.replace(cfg, replay_start=60_000), hp)  # ACER's keys: checked for ACER only

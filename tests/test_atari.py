@@ -100,7 +100,7 @@ def test_nature_cnn_policy_acts_on_frames_in_a_rollout():
 
 
 def test_compare_expands_atari49_with_table_iii_presets():
-    from experiments.compare import plan
+    from gedisc_jax.host.compare import plan
 
     p = plan(["envs=atari49", "algos=[gedisc,ppo]", "seeds=3"])
     assert len(p.programs) == 98 and [q.env for q in p.programs[:2]] == ["atari/Alien", "atari/Alien"]

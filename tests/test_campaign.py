@@ -11,7 +11,9 @@ import textwrap
 
 import pytest
 
-from experiments import campaign as C
+import experiments
+from experiments.campaign import main
+from gedisc_jax.host import campaign as C
 
 FAKE = textwrap.dedent('''
     import json, sys, time
@@ -61,7 +63,7 @@ def test_skip_finish_cut_and_pack(fake, capsys):
                {"name": "c", "args": ["sleep=0.1"], "estimate_s": 1},
                {"name": "bad", "args": ["rc=1"], "estimate_s": 1}]
     plan = _plan(fake, entries)
-    out = C.main([str(plan), "budget_s=60", "reserve_s=5", "report=false", f"pack={fake / 'OUT'}"])
+    out = main([str(plan), "budget_s=60", "reserve_s=5", "report=false", f"pack={fake / 'OUT'}"])
     assert _status(results) == {"a": ("finished", 1), "big": ("pending", 0), "c": ("finished", 1), "bad": ("failed", 1)}
     assert not (results / "big").exists()
     assert json.loads((results / "a" / "DONE.json").read_text())["dir"] == "a/compare_20270101-000000"
@@ -79,7 +81,7 @@ def test_skip_finish_cut_and_pack(fake, capsys):
 
     # second call: the finished programs are not run again, the failed one is retried, big still does not fit
     a_log = (results / "a" / "log.txt").stat().st_mtime_ns
-    C.main([str(plan), "budget_s=60", "reserve_s=5", "report=false", f"pack={fake / 'OUT'}"])
+    main([str(plan), "budget_s=60", "reserve_s=5", "report=false", f"pack={fake / 'OUT'}"])
     assert _status(results) == {"a": ("finished", 1), "big": ("pending", 0), "c": ("finished", 1), "bad": ("failed", 2)}
     assert (results / "a" / "log.txt").stat().st_mtime_ns == a_log
     assert (results / "_unfinished" / "bad_1" / "log.txt").is_file()  # the earlier attempt, moved aside
@@ -89,7 +91,7 @@ def test_skip_finish_cut_and_pack(fake, capsys):
 def test_a_program_that_overruns_is_cut_at_the_reserve_and_rerun_from_scratch(fake):
     results = fake / "results" / "2027-01-01-tiny"
     plan = _plan(fake, [{"name": "slow", "args": ["sleep=60"], "estimate_s": 1}])
-    C.main([str(plan), "budget_s=4", "reserve_s=1.5", "report=false", f"pack={fake / 'OUT'}"])
+    main([str(plan), "budget_s=4", "reserve_s=1.5", "report=false", f"pack={fake / 'OUT'}"])
     state = json.loads((results / "campaign.json").read_text())
     (attempt,) = state["programs"]["slow"]["attempts"]
     assert attempt["status"] == "cut" and 2.0 <= attempt["wall_s"] < 3.5  # cut at budget − reserve
@@ -97,11 +99,11 @@ def test_a_program_that_overruns_is_cut_at_the_reserve_and_rerun_from_scratch(fa
     assert (results / "slow" / "log.txt").read_text().startswith("started")  # the partial output is kept
     # the next estimate is ≥ 1.25 × the time it ran: with 2.5 s left it is not started again
     assert C.estimate(C.Program("slow", "compare", [], 1.0), state["programs"]["slow"]) >= 1.25 * 2.0
-    C.main([str(plan), "budget_s=4", "reserve_s=1.5", "report=false", f"pack={fake / 'OUT'}"])
+    main([str(plan), "budget_s=4", "reserve_s=1.5", "report=false", f"pack={fake / 'OUT'}"])
     assert _status(results)["slow"] == ("cut", 1)
     # once it is quick (a changed plan, the same name), it runs from scratch; the cut attempt is moved aside
     plan = _plan(fake, [{"name": "slow", "args": ["sleep=0"], "estimate_s": 1}])
-    C.main([str(plan), "budget_s=30", "reserve_s=1.5", "report=false", f"pack={fake / 'OUT'}"])
+    main([str(plan), "budget_s=30", "reserve_s=1.5", "report=false", f"pack={fake / 'OUT'}"])
     assert _status(results)["slow"] == ("finished", 2)
     assert (results / "_unfinished" / "slow_1" / "log.txt").is_file()
 
@@ -109,7 +111,7 @@ def test_a_program_that_overruns_is_cut_at_the_reserve_and_rerun_from_scratch(fa
 def test_dry_run_starts_nothing(fake, capsys):
     results = fake / "results" / "2027-01-01-tiny"
     plan = _plan(fake, [{"name": f"p{i}", "args": [], "estimate_s": 100} for i in range(4)])
-    out = C.main([str(plan), "budget_s=340", "reserve_s=30", "dry_run=true"])
+    out = main([str(plan), "budget_s=340", "reserve_s=30", "dry_run=true"])
     assert out["state"]["sessions"][0]["ran"] == ["p0", "p1", "p2"] and out["state"]["sessions"][0]["skipped"] == ["p3"]
     assert not any(results.glob("p*")) and not (results / "campaign.json").exists()
 
@@ -117,12 +119,12 @@ def test_dry_run_starts_nothing(fake, capsys):
 def test_parallel_programs_share_the_budget(fake):
     results = fake / "results" / "2027-01-01-tiny"
     plan = _plan(fake, [{"name": f"p{i}", "args": ["sleep=1.5"], "estimate_s": 2} for i in range(3)])
-    out = C.main([str(plan), "budget_s=30", "reserve_s=1", "parallel=3", "report=false", f"pack={fake / 'OUT'}"])
+    out = main([str(plan), "budget_s=30", "reserve_s=1", "parallel=3", "report=false", f"pack={fake / 'OUT'}"])
     assert _status(results) == {f"p{i}": ("finished", 1) for i in range(3)}
     assert out["state"]["sessions"][0]["wall_s"] < 4.0  # side by side, not 3 × 1.5 s one after another
     # dry runs plan the slots: 4 programs of 100 s in 310 s fit two at a time, not one at a time
     plan = _plan(fake, [{"name": f"q{i}", "args": [], "estimate_s": 100} for i in range(4)], "plan2.yaml")
-    two = C.main([str(plan), "budget_s=340", "dry_run=true", "parallel=2"])["state"]["sessions"][-1]
+    two = main([str(plan), "budget_s=340", "dry_run=true", "parallel=2"])["state"]["sessions"][-1]
     assert two["ran"] == ["q0", "q1", "q2", "q3"] and two["skipped"] == []
 
 
@@ -134,7 +136,7 @@ def test_parallel_programs_share_the_budget(fake):
 ])
 def test_bad_plans_are_one_line_exit_2(tmp_path, capsys, entries, message):
     with pytest.raises(SystemExit) as e:
-        C.main([str(_plan(tmp_path, entries)), "dry_run=true"])
+        main([str(_plan(tmp_path, entries)), "dry_run=true"])
     assert e.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and message in err[0]
@@ -144,9 +146,9 @@ def test_the_paper_plan_resolves():
     """experiments/plans/paper-1M.yaml: 6 MJX tasks × 4 algorithms × 5 seeds × 1M, each a valid compare program."""
     from pathlib import Path
 
-    from experiments.compare import plan as compare_plan
+    from gedisc_jax.host.compare import plan as compare_plan
 
-    programs, results = C.load_plan(Path(C.__file__).parent / "plans" / "paper-1M.yaml")
+    programs, results = C.load_plan(Path(experiments.__file__).parent / "plans" / "paper-1M.yaml")
     assert results.startswith("docs/results/") and len(programs) == 24
     pairs = set()
     for p in programs:

@@ -311,11 +311,12 @@ def test_a_second_ctrl_c_stops_at_once_and_the_saved_checkpoints_stay(tmp_path):
 
 def test_compare_interrupted_in_its_second_program_resumes_only_that_one(reference, tmp_path, capsys, monkeypatch):
     import experiments.compare as compare
+    from gedisc_jax.host.compare import ABLATIONS
     from gedisc_jax.reporting.results import RunWriter
 
     # two variants of one program (eps_b is traced): the compiled program of the reference, whose config
     # (eps_b=0.45, GeDISC's default) is the second variant's
-    monkeypatch.setitem(compare.ABLATIONS, "faults", [("eps_b=0.3", ["eps_b=0.3"]), ("eps_b=0.45", ["eps_b=0.45"])])
+    monkeypatch.setitem(ABLATIONS, "faults", [("eps_b=0.3", ["eps_b=0.3"]), ("eps_b=0.45", ["eps_b=0.45"])])
     args = [a for a in ARGS if not a.startswith("algo=")] + ["ablation=faults", f"out={tmp_path / 'cmp'}"]
     write_chunk = RunWriter.write_chunk
     calls = []

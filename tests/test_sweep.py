@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from gedisc_jax.config import ConfigError
-from gedisc_jax.host.sweep import estimate_run_bytes, grid_points, plan_sweep, sweep
+from gedisc_jax.core.train import estimate_run_bytes
+from gedisc_jax.host.sweep import grid_points, plan_sweep, sweep
 from helpers import GEDISC_SMALL, config_from_overrides
 
 ROOT = Path(__file__).resolve().parents[1]

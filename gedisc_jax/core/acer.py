@@ -64,7 +64,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from gedisc_jax.config import Hyperparams, TrainConfig
+from gedisc_jax.config import ConfigError, Hyperparams, TrainConfig, check_number, check_positive_int
 from gedisc_jax.envs.base import stagger_starts
 from gedisc_jax.envs.registry import make_env
 
@@ -302,10 +302,11 @@ class AcerBuffer(struct.PyTreeNode):
 
 
 def estimate_run_bytes(cfg: TrainConfig, obs_shape, action_size: int, obs_itemsize: int = 4) -> int:
-    """Device memory one ACER run needs (the sweep's memory plan, ``sweep.estimate_run_bytes`` for the other
-    algorithms): the replay buffer of replay_size // T segments (observations as stored, with
-    ``replay_frames_once`` T + 1 + 2(C − 1) frames per env; final observations with ``truncation=bootstrap``;
-    actions, rewards, flags, μ), plus 10 % for the rest (one segment's activations are small next to it)."""
+    """Device memory one ACER run needs (the sweep's memory plan, through ``AcerTrainer.run_bytes``;
+    ``train.estimate_run_bytes`` for the other algorithms): the replay buffer of replay_size // T segments
+    (observations as stored, with ``replay_frames_once`` T + 1 + 2(C − 1) frames per env; final observations
+    with ``truncation=bootstrap``; actions, rewards, flags, μ), plus 10 % for the rest (one segment's
+    activations are small next to it)."""
     T, E = cfg.num_steps, cfg.num_envs
     obs_bytes = math.prod(obs_shape) * obs_itemsize
     if cfg.replay_frames_once:
@@ -354,6 +355,42 @@ class AcerTrainer(Trainer):
                                              len(self.env.obs_shape)))
         self.slots = cfg.replay_size // cfg.num_steps  # baselines: size // nsteps segments of all envs
         self.start_slots = cfg.replay_start // cfg.num_steps  # baselines ``has_atleast(replay_start)``
+
+    # -- what the host asks of ACER before anything is built (train.Trainer's defaults are GeDISC's) ----
+    @classmethod
+    def validate_config(cls, cfg: TrainConfig, hp: Hyperparams) -> None:
+        """ACER's own keys (``config.validate`` calls this after the env checks): the replay buffer, the
+        trust region and TF1's RMSProp."""
+        for name in ("replay_size", "replay_start", "replay_max"):
+            check_positive_int(name, getattr(cfg, name))
+        if cfg.batch_size % cfg.num_envs == 0 and cfg.replay_size < cfg.batch_size // cfg.num_envs:
+            raise ConfigError(f"replay_size={cfg.replay_size} must hold one segment: at least T = batch_size / num_envs "
+                              f"= {cfg.batch_size // cfg.num_envs} steps per env")
+        if cfg.replay_start > cfg.replay_size:
+            raise ConfigError(f"replay_start={cfg.replay_start} must be at most replay_size={cfg.replay_size}")
+        if not isinstance(cfg.replay_frames_once, bool):
+            raise ConfigError(f"replay_frames_once={cfg.replay_frames_once!r} must be true or false")
+        if cfg.replay_frames_once and not cfg.env.startswith("atari/"):
+            raise ConfigError(f"replay_frames_once=true needs stacked frames (env=atari/<Game>), not env={cfg.env!r}; "
+                              f"use replay_frames_once=false")
+        if not isinstance(cfg.trust_region, bool):
+            raise ConfigError(f"trust_region={cfg.trust_region!r} must be true or false")
+        check_number("rmsprop_decay", cfg.rmsprop_decay, 0.0, 1.0, high_open=True)
+        check_number("rmsprop_eps", cfg.rmsprop_eps, 0.0, math.inf, low_open=True, high_open=True)
+        check_number("q_coef", hp.q_coef, 0.0, math.inf, high_open=True)
+        check_number("trunc_c", hp.trunc_c, 0.0, math.inf, low_open=True)
+        check_number("trust_delta", hp.trust_delta, 0.0, math.inf, low_open=True, high_open=True)
+        check_number("polyak", hp.polyak, 0.0, 1.0, high_open=True)
+        check_number("replay_ratio", hp.replay_ratio, 0.0, math.inf, high_open=True)
+
+    @classmethod
+    def run_bytes(cls, cfg: TrainConfig, env, obs_itemsize: int = 4) -> int:
+        """Device memory one run needs: the replay buffer of segments (``estimate_run_bytes``), not M batches."""
+        return estimate_run_bytes(cfg, env.obs_shape, env.action_size, obs_itemsize)
+
+    @classmethod
+    def memory_text(cls, cfg: TrainConfig) -> str:
+        return f"replay {cfg.replay_size // cfg.num_steps} segments"
 
     def _segment(self, batch, next_obs) -> Segment:
         obs = jnp.concatenate([batch.obs, next_obs[None]])

@@ -19,6 +19,7 @@ of the paper each part implements: docs/ALGORITHMS.md.
 from __future__ import annotations
 
 import dataclasses
+import importlib
 from typing import Callable, NamedTuple
 
 import jax
@@ -190,11 +191,20 @@ def age_weights(slot_valid, pol_weights):
 @dataclasses.dataclass(frozen=True)
 class Algorithm:
     """An ``algo=`` name: its trainer ("module:Class", built by ``train.make_train``) and what it needs of
-    the env. Its parts are the keys of its preset, conf/algo/<name>.yaml."""
+    the env. Its parts are the keys of its preset, conf/algo/<name>.yaml. What else the host asks of an
+    algorithm before anything is built (its own config checks, a run's memory, what the run header says
+    it keeps) its trainer class answers (``Trainer.validate_config``, ``run_bytes``, ``memory_text``), so
+    no module outside the algorithm's own tests its name."""
 
     trainer: str = "gedisc_jax.core.train:Trainer"
     factorised_policy: bool = False  # needs per-dimension policy ratios (DISC): continuous actions only
     discrete_only: bool = False  # a Q head over the actions (ACER): discrete actions only
+    one_network: bool = False  # policy and Q heads on one tanh MLP of hidden (ACER): no critic_hidden, activation
+
+    def trainer_class(self) -> type:
+        """The trainer class ``trainer`` names (its module imported on first use)."""
+        module, _, name = self.trainer.partition(":")
+        return getattr(importlib.import_module(module), name)
 
 
 ALGORITHMS = {
@@ -202,7 +212,8 @@ ALGORITHMS = {
     "ppo": Algorithm(),
     "disc": Algorithm(factorised_policy=True),
     "geppo": Algorithm(),
-    "acer": Algorithm(trainer="gedisc_jax.core.acer:AcerTrainer", discrete_only=True),  # its own iteration
+    "acer": Algorithm(trainer="gedisc_jax.core.acer:AcerTrainer", discrete_only=True,  # its own iteration
+                      one_network=True),
 }
 
 

@@ -7,7 +7,6 @@ grouped into chunks so that the host can report progress between compiled calls.
 """
 from __future__ import annotations
 
-import importlib
 from typing import NamedTuple
 
 import jax
@@ -66,6 +65,16 @@ def explained_variance(pred, target, mask):
     return 1.0 - mvar(target - pred) / jnp.maximum(mvar(target), 1e-12)
 
 
+def estimate_run_bytes(cfg: TrainConfig, obs_size: int, action_size: int, obs_itemsize: int = 4) -> int:
+    """Device memory one run (one seed of one point) needs, dominated by the M × N buffer: stored obs and
+    next obs, actions, behaviour log-probs and distribution parameters, and the pre-update pass's
+    float32 copies (normalised obs, next obs and the flattened samples), plus 10 % for the rest."""
+    rows = cfg.num_batches * cfg.batch_size
+    stored = 2 * obs_size * obs_itemsize + 4 * (4 * action_size + 8)
+    temporaries = 3 * 4 * obs_size + 4 * 8
+    return int(1.1 * rows * (stored + temporaries))
+
+
 class Trainer:
     """Holds the static parts of a run (env, networks, config) and exposes pure functions."""
 
@@ -79,6 +88,23 @@ class Trainer:
         self.networks: Networks = make_networks(self.env.action_size, cfg.hidden, self.env.discrete,
                                                 len(self.env.obs_shape), choose_network(self.env.obs_shape, cfg.network),
                                                 cfg.policy_head_gain, cfg.critic_hidden, cfg.activation)
+
+    # -- what the host asks of the algorithm before anything is built (an algorithm with its own trainer,
+    #    such as acer.AcerTrainer, overrides these; parts.Algorithm.trainer_class finds the class) ---------
+    @classmethod
+    def validate_config(cls, cfg: TrainConfig, hp: Hyperparams) -> None:
+        """The algorithm's own checks, raising ConfigError (one line); ``config.validate`` calls them after
+        the env checks. None for this trainer's algorithms: the parts are checked as registry keys."""
+
+    @classmethod
+    def run_bytes(cls, cfg: TrainConfig, env: Env, obs_itemsize: int = 4) -> int:
+        """Device memory one run needs (host.sweep's memory plan): the M × N buffer (``estimate_run_bytes``)."""
+        return estimate_run_bytes(cfg, env.obs_size, env.action_size, obs_itemsize)
+
+    @classmethod
+    def memory_text(cls, cfg: TrainConfig) -> str:
+        """What the run header (``reporting.console.run_header``) says the algorithm keeps between iterations."""
+        return f"M = {cfg.num_batches}"
 
     # -- initialisation ------------------------------------------------------------------------
     def init(self, key: jax.Array, hp: Hyperparams) -> TrainState:
@@ -275,6 +301,4 @@ def make_train(cfg: TrainConfig, run_axis: str | None = None) -> Trainer:
     """The trainer of ``cfg.algo`` (``parts.ALGORITHMS``: "module:Class", ``Trainer`` unless an algorithm
     names its own). Unlike PureJaxRL's ``make_train``, it returns the trainer, whose ``train`` is the
     whole run as one pure function."""
-    module, _, name = ALGORITHMS[cfg.algo].trainer.partition(":")
-    trainer = getattr(importlib.import_module(module), name)
-    return trainer(cfg, run_axis=run_axis)
+    return ALGORITHMS[cfg.algo].trainer_class()(cfg, run_axis=run_axis)

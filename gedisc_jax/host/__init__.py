@@ -1,2 +1,3 @@
-"""Host side: running compiled programs (``runner``), checkpoints, sweeps, process start-up and the
-command-line glue (``cli``) that the experiments/ entry points call."""
+"""Host side: running compiled programs (``runner``), checkpoints, sweeps, process start-up, the
+command-line glue (``cli``) and what the experiments/ entry points do (``compare``, ``sweep_cli``,
+``campaign``)."""

@@ -13,6 +13,7 @@ from gedisc_jax import config, faults
 from gedisc_jax.config import RUN_KEYS, ConfigError, split_config, validate, validate_run_options
 from gedisc_jax.host.startup import join_processes, share_path
 from gedisc_jax.reporting.console import Progress, print_table, run_header
+from gedisc_jax.reporting.results import CONFIG_FILE, CURVE_FILE, SUMMARY_FILE
 
 
 def fail(message: str) -> NoReturn:
@@ -85,14 +86,14 @@ def load_for_resume(argv: list[str]) -> tuple:
             run_dir = Path(value)
         elif key != "progress":
             fail(f"{a!r} cannot be combined with resume=: a resumed run keeps its own config ({run_dir or 'RUN_DIR'}"
-                 f"/config.yaml)")
-    if run_dir is None or not (run_dir / "config.yaml").is_file():
-        fail(f"resume={str(run_dir)!r} is not a run directory (no config.yaml)")
-    if (run_dir / "summary.json").exists():
-        fail(f"resume={str(run_dir)!r}: this run already finished (summary.json exists); nothing to resume")
+                 f"/{CONFIG_FILE})")
+    if run_dir is None or not (run_dir / CONFIG_FILE).is_file():
+        fail(f"resume={str(run_dir)!r} is not a run directory (no {CONFIG_FILE})")
+    if (run_dir / SUMMARY_FILE).exists():
+        fail(f"resume={str(run_dir)!r}: this run already finished ({SUMMARY_FILE} exists); nothing to resume")
     if not (run_dir / "checkpoints").is_dir():
         fail(f"resume={str(run_dir)!r} has no checkpoints/ (was it started with checkpoint_every > 0?)")
-    flat = OmegaConf.to_container(OmegaConf.load(run_dir / "config.yaml"), resolve=True)
+    flat = OmegaConf.to_container(OmegaConf.load(run_dir / CONFIG_FILE), resolve=True)
     defaults = OmegaConf.to_container(OmegaConf.load(config.CONF_DIR / "config.yaml"))
     for k in RUN_KEYS:  # a run key added after that run was started: its default
         flat.setdefault(k, defaults[k])
@@ -194,7 +195,7 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
                 run_dir, error = None, f"cannot create a run directory under out={run_opts['out']!r}: {e.strerror or e}"
             else:
                 try:
-                    faults.atomic_write(run_dir / "config.yaml", OmegaConf.to_yaml(OmegaConf.create(
+                    faults.atomic_write(run_dir / CONFIG_FILE, OmegaConf.to_yaml(OmegaConf.create(
                         {**flat_config, **run_opts})), site="config.yaml")
                 except faults.WriteFailed as e:
                     error = f"{e}; nothing was trained"
@@ -267,10 +268,10 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
             summary["label"] = label
         summary["run_dir"] = str(run_dir)
         shown = cfg.algo if label is None else label
-        plot_curve(run_dir / "curve.png", result.eval_steps, result.eval_returns, shown,
+        plot_curve(run_dir / CURVE_FILE, result.eval_steps, result.eval_returns, shown,
                    f"{cfg.env}: {shown}, {seeds} seeds (mean ± std)",
                    eval_axis_label(cfg.eval_episodes, cfg.eval_policy))
-        write_summary(run_dir / "summary.json", summary)  # last: it marks the run as finished
+        write_summary(run_dir / SUMMARY_FILE, summary)  # last: it marks the run as finished
     except faults.Interrupted as e:
         raise faults.Interrupted(e.signum, e.iteration, e.checkpoint,
                                  interrupted_message(e, run_dir, resume_cmd, run_opts)) from None

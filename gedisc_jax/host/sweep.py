@@ -38,16 +38,6 @@ def grid_points(grid: Mapping[str, Sequence[float]]) -> list[dict[str, float]]:
     return [dict(zip(keys, combo)) for combo in itertools.product(*(grid[k] for k in keys))]
 
 
-def estimate_run_bytes(cfg: TrainConfig, obs_size: int, action_size: int, obs_itemsize: int = 4) -> int:
-    """Device memory one run (one seed of one point) needs, dominated by the M × N buffer: stored obs and
-    next obs, actions, behaviour log-probs and distribution parameters, and the pre-update pass's
-    float32 copies (normalised obs, next obs and the flattened samples), plus 10 % for the rest."""
-    rows = cfg.num_batches * cfg.batch_size
-    stored = 2 * obs_size * obs_itemsize + 4 * (4 * action_size + 8)
-    temporaries = 3 * 4 * obs_size + 4 * 8
-    return int(1.1 * rows * (stored + temporaries))
-
-
 def device_memory_bytes() -> int:
     """The first local device's memory (GPU: XLA's limit); the host's physical memory on the CPU."""
     import jax
@@ -133,6 +123,7 @@ def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float
     group finishes (to keep it); ``on_start(plan)`` before the first. A SIGINT/SIGTERM (``faults``) stops after the chunk in flight."""
     import time
 
+    from gedisc_jax.core.parts import ALGORITHMS
     from gedisc_jax.envs.registry import make_env
     from .runner import run_sweep
 
@@ -143,12 +134,9 @@ def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float
     for hp in hps:
         validate(cfg, hp)
     env = make_env(cfg.env, cfg.episode_length)
-    if cfg.algo == "acer":  # a replay buffer of segments, not M batches
-        from gedisc_jax.core.acer import estimate_run_bytes as acer_run_bytes
-
-        run_bytes = acer_run_bytes(cfg, env.obs_shape, env.action_size, 1 if cfg.network == "nature_cnn" else 4)
-    else:
-        run_bytes = estimate_run_bytes(cfg, env.obs_size, env.action_size, 1 if cfg.network == "nature_cnn" else 4)
+    # the algorithm's trainer says what one run holds (train.estimate_run_bytes: M batches; ACER: its replay)
+    trainer = ALGORITHMS[cfg.algo].trainer_class()
+    run_bytes = trainer.run_bytes(cfg, env, 1 if cfg.network == "nature_cnn" else 4)
     budget = int(MEMORY_FRACTION * (memory_bytes or device_memory_bytes()))
     import jax
 

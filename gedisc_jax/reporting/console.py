@@ -1,5 +1,6 @@
 """Console output of the commands: the training progress line (or bar), the closing tables of a run, a
-comparison and a sweep's progress. Everything the CLI prints besides one-line errors comes from here."""
+comparison's and a sweep's header, progress and closing lines. What the commands print besides one-line
+errors and the lines that say how to continue comes from here."""
 from __future__ import annotations
 
 import sys
@@ -41,9 +42,11 @@ class Progress:
 
 
 def run_header(cfg, seeds: int, run_dir) -> str:
-    """The line a run starts with: what trains, on what batch shape, into which directory."""
-    memory = (f"replay {cfg.replay_size // cfg.num_steps} segments" if cfg.algo == "acer"
-              else f"M = {cfg.num_batches}")
+    """The line a run starts with: what trains, on what batch shape, what it keeps (the algorithm's trainer
+    says: M = <batches>, or ACER's replay segments), into which directory."""
+    from gedisc_jax.core.parts import ALGORITHMS
+
+    memory = ALGORITHMS[cfg.algo].trainer_class().memory_text(cfg)
     return (f"{cfg.algo} on {cfg.env}: {seeds} seeds × {cfg.env_steps:,} env steps "
             f"(N = {cfg.num_envs} envs × {cfg.num_steps} steps, {memory}) → {run_dir}")
 
@@ -72,6 +75,21 @@ def print_table(summary: dict) -> None:
     print(f"run directory: {summary['run_dir']}")
 
 
+def comparison_header(title: str, programs: int, seeds: int, cmp_dir) -> str:
+    """The line a comparison starts with."""
+    return f"{title}: {programs} programs × {seeds} seeds → {cmp_dir}"
+
+
+def program_kept_line(where: str, run_dir_name: str) -> str:
+    """A resumed comparison's program that finished earlier (after a blank line)."""
+    return f"\n{where}: finished earlier ({run_dir_name}), kept"
+
+
+def program_wall_line(where: str, summary: dict) -> str:
+    """A comparison's program that just finished: its wall and compile time."""
+    return f"{where}: wall {summary['wall_s']:.1f} s (compile {summary['compile_s']:.1f} s)"
+
+
 def print_comparison(markdown: str, runs: list[dict], cmp_dir) -> None:
     """A finished comparison: its results table (Markdown) and each program's wall time."""
     print()
@@ -87,3 +105,20 @@ def sweep_progress_line(group: int, steps: int, total_steps: int, eval_step: int
     """One line per trained chunk of a sweep group."""
     return (f"group {group + 1}: steps {steps:,}/{total_steps:,} | "
             f"eval return (mean over the group's runs) {eval_mean:.1f} at {eval_step:,}")
+
+
+def sweep_header(grid: dict, points: int, seeds: int, cfg, sweep_dir) -> str:
+    """The line a sweep starts with: the grid's keys, points × seeds, what trains, into which directory."""
+    return (f"sweep of {', '.join(grid)}: {points} points × {seeds} seeds of {cfg.algo} on {cfg.env}, "
+            f"{cfg.env_steps:,} env steps each → {sweep_dir}")
+
+
+def sweep_resumed_line(done_groups) -> str:
+    """A resumed sweep: the groups (0-based indices) kept from earlier."""
+    return f"resuming: group(s) {', '.join(str(g + 1) for g in sorted(done_groups))} finished earlier, kept"
+
+
+def print_sweep(markdown: str, sweep_dir) -> None:
+    """A finished sweep: its table (sweep.md) and its directory."""
+    print(markdown)
+    print(f"sweep directory: {sweep_dir}")

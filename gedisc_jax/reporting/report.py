@@ -28,7 +28,8 @@ import numpy as np
 
 from gedisc_jax import faults
 
-from .results import eval_axis_label
+from .results import (CONFIG_FILE, EVAL_COLUMNS, EVAL_FILE, METRICS_COLUMNS, METRICS_FILE, SUMMARY_FILE,
+                      eval_axis_label, is_run_dir)
 from .stats import bootstrap_ci, final_return, mean_return, welch_t_test
 
 MANIFEST = "comparison.json"  # written by experiments.compare into the comparison directory
@@ -109,42 +110,40 @@ def _pivot(seed_col, step_col, value_col) -> tuple[np.ndarray, np.ndarray]:
 
 
 def load_run(run_dir: str | os.PathLike, label: str | None = None) -> RunData:
-    """Read config.yaml, eval.csv, metrics.csv (n_act only) and summary.json of a run directory."""
+    """Read config.yaml, eval.csv, metrics.csv (n_act and the DIAGNOSTICS) and summary.json of a run
+    directory (the format of ``results``: its file names and columns)."""
     from omegaconf import OmegaConf
 
     d = Path(run_dir)
-    if not (d / "config.yaml").is_file() or not (d / "eval.csv").is_file():
-        raise ReportError(f"{d} is not a run directory (no config.yaml and eval.csv in it)")
-    config = OmegaConf.to_container(OmegaConf.load(d / "config.yaml"), resolve=True)
-    header, rows = _read_csv(d / "eval.csv")
-    if header[:3] != ["seed", "env_steps", "return"]:
-        raise ReportError(f"{d / 'eval.csv'} does not start with the columns seed, env_steps, return")
+    if not is_run_dir(d):
+        raise ReportError(f"{d} is not a run directory (no {CONFIG_FILE} and {EVAL_FILE} in it)")
+    config = OmegaConf.to_container(OmegaConf.load(d / CONFIG_FILE), resolve=True)
+    header, rows = _read_csv(d / EVAL_FILE)
+    if header[:len(EVAL_COLUMNS)] != list(EVAL_COLUMNS):
+        raise ReportError(f"{d / EVAL_FILE} does not start with the columns {', '.join(EVAL_COLUMNS)}")
     if not rows:
-        raise ReportError(f"{d / 'eval.csv'} has no evaluations yet")
+        raise ReportError(f"{d / EVAL_FILE} has no evaluations yet")
     eval_steps, eval_returns = _pivot([int(r[0]) for r in rows], [int(r[1]) for r in rows],
                                       [float(r[2]) for r in rows])
     metric_steps = n_act = None
     metrics = {}
-    if (d / "metrics.csv").is_file():
-        header, rows = _read_csv(d / "metrics.csv")
-        if rows and "seed" in header and "env_steps" in header:
-            seed_col = [int(r[header.index("seed")]) for r in rows]
-            step_col = [int(r[header.index("env_steps")]) for r in rows]
+    if (d / METRICS_FILE).is_file():
+        header, rows = _read_csv(d / METRICS_FILE)
+        seed, _, env_steps = METRICS_COLUMNS
+        if rows and seed in header and env_steps in header:
+            seed_col = [int(r[header.index(seed)]) for r in rows]
+            step_col = [int(r[header.index(env_steps)]) for r in rows]
             for name in ("n_act", *DIAGNOSTICS):
                 if name in header:
                     i = header.index(name)
                     metric_steps, metrics[name] = _pivot(seed_col, step_col, [float(r[i]) for r in rows])
             n_act = metrics.get("n_act")
-    summary = json.loads((d / "summary.json").read_text()) if (d / "summary.json").is_file() else None
+    summary = json.loads((d / SUMMARY_FILE).read_text()) if (d / SUMMARY_FILE).is_file() else None
     algo = str(config.get("algo", "?"))
     label = label or (summary or {}).get("label") or algo
     return RunData(dir=d, env=str(config.get("env", "?")), algo=algo, label=str(label), config=config,
                    eval_steps=eval_steps, eval_returns=eval_returns, metric_steps=metric_steps, n_act=n_act,
                    summary=summary, metrics=metrics)
-
-
-def _is_run_dir(d: Path) -> bool:
-    return (d / "config.yaml").is_file() and (d / "eval.csv").is_file()
 
 
 def load_runs(paths) -> tuple[list[RunData], dict]:
@@ -159,20 +158,20 @@ def load_runs(paths) -> tuple[list[RunData], dict]:
     for p in paths:
         if not p.is_dir():
             raise ReportError(f"{p} is not a directory")
-        if _is_run_dir(p):
+        if is_run_dir(p):
             runs.append(load_run(p))
         elif (p / MANIFEST).is_file():
             m = json.loads((p / MANIFEST).read_text())
             manifests.append(m)
-            done = [r for r in m.get("runs", []) if r.get("dir") and _is_run_dir(p / r["dir"])]
+            done = [r for r in m.get("runs", []) if r.get("dir") and is_run_dir(p / r["dir"])]
             if not done:
                 raise ReportError(f"{p} is a comparison directory with no finished run in it yet")
             runs.extend(load_run(p / r["dir"], label=r.get("label")) for r in done)
         else:
-            subs = sorted(s for s in p.iterdir() if s.is_dir() and _is_run_dir(s))
+            subs = sorted(s for s in p.iterdir() if s.is_dir() and is_run_dir(s))
             if not subs:
                 raise ReportError(f"{p} is neither a run directory nor a directory of runs "
-                                  f"(no config.yaml + eval.csv in it or in its sub-directories)")
+                                  f"(no {CONFIG_FILE} + {EVAL_FILE} in it or in its sub-directories)")
             runs.extend(load_run(s) for s in subs)
     # Two runs of one env with the same label (e.g. two gedisc run directories): tell them apart.
     seen: dict = {}

@@ -1,5 +1,6 @@
 """Run directories: a new folder per run (never overwritten) with config, CSV logs, TensorBoard
-events, a learning curve and a summary."""
+events, a learning curve and a summary. The directory's format (its file names and CSV columns) is
+defined once, below; ``report.load_run`` reads what is written here with the same names."""
 from __future__ import annotations
 
 import csv
@@ -14,6 +15,21 @@ from pathlib import Path
 import numpy as np
 
 from gedisc_jax import faults
+
+# --- the run directory's format: written here (and by host.cli.train_and_write), read by report.load_run ---
+CONFIG_FILE = "config.yaml"  # the flat train config and the run keys
+EVAL_FILE = "eval.csv"  # one row per seed and evaluation (env step 0 first)
+EVAL_COLUMNS = ("seed", "env_steps", "return")
+METRICS_FILE = "metrics.csv"  # one row per seed and iteration: these columns, then the metrics' names, sorted
+METRICS_COLUMNS = ("seed", "iteration", "env_steps")
+SUMMARY_FILE = "summary.json"  # ``summarize``'s content; written last: it marks the run as finished
+CURVE_FILE = "curve.png"
+TB_DIR = "tb"  # TensorBoard events, one folder per seed: tb/seed_<s>/
+
+
+def is_run_dir(d: Path) -> bool:
+    """Whether ``d`` holds a run (its config and eval log; the other files may not be written yet)."""
+    return (d / CONFIG_FILE).is_file() and (d / EVAL_FILE).is_file()
 
 
 def new_run_dir(base: str | os.PathLike, name: str) -> Path:
@@ -78,12 +94,12 @@ class RunWriter:
 
     def __init__(self, run_dir: Path, seeds: int, batch_size: int, tensorboard: bool = True):
         self.dir, self.seeds, self.batch_size = Path(run_dir), seeds, batch_size
-        self._eval = faults.AppendFile(self.dir / "eval.csv")
-        self._eval.append(_rows([["seed", "env_steps", "return"]]))
+        self._eval = faults.AppendFile(self.dir / EVAL_FILE)
+        self._eval.append(_rows([list(EVAL_COLUMNS)]))
         self._metrics = None
         self._metric_names: list[str] = []
         self._iteration = 0
-        self._tb = [_EventFile(self.dir / "tb" / f"seed_{s}") for s in range(seeds)] if tensorboard else None
+        self._tb = [_EventFile(self.dir / TB_DIR / f"seed_{s}") for s in range(seeds)] if tensorboard else None
 
     def write_chunk(self, eval_steps, eval_returns, metrics: dict) -> None:
         rows = []
@@ -97,8 +113,8 @@ class RunWriter:
         if metrics:
             if self._metrics is None:
                 self._metric_names = sorted(metrics)
-                self._metrics = faults.AppendFile(self.dir / "metrics.csv")
-                self._metrics.append(_rows([["seed", "iteration", "env_steps"] + self._metric_names]))
+                self._metrics = faults.AppendFile(self.dir / METRICS_FILE)
+                self._metrics.append(_rows([list(METRICS_COLUMNS) + self._metric_names]))
             n = next(iter(metrics.values())).shape[1]
             rows = []
             for i in range(n):
@@ -129,7 +145,7 @@ def _rows(rows) -> str:
 
 
 def summarize(result, env: str, algo: str) -> dict:
-    """summary.json content: per seed final and whole-training mean eval return, plus run facts."""
+    """summary.json's content (``SUMMARY_FILE``): per seed final and whole-training mean eval return, plus run facts."""
     ret = result.eval_returns
     return {
         "env": env,

@@ -1,0 +1,249 @@
+"""``experiments.sweep``'s work: traced hyperparameters over a grid × seeds as one compiled program
+(``host.sweep.sweep``, split into equal groups by its memory plan), written into one sweep directory
+<out>/sweep_<env>_<algo>_<timestamp>/: config.yaml, a run directory per point, sweep.csv, sweep.md,
+curves.png and returns.png (``reporting.sweep_report``). sweep.json records the command, the groups and
+those finished (each kept exactly in groups/group_<g>.npz), so that ``resume=SWEEP_DIR`` trains only the
+unfinished groups."""
+from __future__ import annotations
+
+import io
+import json
+import types
+from pathlib import Path
+
+from gedisc_jax import faults
+from gedisc_jax.config import HYPERPARAM_KEYS
+from gedisc_jax.host.cli import fail, resolve, resume_dir_arg, steps_note
+from gedisc_jax.host.startup import join_processes
+from gedisc_jax.reporting.console import print_sweep, sweep_header, sweep_progress_line, sweep_resumed_line
+
+MANIFEST = "sweep.json"  # the command, the groups and which of them finished (what resume= reads)
+GROUPS_DIR = "groups"  # group_<g>.npz: a finished group's results, exact
+OWN_KEYS = ("memory_gb",)
+
+
+def parse_grid(argv: list[str]) -> tuple[dict, list[str], float | None]:
+    """Split the arguments into (grid {key: [values]}, overrides for experiments.run, memory_gb)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    grid, rest, memory_gb = {}, [], None
+    for arg in argv:
+        try:
+            (o,) = OverridesParser.create().parse_overrides([arg])
+        except Exception as e:
+            fail(f"cannot parse {arg!r}: {str(e).splitlines()[0]}")
+        key, value = o.key_or_group, o.value()
+        if key == "memory_gb":
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0:
+                fail(f"memory_gb={value!r} must be a positive number")
+            memory_gb = float(value)
+        elif isinstance(value, list):
+            if key not in HYPERPARAM_KEYS:
+                fail(f"{key!r} cannot be swept in one program (it is not a traced hyperparameter); "
+                     f"sweepable: {', '.join(HYPERPARAM_KEYS)}")
+            if not value or len(set(map(str, value))) != len(value):
+                fail(f"{key}={value!r} must be a non-empty list of distinct values")
+            grid[key] = [_number(key, v) for v in value]
+        else:
+            rest.append(arg)
+    if not grid:
+        fail("no grid given: name at least one hyperparameter with a list, e.g. eps1=[0.2,0.4]")
+    return grid, rest, memory_gb
+
+
+def _number(key, v):
+    if isinstance(v, str) and v.strip().lower() in ("inf", ".inf", "+inf"):
+        return float("inf")
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        fail(f"{key}: {v!r} is not a number")
+    return float(v)
+
+
+def write_sweep(sweep_dir, result, run_opts: dict, flat: dict) -> list[dict]:
+    """A run directory per point (point_<i>/: config.yaml, eval.csv, metrics.csv, summary.json, curve.png),
+    then sweep.csv, curves.png, returns.png and sweep.md (``reporting.sweep_report``). Returns the rows."""
+    from omegaconf import OmegaConf
+
+    from gedisc_jax.reporting.results import (CONFIG_FILE, CURVE_FILE, SUMMARY_FILE, RunWriter, eval_axis_label,
+                                              plot_curve, summarize, write_summary)
+    from gedisc_jax.host.runner import RunResult
+    from gedisc_jax.reporting.sweep_report import point_row, write_sweep_report
+    from gedisc_jax.host.sweep import point_label
+
+    rows, point_dirs = [], []
+    for i, (point, hp) in enumerate(zip(result.points, result.hps)):
+        d = sweep_dir / f"point_{i}"
+        d.mkdir(exist_ok=True)  # rewritten whole on resume (a write failed here the first time)
+        OmegaConf.save(OmegaConf.create({**flat, **run_opts, **point}), d / CONFIG_FILE)
+        writer = RunWriter(d, result.seeds, result.cfg.batch_size, tensorboard=False)
+        writer.write_chunk(result.eval_steps, result.eval_returns[i], {k: v[i] for k, v in result.metrics.items()})
+        writer.close()
+        one = RunResult(cfg=result.cfg, hp=hp, seeds=result.seeds, seed=run_opts["seed"],
+                        eval_steps=result.eval_steps, eval_returns=result.eval_returns[i],
+                        metrics={k: v[i] for k, v in result.metrics.items()}, final_state=None,
+                        compile_s=result.compile_s, wall_s=result.wall_s, train_s=result.wall_s,
+                        train_episodes={k: v[i] for k, v in result.train_episodes.items()})
+        summary = dict(summarize(one, result.cfg.env, result.cfg.algo), label=point_label(point), point=point,
+                       run_dir=str(d))
+        write_summary(d / SUMMARY_FILE, summary)
+        plot_curve(d / CURVE_FILE, result.eval_steps, result.eval_returns[i], point_label(point),
+                   f"{result.cfg.env}: {point_label(point)}",
+                   eval_axis_label(result.cfg.eval_episodes, result.cfg.eval_policy))
+        rows.append(point_row(i, point, result.seeds, result.final_return[i], result.mean_return[i]))
+        point_dirs.append(d)
+    write_sweep_report(sweep_dir, result, rows, point_dirs, [point_label(p) for p in result.points])
+    return rows
+
+
+def save_group(sweep_dir: Path, g: int, r) -> None:
+    """A finished group's results, exactly (``load_group`` reads them back)."""
+    import numpy as np
+
+    arrays = {"eval_steps": r.eval_steps, "eval_returns": r.eval_returns,
+              "times": np.array([r.compile_s, r.train_s, r.wall_s]),
+              **{f"metrics/{k}": v for k, v in r.metrics.items()},
+              **{f"episodes/{k}": v for k, v in r.train_episodes.items()}}
+    buf = io.BytesIO()
+    np.savez(buf, **arrays)
+    (sweep_dir / GROUPS_DIR).mkdir(exist_ok=True)
+    faults.atomic_write(sweep_dir / GROUPS_DIR / f"group_{g}.npz", buf.getvalue(), site="sweep")
+
+
+def load_group(sweep_dir: Path, g: int):
+    import numpy as np
+
+    with np.load(sweep_dir / GROUPS_DIR / f"group_{g}.npz") as z:
+        compile_s, train_s, wall_s = z["times"]
+        return types.SimpleNamespace(
+            eval_steps=z["eval_steps"], eval_returns=z["eval_returns"], compile_s=float(compile_s),
+            train_s=float(train_s), wall_s=float(wall_s),
+            metrics={k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("metrics/")},
+            train_episodes={k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("episodes/")})
+
+
+def _resume_args(argv: list[str]) -> tuple[Path, dict, list[str]]:
+    """``resume=SWEEP_DIR`` (alone, or with progress=): the directory, its sweep.json and the original
+    arguments. One-line error, exit 2, otherwise."""
+    sweep_dir, progress = resume_dir_arg(argv, "sweep", MANIFEST)
+    if sweep_dir is None or not (sweep_dir / MANIFEST).is_file():
+        fail(f"resume={str(sweep_dir)!r} is not a sweep directory (no {MANIFEST})")
+    from gedisc_jax.reporting.sweep_report import SWEEP_CSV
+
+    if (sweep_dir / SWEEP_CSV).is_file():
+        fail(f"resume={str(sweep_dir)!r}: this sweep already finished ({SWEEP_CSV} exists); nothing to resume")
+    try:
+        manifest = json.loads((sweep_dir / MANIFEST).read_text())
+        command = [a for a in manifest["command"] if not a.startswith("progress=")] + progress
+        int(manifest["points_per_program"])
+    except (ValueError, KeyError, TypeError) as e:
+        fail(f"resume={str(sweep_dir)!r}: {sweep_dir / MANIFEST} is damaged ({e}); the sweep cannot be resumed")
+    return sweep_dir, manifest, command
+
+
+def sweep_main(argv: list[str]) -> list[dict]:
+    """``python -m experiments.sweep``: a fresh sweep from ``KEY=[...]`` grid axes and overrides, or
+    ``resume=SWEEP_DIR``; every point's config is checked before anything compiles."""
+    with faults.reporting():
+        sweep_dir = manifest = None
+        if any(a.startswith("resume=") for a in argv):
+            sweep_dir, manifest, argv = _resume_args(argv)
+        grid, rest, memory_gb = parse_grid(argv)
+        cfg, hp, run_opts, flat = resolve(rest)
+        with faults.StopSignals(run_opts["preempt_checkpoint"]):
+            return _sweep(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, sweep_dir, manifest)
+
+
+def _sweep(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, sweep_dir, manifest) -> list[dict]:
+    follows = flat.get("value_clip") is None and "value_clip" not in grid
+    from gedisc_jax.config import ConfigError, validate
+    from gedisc_jax.host.sweep import grid_points
+
+    try:
+        for p in grid_points(grid):  # every point is checked before anything compiles
+            validate(cfg, hp.replace(**p))
+    except ConfigError as e:
+        fail(str(e))
+    from omegaconf import OmegaConf
+
+    from gedisc_jax.reporting.results import CONFIG_FILE, new_run_dir
+    from gedisc_jax.host.sweep import sweep
+
+    memory_bytes = None if memory_gb is None else int(memory_gb * 1024 ** 3)
+    sweep_args = dict(seeds=run_opts["seeds"], seed=run_opts["seed"], chunks=run_opts["chunks"],
+                      memory_bytes=memory_bytes, value_clip_follows_eps1=follows)
+    if not join_processes(run_opts):  # another host of a distributed sweep: its share; process 0 writes
+        resumed = {} if manifest is None else dict(points_per_program=manifest["points_per_program"],
+                                                   done_groups={g: load_group(sweep_dir, g) for g in manifest["done"]})
+        sweep(cfg, hp, grid, on_plan=None, **resumed, **sweep_args)  # the groups process 0 trains, no more
+        return []
+    resuming = sweep_dir is not None
+    if not resuming:
+        try:
+            sweep_dir = new_run_dir(run_opts["out"], f"sweep_{cfg.env}_{cfg.algo}")
+        except OSError as e:
+            fail(f"cannot create a sweep directory under out={run_opts['out']!r}: {e.strerror or e}")
+        manifest = {"command": list(argv), "points_per_program": None, "done": []}
+    resume_cmd = f"python -m experiments.sweep resume={sweep_dir}"
+
+    def save_manifest():
+        faults.atomic_write(sweep_dir / MANIFEST, json.dumps(manifest, indent=2) + "\n", site="sweep.json")
+
+    n_points = len(grid_points(grid))
+    try:
+        if not resuming:
+            faults.atomic_write(sweep_dir / CONFIG_FILE,
+                                OmegaConf.to_yaml(OmegaConf.create({**flat, **run_opts, "grid": grid})))
+            save_manifest()
+    except faults.WriteFailed as e:
+        raise faults.Fault(f"{e}; nothing was trained: free some space and start the sweep again") from None
+    print(sweep_header(grid, n_points, run_opts["seeds"], cfg, sweep_dir), flush=True)
+    if (note := steps_note(cfg)) is not None:
+        print(note, flush=True)
+    done = {g: load_group(sweep_dir, g) for g in manifest["done"]}
+    if done:
+        print(sweep_resumed_line(done), flush=True)
+
+    latest_eval = {}  # group -> (env step, mean return) of its newest evaluation
+
+    def on_chunk(group, done_evals, steps, evals, metrics):
+        if len(steps):
+            latest_eval[group] = (int(steps[-1]), float(evals[:, -1].mean()))
+        if run_opts["progress"] and metrics:  # one line per chunk trained
+            step, value = latest_eval.get(group, (0, float("nan")))
+            print(sweep_progress_line(group, done_evals * cfg.eval_every, cfg.env_steps, step, value), flush=True)
+
+    def on_plan(text):
+        print(text, flush=True)
+
+    def on_group(g, r):
+        save_group(sweep_dir, g, r)
+        manifest["done"].append(g)
+        save_manifest()
+
+    try:
+        result = sweep(cfg, hp, grid, on_chunk=on_chunk, on_plan=on_plan, done_groups=done, on_group=on_group,
+                       points_per_program=manifest["points_per_program"],
+                       on_start=lambda plan: _record_plan(manifest, plan, save_manifest), **sweep_args)
+        rows = write_sweep(sweep_dir, result, run_opts, flat)
+    except faults.Interrupted as e:
+        g = getattr(e, "group", None)
+        total = manifest.get("groups") or "?"
+        kept = len(manifest["done"])
+        at = f"at iteration {e.iteration} of group {g + 1} of {total}" if g is not None and e.iteration else (
+            f"before group {g + 1} of {total}" if g is not None else "")
+        raise faults.Interrupted(e.signum, e.iteration, None,
+                                 f"interrupted {at}; {kept} finished group(s) kept (a group in flight starts again: "
+                                 f"sweeps save no checkpoints within a group); continue with: {resume_cmd}") from None
+    except OSError as e:
+        e = e if isinstance(e, faults.WriteFailed) else faults.WriteFailed(getattr(e, "filename", None) or sweep_dir, e)
+        raise faults.Fault(f"{e}; {len(manifest['done'])} finished group(s) are kept; free some space, then "
+                           f"continue with: {resume_cmd}") from None
+    from gedisc_jax.reporting.sweep_report import sweep_markdown
+
+    print_sweep(sweep_markdown(result, rows), sweep_dir)
+    return rows
+
+
+def _record_plan(manifest: dict, plan, save_manifest) -> None:
+    manifest["points_per_program"], manifest["groups"] = plan.points_per_program, plan.programs
+    save_manifest()
