@@ -65,8 +65,8 @@ def test_an_odd_seed_count_is_padded_and_still_split_over_both_devices(four_seed
 def _one_device_process_env(**extra) -> dict:
     """Environment of a subprocess whose jax sees one CPU device."""
     return {**os.environ, "PYTHONPATH": str(ROOT), **extra,
-            "XLA_FLAGS": "--xla_force_host_platform_device_count=1 "
-                         "--xla_cpu_enable_concurrency_optimized_scheduler=false"}
+            # conftest's flags with one host device
+            "XLA_FLAGS": os.environ["XLA_FLAGS"].replace("device_count=2", "device_count=1")}
 
 
 def test_seed_0_of_four_equals_a_single_seed_run(four_seeds):
@@ -105,23 +105,28 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _start_two(module: str, args: list[str], tmp_path, distributed: bool = True) -> list[subprocess.Popen]:
+def _start_two(module: str, args: list[str], tmp_path, distributed: bool = True,
+               llvm_o0: bool = False) -> list[subprocess.Popen]:
     """``python -m module args [distributed=true]`` as two processes of one CPU device each (gloo
-    collectives, as two hosts would run; a resumed run takes distributed=true from its config)."""
+    collectives, as two hosts would run; a resumed run takes distributed=true from its config).
+    ``llvm_o0``: XLA:CPU's LLVM at -O0, which halves these tiny programs' compile time (docs/TESTING.md); only
+    for a test whose runs are compared with each other, never with a run of the suite's default flags."""
     port = _free_port()
     procs = []
     for i in range(2):
         env = _one_device_process_env(JAX_COORDINATOR_ADDRESS=f"127.0.0.1:{port}", JAX_NUM_PROCESSES="2",
                                       JAX_PROCESS_ID=str(i))
+        if llvm_o0:
+            env["XLA_FLAGS"] += " --xla_backend_optimization_level=0"
         procs.append(subprocess.Popen([sys.executable, "-m", module, *args] + ["distributed=true"] * distributed,
                                       env=env, cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                       text=True))
     return procs
 
 
-def _two_processes(module: str, args: list[str], tmp_path) -> list[str]:
+def _two_processes(module: str, args: list[str], tmp_path, llvm_o0: bool = False) -> list[str]:
     """Both processes of ``_start_two`` must succeed. Returns their outputs."""
-    procs = _start_two(module, args, tmp_path)
+    procs = _start_two(module, args, tmp_path, llvm_o0=llvm_o0)
     outs = [p.communicate(timeout=600)[0] for p in procs]
     assert [p.returncode for p in procs] == [0, 0], outs
     return outs
@@ -130,17 +135,6 @@ def _two_processes(module: str, args: list[str], tmp_path) -> list[str]:
 def _curves(eval_csv, runs: int) -> np.ndarray:
     rows = np.loadtxt(eval_csv, delimiter=",", skiprows=1)  # seed, env_steps, return
     return np.stack([rows[rows[:, 0] == s, 2] for s in range(runs)])
-
-
-def test_two_processes_equal_one_process_on_two_devices(four_seeds, tmp_path):
-    """``experiments.run distributed=true`` on two processes: one run directory, written by process 0,
-    with the same eval curve as the two-device single-process run of the same config."""
-    args = [f"{k}={v}" for k, v in CONFIG.items()] + ["algo=gedisc", f"seeds={SEEDS}", "chunks=2", "progress=false",
-                                                       f"out={tmp_path / 'runs'}"]
-    outs = _two_processes("experiments.run", args, tmp_path)
-    (run_dir,) = (tmp_path / "runs").iterdir()  # process 1 wrote nothing
-    np.testing.assert_allclose(_curves(run_dir / "eval.csv", SEEDS), four_seeds.eval_returns, rtol=1e-5, atol=1e-4)
-    assert "run directory" in outs[0] and "run directory" not in outs[1]  # only process 0 reports
 
 
 def test_distributed_sweep_equals_the_in_process_sweep(tmp_path):
@@ -163,7 +157,9 @@ def test_distributed_sweep_equals_the_in_process_sweep(tmp_path):
 
 def test_distributed_comparison_writes_one_directory(four_seeds, tmp_path):
     """``experiments.compare distributed=true`` (one program, 4 seeds over the 2 processes): process 0
-    writes the one comparison directory; its curve equals the in-process two-device run."""
+    writes the one comparison directory and reports; its curve equals the in-process two-device run. (A
+    comparison's run is ``experiments.run``'s: the same ``train_and_write``, so this is also the test that a
+    two-process run equals a one-process run on two devices.)"""
     args = [f"{k}={v}" for k, v in CONFIG.items()] + ["algos=[gedisc]", f"seeds={SEEDS}", "chunks=2",
                                                        "progress=false", f"out={tmp_path / 'runs'}"]
     outs = _two_processes("experiments.compare", args, tmp_path)
@@ -173,6 +169,7 @@ def test_distributed_comparison_writes_one_directory(four_seeds, tmp_path):
     gedisc_dir = cmp_dir / manifest["runs"][0]["dir"]
     np.testing.assert_allclose(_curves(gedisc_dir / "eval.csv", SEEDS), four_seeds.eval_returns, rtol=1e-5, atol=1e-4)
     assert "comparison directory" in outs[0] and "comparison directory" not in outs[1]
+    assert "run directory" in outs[0] and "run directory" not in outs[1]  # only process 0 reports
 
 
 def _kill_after_first_checkpoint(procs, out: Path) -> None:
@@ -193,19 +190,21 @@ def _kill_after_first_checkpoint(procs, out: Path) -> None:
 def test_distributed_run_killed_and_resumed_is_bit_identical(tmp_path):
     """``checkpoint_every`` with ``distributed=true``: both processes take part in every (collective)
     orbax save; the pair is killed after the first checkpoint, resumed as a pair, and its logs equal an
-    uninterrupted two-process run's byte for byte."""
+    uninterrupted two-process run's byte for byte. Its six processes run with LLVM at -O0 (``_start_two``):
+    they are compared only with each other."""
     config = {**CONFIG, "total_steps": 16384, "eval_every": 4096}  # 4 chunks of 16 iterations
     args = [f"{k}={v}" for k, v in config.items()] + ["algo=gedisc", f"seeds={SEEDS}", "chunks=4", "progress=false",
                                                        "checkpoint_every=16"]
-    _two_processes("experiments.run", args + [f"out={tmp_path / 'reference'}"], tmp_path)
-    (ref_dir,) = (tmp_path / "reference").iterdir()
+    outs = _two_processes("experiments.run", args + [f"out={tmp_path / 'reference'}"], tmp_path, llvm_o0=True)
+    (ref_dir,) = (tmp_path / "reference").iterdir()  # process 1 wrote nothing
+    assert "run directory" in outs[0] and "run directory" not in outs[1]  # only process 0 reports
 
     cut = tmp_path / "killed"
-    _kill_after_first_checkpoint(_start_two("experiments.run", args + [f"out={cut}"], tmp_path), cut)
+    _kill_after_first_checkpoint(_start_two("experiments.run", args + [f"out={cut}"], tmp_path, llvm_o0=True), cut)
     (run_dir,) = cut.iterdir()
     assert not (run_dir / "summary.json").exists(), "the run finished before it could be killed"
 
-    resumed = _start_two("experiments.run", [f"resume={run_dir}"], tmp_path, distributed=False)
+    resumed = _start_two("experiments.run", [f"resume={run_dir}"], tmp_path, distributed=False, llvm_o0=True)
     outs = [p.communicate(timeout=600)[0] for p in resumed]
     assert [p.returncode for p in resumed] == [0, 0], outs
     assert "resuming" in outs[0] and "resuming" not in outs[1], outs

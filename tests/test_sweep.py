@@ -1,8 +1,6 @@
 """Sweeps: a grid of traced hyperparameters × seeds as one compiled program, its memory plan, the CLI."""
 import csv
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,7 +11,6 @@ from gedisc_jax.core.train import estimate_run_bytes
 from gedisc_jax.host.sweep import grid_points, plan_sweep, sweep
 from helpers import GEDISC_SMALL, config_from_overrides
 
-ROOT = Path(__file__).resolve().parents[1]
 GRID = {"eps1": [0.2, 0.4]}
 
 
@@ -77,22 +74,20 @@ def test_sweep_point_equals_a_separate_run(small_sweep, gedisc_small_run):
     assert not np.allclose(result.metrics["inner_clip_frac"][0], result.metrics["inner_clip_frac"][1])
 
 
-def test_sweep_cli_writes_one_directory_and_rejects_bad_grids(tmp_path, small_sweep):
-    env = {"PYTHONPATH": str(ROOT)}
-    import os
+def test_sweep_cli_writes_one_directory_and_rejects_bad_grids(tmp_path, small_sweep, capsys):
+    """``experiments.sweep`` in this process (its bad-input lines as the process prints them: one line, exit 2;
+    ``test_cli`` runs the CLI as a process). chunks=2 as the fixture: the same program, from the runner's cache."""
+    from experiments.sweep import main
 
-    env = {**os.environ, **env}
-    bad = subprocess.run([sys.executable, "-m", "experiments.sweep", "num_envs=[8,16]"], cwd=ROOT, env=env,
-                         capture_output=True, text=True)
-    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "cannot be swept" in bad.stderr
-    bad = subprocess.run([sys.executable, "-m", "experiments.sweep", "eps1=[0.2,-1]"], cwd=ROOT, env=env,
-                         capture_output=True, text=True)
-    assert bad.returncode == 2 and "eps1=-1.0 is out of range" in bad.stderr
-    # chunks=2 as the fixture: the same program, loaded from the persistent compilation cache
-    out = subprocess.run([sys.executable, "-m", "experiments.sweep", *GEDISC_SMALL, f"seeds={SEEDS}", "eps1=[0.2,0.4]",
-                          "chunks=2", f"out={tmp_path}"], cwd=ROOT, env=env, capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr[-2000:]
-    assert "memory estimate:" in out.stdout
+    for argv, message in ((["num_envs=[8,16]"], "cannot be swept"), (["eps1=[0.2,-1]"], "eps1=-1.0 is out of range")):
+        with pytest.raises(SystemExit) as e:
+            main(argv + [f"out={tmp_path}"])
+        err = capsys.readouterr().err
+        assert e.value.code == 2 and err.count("\n") == 1 and message in err, err
+    assert not any(tmp_path.iterdir()), "nothing may be written for bad input"
+    main([*GEDISC_SMALL, f"seeds={SEEDS}", "eps1=[0.2,0.4]", "chunks=2", f"out={tmp_path}"])
+    out = capsys.readouterr()
+    assert "memory estimate:" in out.out
     (sweep_dir,) = tmp_path.iterdir()
     for name in ("config.yaml", "sweep.csv", "sweep.md", "curves.png", "returns.png"):
         assert (sweep_dir / name).exists(), name
@@ -142,7 +137,7 @@ def test_sweep_over_lr_scale_gamma_lam_equals_separate_runs_and_a_split_sweep():
     assert (split.plan.points_per_program, split.plan.programs) == (2, 2)
     np.testing.assert_array_equal(split.eval_returns, whole.eval_returns)
     for k in whole.metrics:  # 2 vs 4 runs per call: XLA's float32 sums may round differently (seen: 6e-6)
-        np.testing.assert_allclose(split.metrics[k], whole.metrics[k], rtol=1e-4, atol=1e-7, err_msg=k)
+        np.testing.assert_allclose(split.metrics[k], whole.metrics[k], rtol=1e-4, atol=1e-6, err_msg=k)
     for g, point in enumerate(grid_points(grid)):
         assert whole.hps[g] == hp.replace(**point)
         alone = run(cfg, hp.replace(**point), seeds=1, chunks=2)
