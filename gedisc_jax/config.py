@@ -258,7 +258,7 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
                               + (" or null (as hidden)" if name == "critic_hidden" else ""))
     _choice("activation", cfg.activation, ACTIVATIONS)
     if parts.ALGORITHMS[cfg.algo].one_network and (cfg.critic_hidden is not None or cfg.activation != "tanh"):
-        raise ConfigError(f"algo=acer has one network with policy and Q heads (a tanh MLP of hidden); "
+        raise ConfigError(f"algo={cfg.algo} has one network with policy and Q heads (a tanh MLP of hidden); "
                           f"critic_hidden={cfg.critic_hidden!r} and activation={cfg.activation!r} are not defined "
                           f"for it: use critic_hidden=null activation=tanh")
     check_number("gamma", hp.gamma, 0.0, 1.0, low_open=True)
