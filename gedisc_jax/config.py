@@ -257,6 +257,7 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
             raise ConfigError(f"{name}={list(widths)!r} must be a non-empty list of positive integers"
                               + (" or null (as hidden)" if name == "critic_hidden" else ""))
     _choice("activation", cfg.activation, ACTIVATIONS)
+    _check_mlp_keys_unused_by_conv_trunk(cfg)
     if parts.ALGORITHMS[cfg.algo].one_network and (cfg.critic_hidden is not None or cfg.activation != "tanh"):
         raise ConfigError(f"algo={cfg.algo} has one network with policy and Q heads (a tanh MLP of hidden); "
                           f"critic_hidden={cfg.critic_hidden!r} and activation={cfg.activation!r} are not defined "
@@ -277,6 +278,21 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
     check_number("lr_critic", hp.lr_critic, 0.0, math.inf, low_open=True, high_open=True)
     check_number("lr_scale", hp.lr_scale, 0.0, math.inf, low_open=True, high_open=True)
     check_number("reward_multiplier", hp.reward_multiplier, 0.0, math.inf, low_open=True, high_open=True)
+
+
+def _check_mlp_keys_unused_by_conv_trunk(cfg: TrainConfig) -> None:
+    """A conv trunk (``network=nature_cnn | minatar_cnn``, or ``auto`` on an Atari game, whose 84×84 frames
+    choose nature_cnn: networks.choose_network) is fixed (docs/ALGORITHMS.md §9): the MLP keys would be ignored."""
+    trunk = cfg.network if cfg.network in ("nature_cnn", "minatar_cnn") else (
+        "nature_cnn" if cfg.network == "auto" and cfg.env.startswith("atari/") else None)
+    if trunk is None:
+        return
+    defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
+    unused = [f"{k}={list(v) if isinstance(v, tuple) else v!r}" for k in ("hidden", "critic_hidden", "activation")
+              if (v := getattr(cfg, k)) != defaults[k]]
+    if unused:
+        raise ConfigError(f"{', '.join(unused)} {'is' if len(unused) == 1 else 'are'} not used by network={trunk} (a fixed ReLU conv trunk with policy and "
+                          f"value heads); leave hidden, critic_hidden and activation at their defaults or choose network=mlp")
 
 
 def split_config(flat: Mapping[str, Any]) -> tuple[TrainConfig, Hyperparams]:

@@ -84,11 +84,18 @@ def test_fast_preset_is_brax_recipe_with_per_algorithm_parts():
         config_from_overrides(["preset=fast", "algo=disc"])
     bad = [(["activation=gelu"], r"activation='gelu' is not valid; choose one of: tanh, swish, relu"),
            (["critic_hidden=[0]"], r"critic_hidden=\[0\] must be a non-empty list of positive integers or null"),
-           (["reward_multiplier=0"], r"reward_multiplier=0 is out of range")]
+           (["reward_multiplier=0"], r"reward_multiplier=0 is out of range"),
+           # a conv trunk is fixed: the MLP keys would be ignored, so they are refused
+           (["env=atari/Pong", "network=auto", "activation=swish"],
+            r"^activation='swish' is not used by network=nature_cnn .*choose network=mlp$"),
+           (["env=breakout_minatar", "network=minatar_cnn", "hidden=[32]", "critic_hidden=[16]"],
+            r"^hidden=\[32\], critic_hidden=\[16\] not used by network=minatar_cnn")]
     for overrides, message in bad:
         cfg, hp, _ = config_from_overrides(overrides)
         with pytest.raises(ConfigError, match=message):
             validate(cfg, hp)
+    for ok in (["env=atari/Pong", "network=mlp", "hidden=[32]"], ["env=breakout_minatar", "activation=relu"]):
+        validate(*config_from_overrides(ok)[:2])  # an MLP on frames or on MinAtar's planes uses them
 
 
 def test_run_writes_every_file(tmp_path, capsys, gedisc_small_run):
