@@ -89,7 +89,7 @@ def test_fast_preset_is_brax_recipe_with_per_algorithm_parts():
            (["env=atari/Pong", "network=auto", "activation=swish"],
             r"^activation='swish' is not used by network=nature_cnn .*choose network=mlp$"),
            (["env=breakout_minatar", "network=minatar_cnn", "hidden=[32]", "critic_hidden=[16]"],
-            r"^hidden=\[32\], critic_hidden=\[16\] not used by network=minatar_cnn")]
+            r"^hidden=\[32\], critic_hidden=\[16\] are not used by network=minatar_cnn")]
     for overrides, message in bad:
         cfg, hp, _ = config_from_overrides(overrides)
         with pytest.raises(ConfigError, match=message):
