@@ -84,3 +84,35 @@ def _release_unshared_programs():
         del runner._COMPILED[key]
     jax.clear_caches()
     gc.collect()
+
+
+SESSION_FIXTURES = ("gedisc_small_run", "ppo_small_run", "checkpoint_reference")
+
+
+def pytest_configure(config):
+    config.addinivalue_line("markers", "xdist_group(name): the pytest-xdist worker group (set in conftest)")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Under pytest-xdist (README's ``-n 2 --dist loadgroup``) a module runs in one worker, so its module
+    fixtures are built once; modules that use the same session fixture are joined into one group, so that
+    fixture trains once in the suite (each worker would otherwise build its own, compiling the same program
+    twice on the two cores)."""
+    parent = {}
+
+    def find(x):
+        while parent.setdefault(x, x) != x:
+            x = parent[x]
+        return x
+
+    for item in items:
+        module = item.path.name
+        for name in SESSION_FIXTURES:
+            if name in item.fixturenames:
+                parent[find(module)] = find(name)
+    groups = {}
+    for item in items:
+        groups.setdefault(find(item.path.name), set()).add(item.path.name)
+    for item in items:
+        members = groups[find(item.path.name)]
+        item.add_marker(pytest.mark.xdist_group("+".join(sorted(members))))
