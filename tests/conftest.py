@@ -41,8 +41,8 @@ def _run_shared(overrides, seeds: int):
 @pytest.fixture(scope="session")
 def gedisc_small_run():
     """GeDISC on GEDISC_SMALL, 2 seeds (RunResult). Its program is the one test_training checks, test_cli's
-    experiments.run, test_compare's GeDISC program, test_sweep's comparison run and the quickstart
-    notebook run (the last from the persistent cache)."""
+    experiments.run, test_compare's GeDISC program and the quickstart notebook run (the last from the
+    persistent cache)."""
     return _run_shared(GEDISC_SMALL + ["seeds=2"], seeds=2)
 
 

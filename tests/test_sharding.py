@@ -138,19 +138,21 @@ def _curves(eval_csv, runs: int) -> np.ndarray:
 
 
 def test_distributed_sweep_equals_the_in_process_sweep(tmp_path):
-    """``experiments.sweep distributed=true``: 2 points × 3 seeds = 6 runs over the 2 processes (3 per
+    """``experiments.sweep distributed=true``: 2 points × 2 seeds = 4 runs over the 2 processes (2 per
     device, the layout of the two-device in-process sweep); process 0 writes the one sweep directory,
-    whose per-point curves equal the in-process sweep's."""
+    whose per-point curves equal the in-process sweep's. The in-process reference (4 runs, hyperparameters
+    along the run axis) lowers to the same programs as test_sweep's 4 points × 1 seed lr/γ/λ sweep: one
+    compile for both, through the persistent cache."""
     from gedisc_jax.host.sweep import sweep
 
     cfg, hp = preset("gedisc", **CONFIG)
-    ref = sweep(cfg, hp, {"eps1": [0.2, 0.4]}, seeds=3, chunks=2, on_plan=None, value_clip_follows_eps1=True)
-    args = [f"{k}={v}" for k, v in CONFIG.items()] + ["algo=gedisc", "eps1=[0.2,0.4]", "seeds=3", "chunks=2",
+    ref = sweep(cfg, hp, {"eps1": [0.2, 0.4]}, seeds=2, chunks=2, on_plan=None, value_clip_follows_eps1=True)
+    args = [f"{k}={v}" for k, v in CONFIG.items()] + ["algo=gedisc", "eps1=[0.2,0.4]", "seeds=2", "chunks=2",
                                                        "progress=false", f"out={tmp_path / 'runs'}"]
     outs = _two_processes("experiments.sweep", args, tmp_path)
     (sweep_dir,) = (tmp_path / "runs").iterdir()
     for i in range(2):
-        np.testing.assert_allclose(_curves(sweep_dir / f"point_{i}" / "eval.csv", 3), ref.eval_returns[i],
+        np.testing.assert_allclose(_curves(sweep_dir / f"point_{i}" / "eval.csv", 2), ref.eval_returns[i],
                                    rtol=1e-5, atol=1e-4)
     assert "sweep directory" in outs[0] and "sweep directory" not in outs[1]
 

@@ -9,9 +9,11 @@ import pytest
 from gedisc_jax.config import ConfigError
 from gedisc_jax.core.train import estimate_run_bytes
 from gedisc_jax.host.sweep import grid_points, plan_sweep, sweep
-from helpers import GEDISC_SMALL, config_from_overrides
+from helpers import CARTPOLE_TINY, GEDISC_SMALL, config_from_overrides
 
-GRID = {"eps1": [0.2, 0.4]}
+# tiny CartPole's policy moves little per iteration (ratios within about 1 ± 0.02): ε₁ = 0.01 binds in several
+# iterations, 0.4 never does, so the points differ in their inner clip and not only in their value clip
+GRID = {"eps1": [0.01, 0.4]}
 
 
 def test_grid_points_are_the_row_major_product_and_only_traced_keys_sweep():
@@ -52,32 +54,63 @@ SEEDS = 1
 
 @pytest.fixture(scope="module")
 def small_sweep():
-    cfg, hp, _ = config_from_overrides(GEDISC_SMALL)
+    """Tiny CartPole, 2 points × 1 seed in 2 chunks: the program of the sweep notebook's test (both of its
+    sweeps), of this module's CLI test and of the split half of the lr/γ/λ sweep."""
+    from gedisc_jax import preset
+
+    cfg, hp = preset("gedisc", **CARTPOLE_TINY)
     return cfg, hp, sweep(cfg, hp, GRID, seeds=SEEDS, chunks=2, on_plan=None, value_clip_follows_eps1=True)
 
 
-def test_sweep_point_equals_a_separate_run(small_sweep, gedisc_small_run):
+def test_sweep_point_equals_a_separate_run(small_sweep):
     """Point g, seed i of the sweep is the same computation as a plain run with that point's values (to
-    float32 rounding: the programs differ in batch size), and the two points differ."""
+    float32 rounding: the programs differ in their run axis), and the two points differ."""
     from gedisc_jax.host.runner import run
 
     cfg, hp, result = small_sweep
     assert result.eval_returns.shape == (2, SEEDS, cfg.num_evals + 1)
     assert result.plan.programs == 1
     for g, eps1 in enumerate(GRID["eps1"]):
-        # a 2-seed run is the training tests' program (hyperparameters are traced); its seed 0 has the key
-        # of the sweep's seed 0
-        alone = run(cfg, hp.replace(eps1=eps1, value_clip=eps1), seeds=2, chunks=2)
-        np.testing.assert_allclose(result.eval_returns[g], alone.eval_returns[:SEEDS], rtol=1e-3, atol=1e-2)
-        np.testing.assert_allclose(result.metrics["value_loss"][g], alone.metrics["value_loss"][:SEEDS], rtol=2e-3,
-                                   atol=1e-5)
-    assert not np.allclose(result.metrics["inner_clip_frac"][0], result.metrics["inner_clip_frac"][1])
+        # a 1-seed run in 2 chunks is test_sharding's single-seed program (hyperparameters are traced)
+        alone = run(cfg, hp.replace(eps1=eps1, value_clip=eps1), seeds=SEEDS, chunks=2)
+        # seen: eval returns equal, value loss to 6e-8, policy loss to 1.3e-7
+        np.testing.assert_allclose(result.eval_returns[g], alone.eval_returns, rtol=1e-5, atol=1e-4)
+        for k in ("value_loss", "policy_loss", "inner_clip_frac"):
+            np.testing.assert_allclose(result.metrics[k][g], alone.metrics[k], rtol=1e-4, atol=1e-6, err_msg=k)
+    clip = result.metrics["inner_clip_frac"][:, 0]
+    assert clip[0].max() > 0.05 and not clip[1].any()  # each point's own ε₁ reached its policy clip
+
+
+def _check_sweep_csv(sweep_dir, grid) -> list[tuple[np.ndarray, np.ndarray]]:
+    """sweep.csv's columns from each point's eval.csv, as documented: final = mean of each seed's last 5
+    evaluations, mean = mean over all of them; over seeds their mean and std; with one seed every resample
+    of the bootstrap is that seed, so the CI is the point. Returns each point's (eval steps, eval returns)."""
+    rows = list(csv.DictReader(open(sweep_dir / "sweep.csv")))
+    assert [float(r["eps1"]) for r in rows] == grid["eps1"]
+    curves = []
+    for i, row in enumerate(rows):
+        summary = json.loads((sweep_dir / f"point_{i}" / "summary.json").read_text())
+        assert summary["point"] == {"eps1": grid["eps1"][i]} and len(summary["per_seed"]) == SEEDS
+        evals = list(csv.DictReader(open(sweep_dir / f"point_{i}" / "eval.csv")))
+        returns = np.array([float(r["return"]) for r in evals])
+        final, whole = returns[-5:].mean(), returns.mean()
+        assert int(row["seeds"]) == SEEDS and int(row["point"]) == i
+        for name, value in (("final", final), ("mean", whole)):
+            np.testing.assert_allclose([float(row[f"{name}_{c}"]) for c in ("mean", "ci_low", "ci_high")],
+                                       [value] * 3, rtol=1e-6, err_msg=name)
+            assert float(row[f"{name}_std"]) == 0.0
+        curves.append((np.array([int(r["env_steps"]) for r in evals]), returns))
+    return curves
 
 
 def test_sweep_cli_writes_one_directory_and_rejects_bad_grids(tmp_path, small_sweep, capsys):
     """``experiments.sweep`` in this process (its bad-input lines as the process prints them: one line, exit 2;
-    ``test_cli`` runs the CLI as a process). chunks=2 as the fixture: the same program, from the runner's cache."""
+    ``test_cli`` runs the CLI as a process). The fixture's config and chunks: the same program, from the
+    runner's cache."""
+    import dataclasses
+
     from experiments.sweep import main
+    from gedisc_jax.host.sweep_cli import write_sweep
 
     for argv, message in ((["num_envs=[8,16]"], "cannot be swept"), (["eps1=[0.2,-1]"], "eps1=-1.0 is out of range")):
         with pytest.raises(SystemExit) as e:
@@ -85,36 +118,33 @@ def test_sweep_cli_writes_one_directory_and_rejects_bad_grids(tmp_path, small_sw
         err = capsys.readouterr().err
         assert e.value.code == 2 and err.count("\n") == 1 and message in err, err
     assert not any(tmp_path.iterdir()), "nothing may be written for bad input"
-    main([*GEDISC_SMALL, f"seeds={SEEDS}", "eps1=[0.2,0.4]", "chunks=2", f"out={tmp_path}"])
+    overrides = [*(f"{k}={v}" for k, v in CARTPOLE_TINY.items()), "algo=gedisc", f"seeds={SEEDS}", "chunks=2"]
+    assert config_from_overrides(overrides)[0] == small_sweep[0]  # the fixture's config: its program
+    main([*overrides, f"eps1=[{','.join(map(str, GRID['eps1']))}]", f"out={tmp_path / 'cli'}"])
     out = capsys.readouterr()
     assert "memory estimate:" in out.out
-    (sweep_dir,) = tmp_path.iterdir()
+    (sweep_dir,) = (tmp_path / "cli").iterdir()
     for name in ("config.yaml", "sweep.csv", "sweep.md", "curves.png", "returns.png"):
         assert (sweep_dir / name).exists(), name
-    rows = list(csv.DictReader(open(sweep_dir / "sweep.csv")))
-    assert [float(r["eps1"]) for r in rows] == [0.2, 0.4]
     _, _, in_process = small_sweep  # the same program in this process: the CLI must write its numbers
-    for i in range(2):
-        summary = json.loads((sweep_dir / f"point_{i}" / "summary.json").read_text())
-        assert summary["point"] == {"eps1": GRID["eps1"][i]} and len(summary["per_seed"]) == SEEDS
-        evals = list(csv.DictReader(open(sweep_dir / f"point_{i}" / "eval.csv")))
-        steps = np.array([int(r["env_steps"]) for r in evals])
-        returns = np.array([float(r["return"]) for r in evals])
-        np.testing.assert_array_equal(steps, 2048 * np.arange(9))  # step 0, then every eval_every
+    written = _check_sweep_csv(sweep_dir, GRID)
+    for i, (steps, returns) in enumerate(written):
+        np.testing.assert_array_equal(steps, 1024 * np.arange(3))  # step 0, then every eval_every
         np.testing.assert_allclose(returns, in_process.eval_returns[i, 0], rtol=1e-6)
-        # sweep.csv's columns from eval.csv, as documented: final = mean of each seed's last 5 evaluations,
-        # mean = mean over all of them; over seeds their mean and std; with one seed every resample of the
-        # bootstrap is that seed, so the CI is the point
-        final, whole = returns[-5:].mean(), returns.mean()
-        row = rows[i]
-        assert int(row["seeds"]) == SEEDS and int(row["point"]) == i
-        for name, value in (("final", final), ("mean", whole)):
-            np.testing.assert_allclose([float(row[f"{name}_{c}"]) for c in ("mean", "ci_low", "ci_high")],
-                                       [value] * 3, rtol=1e-6, err_msg=name)
-            assert float(row[f"{name}_std"]) == 0.0
-    assert float(rows[0]["final_mean"]) != float(rows[1]["final_mean"])  # the points differ: a real check
+    assert written[0][1][-1] != written[1][1][-1]  # the points' curves differ: a real check (seen: 358 vs 76.5)
 
-
+    # Tiny CartPole has 3 evaluations, where "the last 5" are all of them: the CLI's writer on the same
+    # result with 7 evaluations whose last 5, last 4 and all have different means
+    curves = np.array([[[0.0, 1, 4, 9, 16, 25, 36]], [[50.0, 3, 8, 2, 9, 1, 7]]])
+    assert len({c[-5:].mean() for c in curves[:, 0]} | {c[-4:].mean() for c in curves[:, 0]}
+               | {c.mean() for c in curves[:, 0]}) == 6
+    longer = dataclasses.replace(in_process, eval_steps=1024 * np.arange(7), eval_returns=curves)
+    (tmp_path / "longer").mkdir()
+    write_sweep(tmp_path / "longer", longer, {"seed": 0}, {})
+    written = _check_sweep_csv(tmp_path / "longer", GRID)
+    for (steps, returns), curve in zip(written, curves[:, 0]):
+        np.testing.assert_array_equal(steps, 1024 * np.arange(7))
+        np.testing.assert_array_equal(returns, curve)
 
 
 def test_sweep_over_lr_scale_gamma_lam_equals_separate_runs_and_a_split_sweep():
