@@ -41,8 +41,7 @@ def _run_shared(overrides, seeds: int):
 @pytest.fixture(scope="session")
 def gedisc_small_run():
     """GeDISC on GEDISC_SMALL, 2 seeds (RunResult). Its program is the one test_training checks, test_cli's
-    experiments.run, test_compare's GeDISC program, test_sweep's comparison run and the quickstart
-    notebook run (the last from the persistent cache)."""
+    experiments.run, test_compare's GeDISC program and test_sweep's comparison run."""
     return _run_shared(GEDISC_SMALL + ["seeds=2"], seeds=2)
 
 
@@ -56,7 +55,10 @@ def ppo_small_run():
 def checkpoint_reference(tmp_path_factory):
     """The run directory of an uninterrupted experiments.run of CHECKPOINT_ARGS (tiny CartPole, a checkpoint
     after each of 8 chunks): the reference of test_checkpoint's and test_faults' resume tests, whose
-    program they reuse (in this process and, for their subprocesses, from the persistent cache)."""
+    program they reuse (in this process and, for their subprocesses, from the persistent cache). Its init
+    and chunk programs are also those of test_runner's grouping and cut-run tests, test_lr_horizon's cut
+    run and test_checkpoint's NaN test, and the quickstart notebook's kernel loads them from the
+    persistent cache."""
     from experiments.run import main
     from gedisc_jax.host import runner
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from helpers import CARTPOLE_TINY, CHECKPOINT_ARGS as ARGS, final_checkpoint
+from helpers import CHECKPOINT_ARGS as ARGS, final_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -63,12 +63,14 @@ def test_resume_refuses_finished_runs_and_other_overrides(tmp_path):
         assert res.returncode == 2 and message in res.stderr and res.stderr.count("\n") == 1, res.stderr
 
 
-def test_nan_stops_the_run_naming_iteration_and_seed():
-    from gedisc_jax import preset
+def test_nan_stops_the_run_naming_iteration_and_seed(checkpoint_reference):
     from gedisc_jax.host.runner import NonFiniteError, run
+    from helpers import config_from_overrides
 
-    # CartPole: after the overflow MJX's solver would run every remaining step at its iteration limit
-    cfg, hp = preset("gedisc", **CARTPOLE_TINY)
-    # a learning rate that overflows the params (hyperparameters are traced: no new program for it)
+    # CartPole: after the overflow MJX's solver would run every remaining step at its iteration limit.
+    # The checkpoint reference's program (2 seeds, 8 chunks), which the session holds: a learning rate that
+    # overflows the params needs no new program (hyperparameters are traced).
+    cfg, hp, opts = config_from_overrides(ARGS)
     with pytest.raises(NonFiniteError, match=r"NaN/Inf in params, loss or gradients at iteration \d+ of seed [01]"):
-        run(cfg, hp.replace(lr_init=1e38, lr_floor=1e38), seeds=2, chunks=2)
+        run(cfg, hp.replace(lr_init=1e38, lr_floor=1e38), seeds=opts["seeds"], seed=opts["seed"],
+            chunks=opts["chunks"])

@@ -11,7 +11,7 @@ import pytest
 from gedisc_jax import ConfigError, preset
 from gedisc_jax.config import Hyperparams
 from gedisc_jax.core.parts import learning_rate
-from helpers import CARTPOLE_TINY
+from helpers import CHECKPOINT_ARGS, config_from_overrides
 
 
 def numpy_lr(lr_init, lr_floor, iterations, horizon):
@@ -59,22 +59,32 @@ def test_cut_schedule_matches_numpy_loop_and_the_full_runs_first_iterations():
     assert (short[3:] == 1e-4).all()
 
 
-def test_a_cut_run_trains_exactly_like_the_start_of_the_full_run():
-    """A run of 2048 steps with lr_horizon_steps=4096 logs the lr, and reaches the evaluations, of the first
-    8 iterations of the 4096-step run (same seed). One block per chunk in both, so the two runs' programs
-    are the same and the second compiles from the cache."""
+def test_a_cut_run_trains_exactly_like_the_start_of_the_full_run(checkpoint_reference):
+    """A run of 16384 steps with lr_horizon_steps=32768 logs the lr, every other metric and the evaluations of
+    the first 64 iterations of the 32768-step run (same seeds). The full run is the checkpoint reference's
+    (CHECKPOINT_ARGS: GeDISC, lr annealed; its program from this process's cache); the cut run's 4 chunks are of
+    one block too, so its init and chunk programs are the same (from the persistent cache) and only its evaluate
+    program is new."""
     from gedisc_jax.host.runner import run
 
-    cfg_full, hp = preset("ppo", **{**CARTPOLE_TINY, "total_steps": 4096, "eval_every": 1024})
-    cfg_cut = dataclasses.replace(cfg_full, total_steps=2048, lr_horizon_steps=4096)
-    full = run(cfg_full, hp, seeds=1, chunks=4)
-    cut = run(cfg_cut, hp, seeds=1, chunks=2)
+    cfg_full, hp, opts = config_from_overrides(CHECKPOINT_ARGS)
+    assert (cfg_full.algo, cfg_full.lr_rule, cfg_full.lr_horizon_steps) == ("gedisc", "anneal", None)
+    assert (hp.lr_init, hp.lr_floor) == (3e-4, 1e-4)
+    cfg_cut = dataclasses.replace(cfg_full, total_steps=16384, lr_horizon_steps=32768)
+    full = run(cfg_full, hp, seeds=opts["seeds"], seed=opts["seed"], chunks=opts["chunks"])
+    cut = run(cfg_cut, hp, seeds=opts["seeds"], seed=opts["seed"], chunks=4)
     k = cfg_cut.num_iterations
-    assert (k, cfg_full.num_iterations, cfg_cut.lr_iterations) == (8, 16, 16)
-    np.testing.assert_allclose(cut.metrics["lr"][0], numpy_lr(3e-4, 1e-4, 8, 16), rtol=1e-6)
-    np.testing.assert_array_equal(cut.metrics["lr"][0], full.metrics["lr"][0, :k])
-    np.testing.assert_array_equal(cut.metrics["policy_loss"][0], full.metrics["policy_loss"][0, :k])
-    np.testing.assert_array_equal(cut.eval_returns[0], full.eval_returns[0, :3])
+    assert (k, cfg_full.num_iterations, cfg_cut.lr_iterations) == (64, 128, 128)
+    lr = numpy_lr(3e-4, 1e-4, 64, 128)
+    for seed in range(2):
+        np.testing.assert_allclose(cut.metrics["lr"][seed], lr, rtol=1e-6)
+    # (over its own 64 iterations the lr would fall 2x as fast and reach the floor by iteration 44)
+    assert full.metrics.keys() == cut.metrics.keys() and {"policy_loss", "value_loss", "n_act"} <= cut.metrics.keys()
+    for name in full.metrics:
+        np.testing.assert_array_equal(cut.metrics[name], full.metrics[name][:, :k], err_msg=name)
+    assert cut.eval_returns.shape == (2, 5)
+    np.testing.assert_array_equal(cut.eval_returns, full.eval_returns[:, :5])
+    assert len(np.unique(cut.eval_returns)) > 2  # the returns vary, so equal ones mean something
 
 
 @pytest.mark.parametrize("value,message", [

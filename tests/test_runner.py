@@ -9,7 +9,7 @@ import numpy as np
 from gedisc_jax import preset
 from gedisc_jax.host.runner import compiled_run, eval_group_chunks, run
 
-from helpers import CARTPOLE_TINY
+from helpers import CARTPOLE_TINY, CHECKPOINT_ARGS, config_from_overrides
 
 
 def test_eval_group_chunks():
@@ -20,11 +20,17 @@ def test_eval_group_chunks():
     assert eval_group_chunks(cfg, blocks=2, num_chunks=4, host_stepped=True) == 1  # host envs: one chunk per call
 
 
-def test_grouped_evaluations_equal_per_chunk_evaluations():
-    base = {**CARTPOLE_TINY, "total_steps": 8192}  # 8 evaluations, chunks=4: 2 per chunk, 4 chunks
+def test_grouped_evaluations_equal_per_chunk_evaluations(checkpoint_reference):
+    """CHECKPOINT_ARGS's config (8 evaluations in 8 chunks of one block: the session's init and chunk programs,
+    so only the evaluate programs are new) evaluated one chunk per call (eval_batch=1) and 3 chunks per call
+    (eval_batch=3: calls of 3, 3 and 2 chunks, the last padded to 3) must log the same evaluations, metrics and
+    callbacks; both equal the checkpoint reference's eval.csv (its calls: one chunk's points padded to the 8 of
+    its program, since a checkpoint after every chunk evaluates what waits)."""
+    cfg0, hp, opts = config_from_overrides(CHECKPOINT_ARGS)
+    seeds, seed, chunks = opts["seeds"], opts["seed"], opts["chunks"]
     results, calls = {}, {}
-    for eval_batch in (1, 6):  # one chunk per call, or 3 chunks per call (the last call padded: 1 of 3)
-        cfg, hp = preset("gedisc", **base, eval_batch=eval_batch)
+    for eval_batch in (1, 3):
+        cfg = dataclasses.replace(cfg0, eval_batch=eval_batch)
         seen = calls[eval_batch] = {"eval_steps": [], "metric_rows": 0, "trained": []}
 
         def on_chunk(done, steps, evals, metrics, seen=seen):
@@ -32,20 +38,22 @@ def test_grouped_evaluations_equal_per_chunk_evaluations():
             seen["metric_rows"] += next(iter(metrics.values())).shape[1] if metrics else 0
             seen["trained"].append(done)
 
-        results[eval_batch] = run(cfg, hp, seeds=2, chunks=4, on_chunk=on_chunk)
-        program, _ = compiled_run(cfg, 2, 0, 4)
-        assert (program.blocks, program.num_chunks, program.eval_group) == (2, 4, 1 if eval_batch == 1 else 3)
-    per_chunk, grouped = results[1], results[6]
+        results[eval_batch] = run(cfg, hp, seeds=seeds, seed=seed, chunks=chunks, on_chunk=on_chunk)
+        program, _ = compiled_run(cfg, seeds, seed, chunks)
+        assert (program.blocks, program.num_chunks, program.eval_group) == (1, 8, eval_batch)
+    per_chunk, grouped = results[1], results[3]
     np.testing.assert_array_equal(grouped.eval_steps, per_chunk.eval_steps)
     assert grouped.eval_returns.shape == (2, 9)
     np.testing.assert_allclose(grouped.eval_returns, per_chunk.eval_returns, rtol=1e-6)
     assert len(np.unique(per_chunk.eval_returns)) > 2  # the returns vary, so the comparison means something
+    ref = _read_csv(checkpoint_reference / "eval.csv")[1:]  # rows (seed, env_steps, return), step by step
+    np.testing.assert_array_equal(per_chunk.eval_returns.T.ravel(), np.float32([float(r[2]) for r in ref]))
     for k in per_chunk.metrics:
         np.testing.assert_array_equal(grouped.metrics[k], per_chunk.metrics[k], err_msg=k)
     for eval_batch, seen in calls.items():
         # every evaluation reaches the callback once, in step order; every iteration's metrics once
         assert seen["eval_steps"] == list(per_chunk.eval_steps), eval_batch
-        assert seen["metric_rows"] == per_chunk.cfg.num_iterations
+        assert seen["metric_rows"] == per_chunk.cfg.num_iterations == 128
         assert seen["trained"] == sorted(seen["trained"]) and seen["trained"][-1] == 8
     assert dataclasses.replace(grouped.cfg, eval_batch=1) == per_chunk.cfg
 
@@ -69,10 +77,12 @@ def test_chunks_do_not_change_the_run_and_each_eval_sees_exactly_its_steps(tmp_p
     """checkpoint_reference is CHECKPOINT_ARGS in 8 chunks (a program the session already holds). The same run
     in one chunk must write the same eval.csv and metrics.csv, value for value. And the evaluation logged at
     step s must be of the parameters after exactly s env steps: a run of total_steps = s (the lr annealed
-    over the reference's horizon) evaluated only at its end must log the reference's step-s returns and its
-    first s / N iterations' metrics. An eval point taken a block early or late, or a chunk boundary that
-    skipped or repeated an iteration, breaks one of the two."""
-    from helpers import CHECKPOINT_ARGS
+    over the reference's horizon) must log the reference's step-0 and step-s returns and its first s / N
+    iterations' metrics, and its final state (trained exactly s steps), evaluated directly, must return the
+    reference's step-s returns. s = eval_every = 4096, one block in one chunk: the reference's init and chunk
+    programs (only the one-call evaluate program is new). An eval point taken a block early or late, or a
+    chunk boundary that skipped or repeated an iteration, breaks one of these."""
+    import jax
 
     ref_eval = _read_csv(checkpoint_reference / "eval.csv")
     ref_metrics = _read_csv(checkpoint_reference / "metrics.csv")
@@ -83,13 +93,28 @@ def test_chunks_do_not_change_the_run_and_each_eval_sees_exactly_its_steps(tmp_p
     assert header == ["seed", "env_steps", "return"] and len(rows) == 2 * 9  # 2 seeds × (step 0 + 8 evals)
     assert len({r[2] for r in rows}) > 3  # the returns vary: equal files mean something
 
-    s = 16384  # 4 of the reference's 8 eval periods (64 iterations of N = 256)
-    cut = _train_dir(CHECKPOINT_ARGS + ["chunks=1", "checkpoint_every=0", f"total_steps={s}", f"eval_every={s}",
-                                        "lr_horizon_steps=32768"], tmp_path / "cut")
+    s = 4096  # the reference's first eval period (16 iterations of N = 256)
+    cut_args = ["chunks=1", "checkpoint_every=0", f"total_steps={s}", "lr_horizon_steps=32768"]
+    cut = _train_dir(CHECKPOINT_ARGS + cut_args, tmp_path / "cut")
     cut_eval = _read_csv(cut / "eval.csv")[1:]
     assert [r[1] for r in cut_eval] == ["0", "0", str(s), str(s)]
     assert cut_eval == [r for r in rows if int(r[1]) in (0, s)]
     cut_metrics = _read_csv(cut / "metrics.csv")
     assert cut_metrics[0] == ref_metrics[0]
     assert cut_metrics[1:] == [r for r in ref_metrics[1:] if int(r[1]) <= s // 256]
-    assert len(cut_metrics) == 1 + 2 * 64
+    assert len(cut_metrics) == 1 + 2 * 16
+
+    # the cut run's final state, evaluated on its own (an eval point a block early would be the step-0 state)
+    cfg, hp, opts = config_from_overrides(CHECKPOINT_ARGS + cut_args)
+    result = run(cfg, hp, seeds=2, seed=opts["seed"], chunks=1)  # the CLI run's program, from this process's cache
+    program, _ = compiled_run(cfg, 2, opts["seed"], 1)
+    assert (program.blocks, program.num_chunks, program.eval_group) == (1, 1, 1)
+    np.testing.assert_array_equal(result.eval_returns, np.float32([[float(r[2]) for r in cut_eval[i::2]]
+                                                                   for i in range(2)]))
+    point = jax.vmap(program.trainer.eval_point)(result.final_state)
+    stack = jax.device_put(jax.tree_util.tree_map(lambda x: x[:, None], point), program.sharding)
+    direct = np.asarray(program.evaluate([stack]))[:2, 0]
+    at_s = np.float32([float(r[2]) for r in rows if int(r[1]) == s])
+    np.testing.assert_array_equal(direct, at_s)
+    at_0 = np.float32([float(r[2]) for r in rows if int(r[1]) == 0])
+    assert (at_s != at_0).any()  # training moved the returns, so a step-0 point would not pass
