@@ -93,6 +93,7 @@ SESSION_FIXTURES = ("gedisc_small_run", "ppo_small_run", "checkpoint_reference")
 
 def pytest_configure(config):
     config.addinivalue_line("markers", "xdist_group(name): the pytest-xdist worker group (set in conftest)")
+    config.pluginmanager.register(_XdistGroupNodeIds(), "xdist_group_node_ids")
 
 
 def pytest_collection_modifyitems(config, items):
@@ -118,3 +119,22 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         members = groups[find(item.path.name)]
         item.add_marker(pytest.mark.xdist_group("+".join(sorted(members))))
+
+
+class _XdistGroupNodeIds:
+    """pytest-xdist 3.8 tells the controller an item's group by appending ``@group`` to ``item._nodeid``,
+    which pytest 9.2's structured node ids no longer read (pytest-xdist#1386: ``--dist loadgroup`` then
+    spreads the tests of a group over the workers, and each worker builds the session fixtures it meets).
+    On a loadgroup worker, after xdist's own hook, an item whose id lacks the suffix gets it."""
+
+    @pytest.hookimpl(trylast=True)
+    def pytest_collection_modifyitems(self, config, items):
+        if not getattr(config.option, "loadgroup", False):  # set on the workers of --dist loadgroup
+            return
+        for item in items:  # the group name as xdist writes it
+            names = sorted({str(m.args[0] if m.args else m.kwargs.get("name", "default"))
+                            for m in item.iter_markers("xdist_group")})
+            if names and not item.nodeid.endswith("@" + "_".join(names)):
+                from _pytest.nodeid import NodeId  # pytest >= 9.2 (before it, xdist's suffix took effect)
+
+                item._id = NodeId.parse(f"{item.nodeid}@{'_'.join(names)}")
