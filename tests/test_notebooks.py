@@ -1,5 +1,6 @@
 """The notebooks run end to end on the CPU at a small budget (their parameters cell is replaced by the
-test's, with a config another test compiles too, so that the programs come from the persistent cache)."""
+test's). Each uses a config another test compiles too, so that its kernel loads the compiled programs from the
+persistent cache: the quickstart's is CHECKPOINT_ARGS (checkpoint_reference), the sweep's test_sweep's small_sweep."""
 import os
 from pathlib import Path
 
@@ -10,13 +11,15 @@ from nbclient import NotebookClient
 from helpers import CARTPOLE_TINY
 
 ROOT = Path(__file__).resolve().parents[1]
-SMALL = 'SMALL = dict(num_envs=16, batch_size=512, eval_every=2048)\n'
 # CARTPOLE_TINY but its env and total_steps, which the sweep notebook passes on their own
 TINY = {k: v for k, v in CARTPOLE_TINY.items() if k not in ("env", "total_steps")}
+# CHECKPOINT_ARGS as the notebook passes it (preset(algo, env=ENV, total_steps=TOTAL_STEPS, **SMALL), then
+# run(cfg, hp, seeds=SEEDS, chunks=CHUNKS)); checkpoint_every and progress are the CLI's, not the program's
+CHECKPOINT_SMALL = dict(num_envs=8, batch_size=256, num_batches=4, epochs=2, minibatches=4, eval_every=4096,
+                        eval_episodes=2)
+QUICKSTART = dict(ENV="cartpole", SEEDS=2, TOTAL_STEPS=32768, SMALL=CHECKPOINT_SMALL, CHUNKS=8, ALGOS=("gedisc",))
 PARAMETERS = {
-    # GEDISC_SMALL with 2 seeds: the session's gedisc_small_run program
-    "quickstart.ipynb": 'ENV = "inverted_pendulum"\nSEEDS = 2\nTOTAL_STEPS = 16384\n' + SMALL
-                        + 'CHUNKS = 2\nALGOS = ("gedisc",)\n',
+    "quickstart.ipynb": "".join(f"{k} = {v!r}\n" for k, v in QUICKSTART.items()),
     # both sweeps are 2 points × 1 seed of tiny CartPole in 2 chunks: test_sweep's small_sweep program
     "sweep_eps.ipynb": f'ENV = "cartpole"\nSEEDS = 1\nTOTAL_STEPS = {CARTPOLE_TINY["total_steps"]}\n'
                        f'SMALL = {TINY!r}\n'
@@ -24,10 +27,19 @@ PARAMETERS = {
 }
 
 
+def test_quickstart_parameters_are_the_checkpoint_reference_program():
+    """The quickstart notebook's config, seeds and chunks are CHECKPOINT_ARGS's (its program is the fixture's)."""
+    from gedisc_jax import preset
+    from helpers import CHECKPOINT_ARGS, config_from_overrides
+
+    cfg, hp, opts = config_from_overrides(CHECKPOINT_ARGS)
+    (algo,) = QUICKSTART["ALGOS"]
+    assert preset(algo, env=QUICKSTART["ENV"], total_steps=QUICKSTART["TOTAL_STEPS"], **CHECKPOINT_SMALL) == (cfg, hp)
+    assert (QUICKSTART["SEEDS"], 0, QUICKSTART["CHUNKS"]) == (opts["seeds"], opts["seed"], opts["chunks"])
+
+
 @pytest.mark.parametrize("name", sorted(PARAMETERS))
-def test_notebook_runs_end_to_end(name, tmp_path, request):
-    if name == "quickstart.ipynb":  # its program into the persistent cache first, for the notebook's kernel
-        request.getfixturevalue("gedisc_small_run")
+def test_notebook_runs_end_to_end(name, tmp_path, checkpoint_reference):
     nb = nbformat.read(ROOT / "notebooks" / name, as_version=4)
     params = [c for c in nb.cells if "parameters" in c.get("metadata", {}).get("tags", [])]
     assert len(params) == 1, "each notebook has one cell tagged 'parameters'"
