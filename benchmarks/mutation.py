@@ -15,6 +15,7 @@ Markdown table row per mutant (docs/TESTING.md keeps the last full table).
 from __future__ import annotations
 
 import argparse
+import re
 import shutil
 import subprocess
 import sys
@@ -246,7 +247,9 @@ def run_one(name, file, old, new, tests) -> tuple[str, float, str]:
             elapsed = time.time() - start
             if res.returncode == 0:
                 return "survived", elapsed, ""
-            failed = [ln.split(" ")[1] for ln in res.stdout.splitlines() if ln.startswith(("FAILED", "ERROR"))]
+            # the test id without the xdist group suffix ("...::test[case]@group" in pytest 9.2 with xdist 3.8)
+            failed = [re.sub(r"@[^\s\]]*\]?$", "", ln.split(" ")[1]) for ln in res.stdout.splitlines()
+                      if ln.startswith(("FAILED", "ERROR"))]
             return "killed", elapsed, failed[0] if failed else f"rc {res.returncode}"
         except subprocess.TimeoutExpired:
             return "killed (timeout)", time.time() - start, f"> {TIMEOUT_S} s"
