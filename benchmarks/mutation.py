@@ -207,6 +207,11 @@ MUTANTS = [
      "return self.eval_returns[..., -4:].mean(-1)",
      "sweep's final return over the last 4 evaluations instead of the documented 5",
      ["tests/test_sweep.py::test_sweep_cli_writes_one_directory_and_rejects_bad_grids"]),
+    ("grouped_eval_steps_without_blocks", "host/runner.py",
+     "in_flight.append((c, read_evals, (waiting[0][0] * blocks, ",
+     "in_flight.append((c, read_evals, (waiting[0][0], ",
+     "a grouped evaluation call's first block = its first chunk's index, not index × blocks per chunk",
+     ["tests/test_runner.py::test_grouped_evaluations_equal_per_chunk_evaluations"]),
 ]
 
 

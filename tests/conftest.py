@@ -125,7 +125,8 @@ class _XdistGroupNodeIds:
     """pytest-xdist 3.8 tells the controller an item's group by appending ``@group`` to ``item._nodeid``,
     which pytest 9.2's structured node ids no longer read (pytest-xdist#1386: ``--dist loadgroup`` then
     spreads the tests of a group over the workers, and each worker builds the session fixtures it meets).
-    On a loadgroup worker, after xdist's own hook, an item whose id lacks the suffix gets it."""
+    Also, xdist's hook runs before conftest's grouping hook above (pluggy calls later-registered hooks first), so
+    it never sees these markers. On a loadgroup worker, after both, an item whose id lacks the suffix gets it."""
 
     @pytest.hookimpl(trylast=True)
     def pytest_collection_modifyitems(self, config, items):
@@ -135,6 +136,6 @@ class _XdistGroupNodeIds:
             names = sorted({str(m.args[0] if m.args else m.kwargs.get("name", "default"))
                             for m in item.iter_markers("xdist_group")})
             if names and not item.nodeid.endswith("@" + "_".join(names)):
-                from _pytest.nodeid import NodeId  # pytest >= 9.2 (before it, xdist's suffix took effect)
+                from _pytest.nodeid import NodeId  # pytest >= 9.2 (the pinned 9.2.0)
 
                 item._id = NodeId.parse(f"{item.nodeid}@{'_'.join(names)}")

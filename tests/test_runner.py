@@ -25,23 +25,32 @@ def test_grouped_evaluations_equal_per_chunk_evaluations(checkpoint_reference):
     so only the evaluate programs are new) evaluated one chunk per call (eval_batch=1) and 3 chunks per call
     (eval_batch=3: calls of 3, 3 and 2 chunks, the last padded to 3) must log the same evaluations, metrics and
     callbacks; both equal the checkpoint reference's eval.csv (its calls: one chunk's points padded to the 8 of
-    its program, since a checkpoint after every chunk evaluates what waits)."""
+    its program, since a checkpoint after every chunk evaluates what waits). The same run in 4 chunks of 2 blocks
+    (its own small programs) with eval_batch 1 and 6 (calls of 3 chunks = 6 points, then 1 chunk padded to 3)
+    must log them too: with several blocks per chunk a call's points are stacked chunk by chunk and its
+    callback steps are chunk index × blocks, which one block per chunk cannot tell apart."""
     cfg0, hp, opts = config_from_overrides(CHECKPOINT_ARGS)
     seeds, seed, chunks = opts["seeds"], opts["seed"], opts["chunks"]
     results, calls = {}, {}
-    for eval_batch in (1, 3):
+    layouts = {(chunks, 1): (1, 8, 1), (chunks, 3): (1, 8, 3), (4, 1): (2, 4, 1), (4, 6): (2, 4, 3)}
+    for (n_chunks, eval_batch), layout in layouts.items():
         cfg = dataclasses.replace(cfg0, eval_batch=eval_batch)
-        seen = calls[eval_batch] = {"eval_steps": [], "metric_rows": 0, "trained": []}
+        seen = calls[n_chunks, eval_batch] = {"eval_steps": [], "metric_rows": 0, "trained": []}
 
         def on_chunk(done, steps, evals, metrics, seen=seen):
             seen["eval_steps"] += [int(s) for s in steps]
             seen["metric_rows"] += next(iter(metrics.values())).shape[1] if metrics else 0
             seen["trained"].append(done)
 
-        results[eval_batch] = run(cfg, hp, seeds=seeds, seed=seed, chunks=chunks, on_chunk=on_chunk)
-        program, _ = compiled_run(cfg, seeds, seed, chunks)
-        assert (program.blocks, program.num_chunks, program.eval_group) == (1, 8, eval_batch)
-    per_chunk, grouped = results[1], results[3]
+        results[n_chunks, eval_batch] = run(cfg, hp, seeds=seeds, seed=seed, chunks=n_chunks, on_chunk=on_chunk)
+        program, _ = compiled_run(cfg, seeds, seed, n_chunks)
+        assert (program.blocks, program.num_chunks, program.eval_group) == layout
+    per_chunk, grouped = results[chunks, 1], results[chunks, 3]
+    for key in ((4, 1), (4, 6)):  # two blocks per chunk: the same evaluations and metrics
+        np.testing.assert_array_equal(results[key].eval_steps, per_chunk.eval_steps)
+        np.testing.assert_allclose(results[key].eval_returns, per_chunk.eval_returns, rtol=1e-6, err_msg=str(key))
+        for k in per_chunk.metrics:
+            np.testing.assert_allclose(results[key].metrics[k], per_chunk.metrics[k], rtol=1e-6, err_msg=f"{key} {k}")
     np.testing.assert_array_equal(grouped.eval_steps, per_chunk.eval_steps)
     assert grouped.eval_returns.shape == (2, 9)
     np.testing.assert_allclose(grouped.eval_returns, per_chunk.eval_returns, rtol=1e-6)
@@ -50,10 +59,11 @@ def test_grouped_evaluations_equal_per_chunk_evaluations(checkpoint_reference):
     np.testing.assert_array_equal(per_chunk.eval_returns.T.ravel(), np.float32([float(r[2]) for r in ref]))
     for k in per_chunk.metrics:
         np.testing.assert_array_equal(grouped.metrics[k], per_chunk.metrics[k], err_msg=k)
-    for eval_batch, seen in calls.items():
+    for (n_chunks, eval_batch), seen in calls.items():
         # every evaluation reaches the callback once, in step order; every iteration's metrics once
-        assert seen["eval_steps"] == list(per_chunk.eval_steps), eval_batch
+        assert seen["eval_steps"] == list(per_chunk.eval_steps), (n_chunks, eval_batch)
         assert seen["metric_rows"] == per_chunk.cfg.num_iterations == 128
+        # done_evals: evaluation periods trained (blocks), whatever the chunking
         assert seen["trained"] == sorted(seen["trained"]) and seen["trained"][-1] == 8
     assert dataclasses.replace(grouped.cfg, eval_batch=1) == per_chunk.cfg
 
