@@ -15,8 +15,9 @@ from flax import struct
 
 from gedisc_jax.core import parts
 from gedisc_jax.core.batch_filter import BATCH_FILTERS
-from gedisc_jax.core.networks import ACTIVATIONS as _ACTIVATIONS
+from gedisc_jax.core.networks import ACTIVATIONS as _ACTIVATIONS, TRUNKS, choose_network
 from gedisc_jax.core.objectives import ADV_NORMS as _ADV_NORMS, OBJECTIVES as _OBJECTIVES
+from gedisc_jax.envs.atari import ATARI_PREFIX, OBS_SHAPE as ATARI_OBS_SHAPE
 from gedisc_jax.envs.gymnax import GYMNAX_ENVS
 from gedisc_jax.envs.host import HOST_VECTOR_MODES
 from gedisc_jax.envs.registry import ENV_NAMES
@@ -281,18 +282,19 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
 
 
 def _check_mlp_keys_unused_by_conv_trunk(cfg: TrainConfig) -> None:
-    """A conv trunk (``network=nature_cnn | minatar_cnn``, or ``auto`` on an Atari game, whose 84×84 frames
-    choose nature_cnn: networks.choose_network) is fixed (docs/ALGORITHMS.md §9): the MLP keys would be ignored."""
-    trunk = cfg.network if cfg.network in ("nature_cnn", "minatar_cnn") else (
-        "nature_cnn" if cfg.network == "auto" and cfg.env.startswith("atari/") else None)
-    if trunk is None:
+    """A conv trunk (the one ``networks.choose_network`` picks: ``network=nature_cnn | minatar_cnn``, or ``auto``
+    on an Atari game's frames) is fixed (docs/ALGORITHMS.md §9): the MLP keys would be ignored."""
+    obs_shape = ATARI_OBS_SHAPE if cfg.env.startswith(ATARI_PREFIX) else ()  # () stands for any vector/grid env
+    trunk = choose_network(obs_shape, cfg.network)
+    if trunk not in TRUNKS:
         return
     defaults = {f.name: f.default for f in dataclasses.fields(TrainConfig)}
     unused = [f"{k}={list(v) if isinstance(v, tuple) else v!r}" for k in ("hidden", "critic_hidden", "activation")
               if (v := getattr(cfg, k)) != defaults[k]]
     if unused:
-        raise ConfigError(f"{', '.join(unused)} {'is' if len(unused) == 1 else 'are'} not used by network={trunk} (a fixed ReLU conv trunk with policy and "
-                          f"value heads); leave hidden, critic_hidden and activation at their defaults or choose network=mlp")
+        raise ConfigError(f"{', '.join(unused)} {'is' if len(unused) == 1 else 'are'} not used by network={trunk} "
+                          f"(a fixed ReLU conv trunk with policy and value heads); leave hidden, critic_hidden and "
+                          f"activation at their defaults or choose network=mlp")
 
 
 def split_config(flat: Mapping[str, Any]) -> tuple[TrainConfig, Hyperparams]:
