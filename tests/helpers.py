@@ -27,7 +27,8 @@ GEPPO_SMALL = SMALL + ["algo=geppo", "total_steps=16384"]
 CARTPOLE_TINY = dict(env="cartpole", num_envs=8, batch_size=256, num_batches=4, epochs=2, minibatches=4,
                      total_steps=2048, eval_every=1024, eval_episodes=2)
 # CARTPOLE_TINY: 8 chunks of 16 iterations, a checkpoint after each chunk (the resume tests' reference run)
-CHECKPOINT_ARGS = [f"{k}={v}" for k, v in {**CARTPOLE_TINY, "total_steps": 32768, "eval_every": 4096}.items()] + [
+CHECKPOINT_CONFIG = {**CARTPOLE_TINY, "total_steps": 32768, "eval_every": 4096}
+CHECKPOINT_ARGS = [f"{k}={v}" for k, v in CHECKPOINT_CONFIG.items()] + [
     "algo=gedisc", "chunks=8", "seeds=2", "checkpoint_every=16", "progress=false"]
 
 

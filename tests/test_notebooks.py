@@ -8,21 +8,25 @@ import nbformat
 import pytest
 from nbclient import NotebookClient
 
-from helpers import CARTPOLE_TINY
+from helpers import CARTPOLE_TINY, CHECKPOINT_CONFIG
 
 ROOT = Path(__file__).resolve().parents[1]
-# CARTPOLE_TINY but its env and total_steps, which the sweep notebook passes on their own
-TINY = {k: v for k, v in CARTPOLE_TINY.items() if k not in ("env", "total_steps")}
+
+
+def _notebook_keys(config: dict) -> dict:
+    """A config but its env and total_steps, which the notebooks pass on their own (``SMALL``)."""
+    return {k: v for k, v in config.items() if k not in ("env", "total_steps")}
+
+
 # CHECKPOINT_ARGS as the notebook passes it (preset(algo, env=ENV, total_steps=TOTAL_STEPS, **SMALL), then
 # run(cfg, hp, seeds=SEEDS, chunks=CHUNKS)); checkpoint_every and progress are the CLI's, not the program's
-CHECKPOINT_SMALL = dict(num_envs=8, batch_size=256, num_batches=4, epochs=2, minibatches=4, eval_every=4096,
-                        eval_episodes=2)
-QUICKSTART = dict(ENV="cartpole", SEEDS=2, TOTAL_STEPS=32768, SMALL=CHECKPOINT_SMALL, CHUNKS=8, ALGOS=("gedisc",))
+QUICKSTART = dict(ENV=CHECKPOINT_CONFIG["env"], SEEDS=2, TOTAL_STEPS=CHECKPOINT_CONFIG["total_steps"],
+                  SMALL=_notebook_keys(CHECKPOINT_CONFIG), CHUNKS=8, ALGOS=("gedisc",))
 PARAMETERS = {
     "quickstart.ipynb": "".join(f"{k} = {v!r}\n" for k, v in QUICKSTART.items()),
     # both sweeps are 2 points × 1 seed of tiny CartPole in 2 chunks: test_sweep's small_sweep program
-    "sweep_eps.ipynb": f'ENV = "cartpole"\nSEEDS = 1\nTOTAL_STEPS = {CARTPOLE_TINY["total_steps"]}\n'
-                       f'SMALL = {TINY!r}\n'
+    "sweep_eps.ipynb": f'ENV = {CARTPOLE_TINY["env"]!r}\nSEEDS = 1\nTOTAL_STEPS = {CARTPOLE_TINY["total_steps"]}\n'
+                       f'SMALL = {_notebook_keys(CARTPOLE_TINY)!r}\n'
                        "EPS1 = [0.2, 0.4]\nEPS2 = [0.8]\nEPS_B = [0.0, 0.45]\nCHUNKS = 2\n",
 }
 
@@ -34,7 +38,7 @@ def test_quickstart_parameters_are_the_checkpoint_reference_program():
 
     cfg, hp, opts = config_from_overrides(CHECKPOINT_ARGS)
     (algo,) = QUICKSTART["ALGOS"]
-    assert preset(algo, env=QUICKSTART["ENV"], total_steps=QUICKSTART["TOTAL_STEPS"], **CHECKPOINT_SMALL) == (cfg, hp)
+    assert preset(algo, env=QUICKSTART["ENV"], total_steps=QUICKSTART["TOTAL_STEPS"], **QUICKSTART["SMALL"]) == (cfg, hp)
     assert (QUICKSTART["SEEDS"], 0, QUICKSTART["CHUNKS"]) == (opts["seeds"], opts["seed"], opts["chunks"])
 
 
