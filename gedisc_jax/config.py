@@ -38,6 +38,7 @@ SAMPLE_WEIGHTS = ("uniform", "age")
 NETWORKS = ("auto", "mlp", "nature_cnn", "minatar_cnn")  # see networks.choose_network
 ACTIVATIONS = tuple(_ACTIVATIONS)
 HOST_VECTORS = HOST_VECTOR_MODES
+ATARI_ENGINES = ("host", "ffi")  # envs.registry.make_env: atari.AtariEnv, atari_ffi.AtariFfiEnv
 
 
 class ConfigError(ValueError):
@@ -100,6 +101,7 @@ class TrainConfig:
     episode_length: int | None = None  # None: the env's own limit (MuJoCo 1000, CartPole 500, ...)
     stagger_starts: bool = True  # env i's first episode starts at step ⌊i·L/E⌋ (its shortened return is not logged)
     host_vector: str = "auto"  # host envs (gym/<id>): 'async' worker processes on every core, 'sync' one core, auto
+    atari_engine: str = "host"  # atari/<Game>: 'host' (jax.pure_callback, same-step reset) or 'ffi' (ale-py's XLA FFI)
     truncation: str = "bootstrap"  # 'bootstrap': V(true final obs) at a time limit; 'terminal': the authors' code
     alpha_rule: str = "code"  # 'code': ×2/÷2 at 1.5·J_targ, clip [2^-10, 64]; 'paper': eq. (7)
     center: str = "behaviour"  # inner-clip centre ρ_k = π_k/μ ('behaviour') or 1 ('one', PPO)
@@ -242,6 +244,7 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
                               f"optimizer='split' (separate actor/critic Adam) is not defined; use optimizer=joint")
     check_number("policy_head_gain", cfg.policy_head_gain, 0.0, math.inf, low_open=True, high_open=True)
     _choice("host_vector", cfg.host_vector, HOST_VECTORS)
+    _choice("atari_engine", cfg.atari_engine, ATARI_ENGINES)
     for flag in ("obs_norm", "reward_scale", "stagger_starts"):
         if not isinstance(getattr(cfg, flag), bool):
             raise ConfigError(f"{flag}={getattr(cfg, flag)!r} must be true or false")

@@ -34,6 +34,7 @@ eval_policy: mode       # mode (deterministic: mean / most likely action) | samp
 episode_length: null   # null: the env's own limit (MuJoCo 1000, CartPole 500)
 stagger_starts: true    # env i starts its first episode at step floor(i·L/E) (cut short, left out of the training-episode stats), so the E envs do not hit the time limit together; false: all start at 0
 host_vector: auto       # host envs (gym/<id>): async (one slice per CPU core: slice 0 in this process, the rest in worker processes) | sync (one SyncVectorEnv in this process) | auto (async if > 1 core)
+atari_engine: host     # atari/<Game>: host (ale-py stepped by a jax.pure_callback, same-step reset) | ffi (ale-py's XLA FFI custom calls, next-step reset modelled as masked transitions; docs/ALGORITHMS.md §1)
 truncation: bootstrap   # bootstrap | terminal (the authors' code treats time limits as terminal)
 alpha_rule: code        # code (×2/÷2, clip [2^-10, 64]) | paper (eq. 7)
 hidden: [64, 64]        # the actor's layer widths (and the critic's unless critic_hidden is set)

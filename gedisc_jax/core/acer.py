@@ -347,7 +347,7 @@ class AcerTrainer(Trainer):
     def __init__(self, cfg: TrainConfig, env=None, run_axis: str | None = None):
         self.cfg = cfg
         self.run_axis = run_axis  # unused: ACER has no per-run choice that must agree across the vmap
-        self.env = env or make_env(cfg.env, cfg.episode_length, cfg.host_vector)
+        self.env = env or make_env(cfg.env, cfg.episode_length, cfg.host_vector, cfg.atari_engine)
         if not self.env.discrete:
             raise ValueError(f"algo=acer needs a discrete env, not env={cfg.env!r}")
         trunk = choose_network(self.env.obs_shape, cfg.network)
@@ -373,6 +373,10 @@ class AcerTrainer(Trainer):
         if cfg.replay_frames_once and not cfg.env.startswith("atari/"):
             raise ConfigError(f"replay_frames_once=true needs stacked frames (env=atari/<Game>), not env={cfg.env!r}; "
                               f"use replay_frames_once=false")
+        if cfg.atari_engine == "ffi" and cfg.env.startswith("atari/"):
+            # ACER's replay of 20-step segments and its Retrace have no masked rows yet
+            raise ConfigError("atari_engine=ffi (next-step resets as masked transitions) is not supported by "
+                              "algo=acer; use atari_engine=host")
         if not isinstance(cfg.trust_region, bool):
             raise ConfigError(f"trust_region={cfg.trust_region!r} must be true or false")
         check_number("rmsprop_decay", cfg.rmsprop_decay, 0.0, 1.0, high_open=True)

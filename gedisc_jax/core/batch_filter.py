@@ -11,10 +11,16 @@ import jax
 import jax.numpy as jnp
 
 
-def mean_rho_prime(log_rho: jax.Array) -> jax.Array:
-    """Per-slot mean of ρ' = |ρ − 1| + 1 over all other axes of ``log_rho`` ([M, ...])."""
+def mean_rho_prime(log_rho: jax.Array, row_valid: jax.Array | None = None) -> jax.Array:
+    """Per-slot mean of ρ' = |ρ − 1| + 1 over all other axes of ``log_rho`` ([M, ...]); with ``row_valid``
+    ([M, T, E] bool, the rows that are transitions) over those rows only (and all their action dimensions)."""
     rho_prime = jnp.abs(jnp.exp(log_rho) - 1.0) + 1.0
-    return rho_prime.reshape(rho_prime.shape[0], -1).mean(axis=1)
+    if row_valid is None:
+        return rho_prime.reshape(rho_prime.shape[0], -1).mean(axis=1)
+    w = jnp.broadcast_to(row_valid.reshape(row_valid.shape + (1,) * (rho_prime.ndim - row_valid.ndim)),
+                         rho_prime.shape).astype(rho_prime.dtype)
+    flat = lambda x: x.reshape(x.shape[0], -1)
+    return jnp.sum(flat(w * rho_prime), axis=1) / jnp.maximum(jnp.sum(flat(w), axis=1), 1.0)
 
 
 def _keep_newest(included: jax.Array) -> jax.Array:
@@ -25,25 +31,25 @@ def _passes(m, eps_b, inclusive: bool):
     return m <= 1.0 + eps_b if inclusive else m < 1.0 + eps_b
 
 
-def joint_batch_filter(log_rho: jax.Array, slot_valid: jax.Array, eps_b, inclusive: bool = True):
+def joint_batch_filter(log_rho: jax.Array, slot_valid: jax.Array, eps_b, inclusive: bool = True, row_valid=None):
     """GeDISC: keep slot b if mean_t(|ρ_t − 1| + 1) ≤ 1 + ε_b (``inclusive``, the code's ``<=``;
     ``inclusive=False`` is the paper's ``<``).
 
     ``log_rho``: [M, ...] joint log-ratios. Returns (included [M] bool, mean ρ' [M])."""
-    m = mean_rho_prime(log_rho)
+    m = mean_rho_prime(log_rho, row_valid)
     return _keep_newest(slot_valid & _passes(m, eps_b, inclusive)), m
 
 
-def per_dim_batch_filter(log_rho_per_dim: jax.Array, slot_valid: jax.Array, eps_b, inclusive: bool = True):
+def per_dim_batch_filter(log_rho_per_dim: jax.Array, slot_valid: jax.Array, eps_b, inclusive: bool = True, row_valid=None):
     """DISC: keep slot b if the mean over samples *and action dimensions* of |ρ_{t,d} − 1| + 1 is
     ≤ 1 + ε_b, with per-dimension ratios ρ_{t,d} = π_k,d/μ_d. ``log_rho_per_dim``: [M, ..., D]."""
-    m = mean_rho_prime(log_rho_per_dim)
+    m = mean_rho_prime(log_rho_per_dim, row_valid)
     return _keep_newest(slot_valid & _passes(m, eps_b, inclusive)), m
 
 
-def no_batch_filter(log_rho: jax.Array, slot_valid: jax.Array, eps_b, inclusive: bool = True):
+def no_batch_filter(log_rho: jax.Array, slot_valid: jax.Array, eps_b, inclusive: bool = True, row_valid=None):
     """PPO / GePPO: every stored batch is used."""
-    return _keep_newest(slot_valid), mean_rho_prime(log_rho)
+    return _keep_newest(slot_valid), mean_rho_prime(log_rho, row_valid)
 
 
 class BatchFilter(NamedTuple):

@@ -24,13 +24,20 @@ class RunningMeanStd(struct.PyTreeNode):
         return cls(jnp.zeros(shape, jnp.float32), jnp.ones(shape, jnp.float32), jnp.asarray(1e-4, jnp.float32),
                    enabled)
 
-    def update(self, batch: jax.Array) -> "RunningMeanStd":
-        """Merge a batch (leading axis = samples) with the parallel-variance formula."""
+    def update(self, batch: jax.Array, valid: jax.Array | None = None) -> "RunningMeanStd":
+        """Merge a batch (leading axis = samples) with the parallel-variance formula. ``valid`` [B] bool: only
+        those samples (none valid: unchanged); None: all."""
         if not self.enabled:
             return self
-        batch_mean = jnp.mean(batch, axis=0)
-        batch_var = jnp.var(batch, axis=0)
-        batch_count = jnp.asarray(batch.shape[0], jnp.float32)
+        if valid is None:
+            batch_mean = jnp.mean(batch, axis=0)
+            batch_var = jnp.var(batch, axis=0)
+            batch_count = jnp.asarray(batch.shape[0], jnp.float32)
+        else:
+            w = valid.reshape(valid.shape + (1,) * (batch.ndim - 1)).astype(jnp.float32)
+            batch_count = jnp.sum(valid).astype(jnp.float32)
+            batch_mean = jnp.sum(w * batch, axis=0) / jnp.maximum(batch_count, 1.0)
+            batch_var = jnp.sum(w * (batch - batch_mean) ** 2, axis=0) / jnp.maximum(batch_count, 1.0)
         delta = batch_mean - self.mean
         total = self.count + batch_count
         mean = self.mean + delta * batch_count / total
@@ -64,11 +71,15 @@ class Normalizer(struct.PyTreeNode):
         return cls(RunningMeanStd.create(shape, obs_norm), RunningMeanStd.create((), reward_scale),
                    jnp.zeros((num_envs,), jnp.float32))
 
-    def observe(self, next_obs: jax.Array, reward: jax.Array, done: jax.Array, gamma) -> "Normalizer":
-        """One env step: update obs stats with the obs the agent sees next, and the return stats."""
+    def observe(self, next_obs: jax.Array, reward: jax.Array, done: jax.Array, gamma,
+                valid: jax.Array | None = None) -> "Normalizer":
+        """One env step: update obs stats with the obs the agent sees next, and the return stats. ``valid``
+        (StepResult.valid): envs whose step was no transition (an engine's reset step) leave both alone."""
         running_return = gamma * self.running_return + reward
+        if valid is not None:
+            running_return = jnp.where(valid, running_return, self.running_return)
         return Normalizer(
-            obs_rms=self.obs_rms.update(next_obs),
-            ret_rms=self.ret_rms.update(running_return),
+            obs_rms=self.obs_rms.update(next_obs, valid),
+            ret_rms=self.ret_rms.update(running_return, valid),
             running_return=jnp.where(done, 0.0, running_return),
         )

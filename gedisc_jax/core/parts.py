@@ -144,6 +144,8 @@ class TotalVariationLR:
     @staticmethod
     def after_update(actor_lr, params, networks, pre, hp, cfg):
         sample_mask = jnp.repeat(pre.included, cfg.batch_size).astype(jnp.float32)
+        if pre.samples.valid is not None:
+            sample_mask = sample_mask * pre.samples.valid
         tv = total_variation(params, networks, pre.samples, sample_mask)
         return adapt_actor_lr(actor_lr, tv, hp.eps1), {"total_variation": tv}
 

@@ -23,6 +23,9 @@ class Transition(struct.PyTreeNode):
     behaviour_log_prob: jax.Array  # joint log mu(a|s) at collection time
     behaviour_log_prob_per_dim: jax.Array  # [.., D], for DISC's per-dimension ratios
     behaviour_params: object  # the behaviour distribution's parameters: (mean, log_std) or logits
+    # [T, E] bool: False where the step was no transition (an engine's reset step, StepResult.valid); every
+    # stage masks those rows out. None: every row is a transition (all adapters but atari_engine=ffi)
+    valid: jax.Array | None = None
 
 
 class RolloutStats(struct.PyTreeNode):
@@ -86,9 +89,9 @@ def collect_rollout(env: Env, networks: Networks, params, env_state: EnvState, n
         action = networks.sample(dist_params, step_key)
         joint, per_dim = networks.log_prob(dist_params, action)
         env_state, res = env.step(env_state, action)
-        normalizer = normalizer.observe(res.obs, res.reward, res.termination | res.truncation, gamma)
+        normalizer = normalizer.observe(res.obs, res.reward, res.termination | res.truncation, gamma, res.valid)
         transition = Transition(raw_obs, res.final_obs, action, res.reward, res.termination, res.truncation,
-                                joint, per_dim, dist_params)
+                                joint, per_dim, dist_params, res.valid)
         ended = res.termination | res.truncation if res.episode_end is None else res.episode_end
         return (env_state, normalizer), (transition, res.finished_return, ended)
 

@@ -84,7 +84,7 @@ class Trainer:
         self.cfg = cfg
         self.run_axis = run_axis
         self.parts: Parts = parts_of(cfg)  # the algorithm's pluggable parts, looked up once
-        self.env = env or make_env(cfg.env, cfg.episode_length, cfg.host_vector)
+        self.env = env or make_env(cfg.env, cfg.episode_length, cfg.host_vector, cfg.atari_engine)
         self.networks: Networks = make_networks(self.env.action_size, cfg.hidden, self.env.discrete,
                                                 len(self.env.obs_shape), choose_network(self.env.obs_shape, cfg.network),
                                                 cfg.policy_head_gain, cfg.critic_hidden, cfg.activation)
@@ -141,11 +141,14 @@ class Trainer:
         behaviour policy (the centre), V-trace advantages and targets, and the batch filter."""
         data, slot_valid = time_ordered(buffer)  # [M·T, E, ...], oldest slot first
         row_valid = jnp.repeat(slot_valid, self.cfg.num_steps)[:, None]  # [M·T, 1]
+        if data.valid is not None:  # an engine's reset steps (Transition.valid) count as never written
+            row_valid = row_valid & data.valid
         obs, next_obs, rewards = self._renormalise(normalizer, data, hp)
         values, next_values, logp_k, logp_k_per_dim = self._evaluate_buffer(params, obs, next_obs, data.action)
         log_rho, log_rho_per_dim = self.parts.centre(row_valid, logp_k, logp_k_per_dim, data)
+        # a reset step always follows an episode end, where the trace is cut, so it feeds no valid row
         advantages, targets = self._advantages(data, rewards, values, next_values, log_rho, hp)
-        included, rho_prime = self._filter_batches(log_rho, log_rho_per_dim, slot_valid, hp)
+        included, rho_prime = self._filter_batches(log_rho, log_rho_per_dim, slot_valid, data.valid, hp)
         samples = self._samples(data, obs, log_rho, advantages, targets, values, slot_valid)
         ev = explained_variance(values, targets, jnp.broadcast_to(row_valid, values.shape).astype(jnp.float32))
         return PreUpdate(samples, included, rho_prime, slot_valid, ev)
@@ -175,13 +178,15 @@ class Trainer:
         dones = data.termination | data.truncation
         return vtrace_gae(rewards, values, next_values, terminations, dones, log_rho, hp.gamma, hp.lam)
 
-    def _filter_batches(self, log_rho, log_rho_per_dim, slot_valid, hp: Hyperparams):
-        """Which stored batches the update reuses (eq. 4; DISC per dimension): (included [M], mean ρ' [M])."""
+    def _filter_batches(self, log_rho, log_rho_per_dim, slot_valid, transition_valid, hp: Hyperparams):
+        """Which stored batches the update reuses (eq. 4; DISC per dimension): (included [M], mean ρ' [M]).
+        ``transition_valid`` ([M·T, E] or None): the mean ρ' of a slot is over its valid rows only."""
         cfg = self.cfg
         per_slot = lambda x: x.reshape((cfg.num_batches, -1) + x.shape[2:])
         batch_filter = self.parts.batch_filter
         filter_input = log_rho_per_dim if batch_filter.per_dim else log_rho
-        return batch_filter.select(per_slot(filter_input), slot_valid, hp.eps_b, cfg.filter_inclusive)
+        rows = None if transition_valid is None else per_slot(transition_valid)
+        return batch_filter.select(per_slot(filter_input), slot_valid, hp.eps_b, cfg.filter_inclusive, rows)
 
     def _samples(self, data, obs, log_rho, advantages, targets, values, slot_valid) -> Samples:
         """The rows flattened to the samples of the update [M·N, ...], the newest batch marked on-policy."""
@@ -193,6 +198,7 @@ class Trainer:
             log_rho=flat(log_rho), advantage=flat(advantages), target=flat(targets),
             old_value=flat(values), on_policy=on_policy.reshape(-1),
             behaviour_log_prob_per_dim=flat(data.behaviour_log_prob_per_dim) if self.parts.objective.per_dim else None,
+            valid=None if data.valid is None else flat(data.valid).astype(jnp.float32),
             weight=(jnp.repeat(age_weights(slot_valid, cfg.policy_weights), cfg.num_steps * cfg.num_envs)
                     if cfg.sample_weights == "age" else None))
 

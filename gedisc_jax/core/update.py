@@ -31,6 +31,7 @@ class Samples(struct.PyTreeNode):
     on_policy: jax.Array  # 1.0 for the newest batch
     behaviour_log_prob_per_dim: jax.Array | None = None  # [.., D], for DISC
     weight: jax.Array | None = None  # per-sample policy weight (GePPO's ν by batch age); None = 1
+    valid: jax.Array | None = None  # 1.0 for transitions, 0.0 for an engine's reset steps (masked); None = all 1
 
 
 def minibatch_widths(num_batches: int, buckets: int) -> tuple[int, ...]:
@@ -58,6 +59,8 @@ def minibatch_loss(params, networks: Networks, mb: Samples, mask, hp, alpha, use
     GeDISC code), 'weighted' ρ_k·w (original GePPO).
     ``diagnostics``: also return the log-only statistics (clip fractions, approximate KL, max/min IS
     weight); the training loop asks for them once per epoch, not in every gradient step."""
+    if mb.valid is not None:  # an engine's reset steps are not transitions: masked out of every term
+        mask = mask * mb.valid
     dist_params, values = networks.policy_and_value(params, mb.obs)
     logp, logp_per_dim = networks.log_prob(dist_params, mb.action)
     log_ratio = logp - mb.behaviour_log_prob  # log ρ_θ = log π_θ/μ

@@ -45,6 +45,9 @@ class StepResult(struct.PyTreeNode):
     # where a whole episode ended, for the episode statistics, if that differs from termination |
     # truncation (Atari: a lost life terminates for training, the game goes on); None = the same
     episode_end: jax.Array | None = None
+    # False where the step is not a transition of the MDP and must be masked out of training (ale-py's FFI
+    # engine: the step after a game ends is a reset that ignores the action; atari_ffi); None = all valid
+    valid: jax.Array | None = None
 
 
 class Env(Protocol):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from .atari import ATARI49, ATARI_PREFIX, AtariEnv
+from .atari_ffi import AtariFfiEnv
 from .brax import BRAX_ENVS, BraxEnv
 from .gymnax import GYMNAX_ENVS, GymnaxEnv
 from .host import GYM_PREFIX, HostEnv
@@ -17,13 +18,14 @@ ENV_NAMES = tuple(sorted(BRAX_ENVS)) + tuple(sorted(GYMNAX_ENVS)) + GYM_ENVS + A
 ENV_LISTS = {"atari49": ATARI_ENVS}  # names that stand for a list of envs (experiments.compare envs=atari49)
 
 
-def make_env(name: str, episode_length: int | None = None, host_vector: str = "auto"):
+def make_env(name: str, episode_length: int | None = None, host_vector: str = "auto", atari_engine: str = "host"):
     """The adapter for ``name``: Brax/MJX (continuous), gymnax (discrete), a host env (gym/<id>; stepped in
-    worker processes or in this one, as ``host_vector`` says) or an Atari game (atari/<Game>)."""
+    worker processes or in this one, as ``host_vector`` says) or an Atari game (atari/<Game>; by a host call
+    or by ale-py's XLA FFI targets, as ``atari_engine`` says)."""
     if name.startswith(GYM_PREFIX):
         return HostEnv(name, episode_length, host_vector)
     if name.startswith(ATARI_PREFIX):
-        return AtariEnv(name, episode_length)
+        return (AtariFfiEnv if atari_engine == "ffi" else AtariEnv)(name, episode_length)
     if name in GYMNAX_ENVS:
         return GymnaxEnv(name, episode_length)
     if name not in BRAX_ENVS:

@@ -14,7 +14,7 @@ from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from gedisc_jax import faults
-from gedisc_jax.config import HYPERPARAM_KEYS, Hyperparams, TrainConfig, validate
+from gedisc_jax.config import HYPERPARAM_KEYS, ConfigError, Hyperparams, TrainConfig, validate
 from gedisc_jax.core.train import Trainer, make_train
 
 
@@ -24,25 +24,32 @@ def seed_keys(seed: int, seeds: int) -> jax.Array:
     return jnp.stack([jax.random.fold_in(base, i) for i in range(seeds)])
 
 
-def run_devices(runs: int) -> int:
+def run_devices(runs: int, one_device: bool = False) -> int:
     """How many devices the run axis spreads over: every device of every process in a distributed run
-    (each process must drive its own); in one process, all local devices but never more than ``runs``."""
+    (each process must drive its own); in one process, all local devices but never more than ``runs``.
+    ``one_device``: the env's engine is a side-effecting custom call that XLA cannot split over devices
+    (atari_ffi.AtariFfiEnv.single_device), so one device of one process."""
     n = jax.device_count()
+    if one_device:
+        if jax.process_count() > 1:
+            raise ConfigError("atari_engine=ffi runs on one device of one process; use atari_engine=host for a "
+                              "distributed run")
+        return 1
     return n if jax.process_count() > 1 else min(n, runs)
 
 
-def padded_runs(runs: int) -> int:
+def padded_runs(runs: int, one_device: bool = False) -> int:
     """The run axis rounded up to a multiple of ``run_devices(runs)``: the extra rows are copies of
     real runs, computed and then dropped, so that any number of seeds × points splits evenly (runs are
     independent, so a padded run's results equal the unpadded run's)."""
-    d = run_devices(runs)
+    d = run_devices(runs, one_device)
     return -(-runs // d) * d
 
 
-def seed_sharding(runs: int):
+def seed_sharding(runs: int, one_device: bool = False):
     """Shard the (padded) run axis over ``run_devices(runs)`` devices (of every process, after
     ``jax.distributed.initialize``)."""
-    devices = jax.devices()[:run_devices(runs)]
+    devices = jax.devices()[:run_devices(runs, one_device)]
     return NamedSharding(Mesh(np.array(devices), ("seeds",)), PartitionSpec("seeds"))
 
 
@@ -123,11 +130,12 @@ class CompiledRun:
         self.trainer, self.seeds, self.seed, self.points = trainer, seeds, seed, points
         self.runs = runs = seeds * max(points, 1)
         # the state's run axis is padded to a multiple of the device count (results keep the first `runs`)
-        self.padded_runs = padded = padded_runs(runs)
+        one_device = getattr(trainer.env, "single_device", False)
+        self.padded_runs = padded = padded_runs(runs, one_device)
         self.blocks = blocks = blocks_per_chunk(cfg.num_evals, chunks)
         self.num_chunks = cfg.num_evals // blocks
         self.eval_group = eval_group_chunks(cfg, blocks, self.num_chunks, getattr(trainer.env, "host_stepped", False))
-        self.sharding = sharding = seed_sharding(runs)  # every leaf of the vmapped state: run axis first
+        self.sharding = sharding = seed_sharding(runs, one_device)  # every leaf of the vmapped state: run axis first
         self.replicated = replicated = NamedSharding(sharding.mesh, PartitionSpec())
         # the same seed keys at every grid point: points differ only in their hyperparameters
         keys = np.tile(np.asarray(seed_keys(seed, seeds)), (max(points, 1), 1))
