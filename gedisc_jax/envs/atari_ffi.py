@@ -32,7 +32,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from .atari import FRAME_SKIP, MAX_FRAMES, OBS_SHAPE, AtariEnv, rom_name
+from . import atari
+from .atari import FRAME_SKIP, AtariEnv, rom_name
 from .base import EnvState, StepResult, record_step
 from .host import instance_keys
 
@@ -61,7 +62,7 @@ class FfiSet:
                                   life_loss_info=train, reward_clipping=False, repeat_action_probability=0.0,
                                   noop_max=30, frameskip=FRAME_SKIP, maxpool=True, stack_num=4, img_height=84,
                                   img_width=84, grayscale=True, use_fire_reset=True,
-                                  max_num_frames_per_episode=MAX_FRAMES)
+                                  max_num_frames_per_episode=atari.MAX_FRAMES)  # read here: tests lower it
         _register_targets(self.vec)
         self.handle = np.frombuffer(self.vec.ale.handle(), np.uint8).copy()
 

@@ -1,0 +1,127 @@
+"""Atari on ale-py's XLA FFI engine (``atari_engine=ffi``, envs/atari_ffi.py): its stream is the host adapter's
+(tested against plain ale-py in test_atari.py) with one masked reset step after every game end; the rollout
+stores those steps as masked rows and books the games; the runner keeps such a run on one device."""
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gedisc_jax.envs import atari, atari_ffi
+from gedisc_jax.envs.registry import make_env
+
+E, T = 3, 300
+CAP_FRAMES = 600  # for the 108,000-frame cap (atari.MAX_FRAMES): every env is cut or ends a game within T steps
+
+
+@pytest.fixture
+def low_cap(monkeypatch):
+    monkeypatch.setattr(atari, "MAX_FRAMES", CAP_FRAMES)
+    monkeypatch.setattr(atari, "_SETS", {})  # engines built with the real cap are not reused
+    monkeypatch.setattr(atari_ffi, "_SETS", {})
+
+
+def _rollout(env, keys, actions):
+    def one(key, acts):
+        state = env.reset(key, E)
+
+        def body(st, a):
+            st, r = env.step(st, a)
+            valid = jnp.ones((E,), bool) if r.valid is None else r.valid
+            return st, (r.obs, r.final_obs, r.reward, r.termination, r.truncation, r.episode_end,
+                        r.finished_return, valid)
+
+        return jax.lax.scan(body, state, acts)[1]
+
+    return [np.asarray(x) for x in jax.jit(jax.vmap(one))(keys, actions)]
+
+
+def test_ffi_stream_is_the_host_stream_with_a_masked_reset_step_after_each_game(low_cap):
+    """The same seeds and the FFI run's actions at its valid steps, fed to the host adapter: every valid FFI
+    step is the host's step (reward, flags, true final frame; the observation too, except at a game end, where
+    the FFI engine shows the last frame and resets one step later), and each host game end is followed in the
+    FFI stream by exactly one invalid step that returns the host's reset frame and books the game's score."""
+    ffi, host = make_env("atari/Breakout", atari_engine="ffi"), make_env("atari/Breakout")
+    assert type(ffi) is atari_ffi.AtariFfiEnv and ffi.single_device and not getattr(host, "single_device", False)
+    keys = jnp.stack([jax.random.PRNGKey(3), jax.random.PRNGKey(4)])
+    actions = np.asarray(jax.random.randint(jax.random.PRNGKey(5), (2, T, E), 0, ffi.action_size))
+    f_obs, f_final, f_rew, f_term, f_trunc, f_end, f_fin, f_valid = _rollout(ffi, keys, jnp.asarray(actions))
+    host_actions = np.zeros_like(actions)
+    for s in range(2):
+        for e in range(E):
+            seq = actions[s, f_valid[s, :, e], e]
+            host_actions[s, :len(seq), e] = seq
+    h_obs, h_final, h_rew, h_term, h_trunc, h_end, h_fin, _ = _rollout(host, keys, jnp.asarray(host_actions))
+    games = truncations = 0
+    for s in range(2):
+        for e in range(E):
+            idx = np.flatnonzero(f_valid[s, :, e])  # FFI step of each host step
+            n = len(idx)
+            at = lambda x: x[s, idx, e]
+            ref = lambda x: x[s, :n, e]
+            np.testing.assert_array_equal(at(f_rew), ref(h_rew))
+            np.testing.assert_array_equal(at(f_term), ref(h_term))
+            np.testing.assert_array_equal(at(f_trunc), ref(h_trunc))
+            np.testing.assert_array_equal(at(f_final), ref(h_final))
+            game_end = ref(h_end)
+            np.testing.assert_array_equal(at(f_obs)[~game_end], ref(h_obs)[~game_end])
+            np.testing.assert_array_equal(at(f_obs)[game_end], ref(h_final)[game_end])  # the true last frame
+            assert not at(f_end).any() and not at(f_fin).any()  # games are booked at the reset step only
+            ends = np.flatnonzero(game_end)
+            ends = ends[idx[ends] + 1 < T]  # a game that ended at the FFI run's last step has no reset step yet
+            reset_steps = idx[ends] + 1
+            np.testing.assert_array_equal(np.flatnonzero(~f_valid[s, :, e]), reset_steps)
+            np.testing.assert_array_equal(f_obs[s, reset_steps, e], h_obs[s, ends, e])  # the new game's first frame
+            np.testing.assert_array_equal(f_rew[s, reset_steps, e], 0.0)
+            np.testing.assert_array_equal(f_end[s, :, e], ~f_valid[s, :, e])
+            np.testing.assert_allclose(f_fin[s, reset_steps, e], h_fin[s, ends, e])
+            games += len(ends)
+            truncations += int(ref(h_trunc).sum())
+    assert games >= 2 * E and truncations > 0 and f_term.sum() > games  # lives lost, games over, games cut
+
+
+def test_rollout_stores_reset_steps_as_masked_rows_and_books_the_games(low_cap):
+    from gedisc_jax.core.networks import make_networks
+    from gedisc_jax.core.normalization import Normalizer
+    from gedisc_jax.core.rollout import EpisodeLog, collect_rollout
+
+    env = make_env("atari/Breakout", atari_engine="ffi")
+    nets = make_networks(env.action_size, discrete=True, obs_ndim=3, network="nature_cnn")
+    params = nets.init(jax.random.PRNGKey(0), env.obs_shape)
+
+    @jax.jit
+    def go(key):
+        state = env.reset(key, E)
+        norm = Normalizer.create(env.obs_shape, E, obs_norm=False, reward_scale=True)
+        _, norm, batch, stats = collect_rollout(env, nets, params, state, norm, key, 200, 0.99)
+        return batch, stats, EpisodeLog.create().record(stats), norm
+
+    batch, stats, log, norm = go(jax.random.PRNGKey(1))
+    valid = np.asarray(batch.valid)
+    assert valid.shape == (200, E) and 0 < (~valid).sum() < valid.size
+    np.testing.assert_array_equal(np.asarray(stats.finished), ~valid)  # a game is booked at its reset step
+    assert int(log.count) == int((~valid).sum())
+    ended = np.asarray(batch.termination | batch.truncation)
+    rows, cols = np.nonzero(~valid)
+    assert (rows > 0).all() and ended[rows - 1, cols].all()  # every reset step follows an episode end
+    # the return statistics took one sample per valid env step (count starts at 1e-4)
+    np.testing.assert_allclose(float(norm.ret_rms.count), 1e-4 + valid.sum(), rtol=1e-6)
+
+
+def test_ffi_run_trains_on_one_device_and_acer_refuses_it(low_cap, capsys):
+    from gedisc_jax.host.cli import resolve
+    from gedisc_jax.host.runner import run, seed_sharding
+
+    assert len(seed_sharding(2).mesh.devices.flat) == 2 and len(seed_sharding(2, one_device=True).mesh.devices.flat) == 1
+    cfg, hp, _, _ = resolve(["env=atari/Breakout", "algo=ppo", "atari_engine=ffi", "num_envs=2", "batch_size=128",
+                             "epochs=1", "minibatches=2", "total_steps=256", "eval_every=128", "eval_episodes=1"])
+    result = run(cfg, hp, seeds=2, seed=0)
+    assert all(len(x.sharding.device_set) == 1 for x in jax.tree_util.tree_leaves(result.final_state.params))
+    assert result.eval_returns.shape == (2, 3) and np.isfinite(result.eval_returns).all()
+    assert (result.eval_returns >= 0).all() and np.isfinite(result.metrics["value_loss"]).all()
+    assert (result.train_episodes["train_episodes"] >= 1).all()  # a game is at most 150 steps under the low cap
+    for overrides, line in ((["algo=acer", "atari_engine=ffi"], "error: atari_engine=ffi (next-step resets as masked "
+                             "transitions) is not supported by algo=acer; use atari_engine=host"),
+                            (["atari_engine=fast"], "error: atari_engine='fast' is not valid; choose one of: host, ffi")):
+        with pytest.raises(SystemExit) as stop:  # one line, exit 2, before anything is built
+            resolve(["env=atari/Breakout"] + overrides)
+        assert stop.value.code == 2 and capsys.readouterr().err.strip() == line
