@@ -11,6 +11,8 @@
 #   paper_cold, paper_warm      `python -m experiments.run env=humanoid seeds=5` (1M steps, 245 evaluations), the
 #                               whole process timed, first with an empty compilation cache, then with the cache
 #                               the first left (new code only)
+#   atari_engine                Atari at Table III settings on Breakout, atari_engine=host vs ffi (PPO and GeDISC,
+#                               1 seed, 8 envs), then ffi with 3 seeds and with 32 envs (issue 21)
 #   xla                         XLA settings A/B on the new code's humanoid GeDISC and PPO rows
 #                               (XLA_AB="name|flags;name|flags", default: XLA's defaults vs autotune level 0)
 # DEADLINE_S (default 570): a step whose estimated time does not fit before it is skipped. After every step
@@ -50,6 +52,10 @@ paper_run() {  # paper_run TAG
 
 H="humanoid:gedisc:1:noeval,humanoid:ppo:1:noeval,humanoid:gedisc:5:noeval"
 A="ant:gedisc:1:noeval,ant:ppo:1:noeval"
+AB=atari/Breakout
+AT="$AB:ppo:1:noeval:envs=8:atari_engine=host,$AB:ppo:1:noeval:envs=8:atari_engine=ffi"
+AT+=",$AB:gedisc:1:noeval:envs=8:atari_engine=host,$AB:gedisc:1:noeval:envs=8:atari_engine=ffi"
+AT+=",$AB:ppo:3:noeval:envs=8:atari_engine=ffi,$AB:ppo:1:noeval:envs=32:atari_engine=ffi"
 for STEP in "$@"; do
   echo "== $(date +%T) $STEP ($(( $(date +%s) - T0 )) s in)"
   case "$STEP" in
@@ -65,6 +71,8 @@ for STEP in "$@"; do
         name=${s%%|*}; flags=${s#*|}
         fits 130 && echo " $name: $flags" && rows . "xla_$name" "" "humanoid:gedisc:1:noeval,humanoid:ppo:1:noeval" "$flags"
       done ;;
+    atari_engine)  # issue 21: the Atari engines side by side at Table III settings (Breakout, eval at the end only)
+      fits 240 && (STEPS=${ATARI_STEPS:-20480} rows . atari_engine "" "$AT") ;;
     *) echo "unknown step $STEP" >&2; exit 2 ;;
   esac
   tar --exclude=xla_cache --exclude=checkpoints -czf "$TARBALL" -C "$(dirname "$DIR")" "$(basename "$DIR")"

@@ -19,6 +19,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import experiments  # noqa: F401,E402  (sets the XLA:CPU flag before jax is imported)
 import jax  # noqa: E402
+import yaml  # noqa: E402
 
 from gedisc_jax import preset  # noqa: E402
 from gedisc_jax.envs.registry import make_env  # noqa: E402
@@ -49,13 +50,17 @@ def raw_physics_sps(env_name: str, num_envs: int, steps: int = 200, repeats: int
     return {"num_envs": num_envs, "sps": num_envs * steps / best, "compile_s": compile_s}
 
 
-def trainer_sps(env_name: str, algo: str, num_envs: int, total_steps: int, seeds: int, eval_every: int) -> dict:
-    """One run at the paper preset; eval_every = total_steps leaves a single evaluation at the end,
-    which isolates the training loop from the (latency-bound, up to 1000 sequential steps) evaluations."""
-    cfg, hp = preset(algo, env=env_name, num_envs=num_envs, total_steps=total_steps, eval_every=eval_every)
+def trainer_sps(env_name: str, algo: str, num_envs: int, total_steps: int, seeds: int, eval_every: int,
+                overrides: dict | None = None) -> dict:
+    """One run at the paper preset (plus ``overrides``, e.g. atari_engine=ffi); eval_every = total_steps leaves
+    a single evaluation at the end, which isolates the training loop from the (latency-bound, up to 1000
+    sequential steps) evaluations."""
+    cfg, hp = preset(algo, env=env_name, num_envs=num_envs, total_steps=total_steps, eval_every=eval_every,
+                     **(overrides or {}))
     r = run(cfg, hp, seeds=seeds, chunks=4)
     rows = r.metrics.get("minibatch_rows")  # the update's static width (rows per gradient step), newer code only
     return {"algo": algo, "seeds": seeds, "num_envs": num_envs, "env_steps": cfg.env_steps, "eval_every": eval_every,
+            **({"overrides": overrides} if overrides else {}),
             **({"minibatch_rows_mean": float(rows.mean()), "n_act_mean": float(r.metrics["n_act"].mean())}
                if rows is not None else {}),
             "sps": r.sps, "train_s": r.train_s, "compile_s": r.compile_s, "wall_s": r.wall_s,
@@ -67,8 +72,9 @@ def main():
     p = argparse.ArgumentParser()
     p.add_argument("--raw", default="humanoid:64,humanoid:320,ant:64,ant:320", help="env:num_envs,...")
     p.add_argument("--trainers", default="humanoid:gedisc:1,humanoid:ppo:1,ant:gedisc:1,ant:ppo:1,humanoid:gedisc:5",
-                   help="env:algo:seeds[:noeval][:envs=E],... (paper preset, --num-envs envs unless envs=E; "
-                        "noeval: one evaluation at the end), e.g. atari/Pong:ppo:1:noeval:envs=8")
+                   help="env:algo:seeds[:noeval][:envs=E][:key=value...],... (paper preset, --num-envs envs "
+                        "unless envs=E; noeval: one evaluation at the end; other key=value: config overrides), "
+                        "e.g. atari/Pong:ppo:1:noeval:envs=8:atari_engine=ffi")
     p.add_argument("--num-envs", type=int, default=64)
     p.add_argument("--steps", type=int, default=131072, help="env steps per seed per trainer measurement")
     p.add_argument("--out", default="bench.json")
@@ -97,8 +103,10 @@ def main():
         env_name, algo, seeds, *flags = item.split(":")
         eval_every = a.steps if "noeval" in flags else 4096
         num_envs = next((int(f.removeprefix("envs=")) for f in flags if f.startswith("envs=")), a.num_envs)
+        overrides = {k: yaml.safe_load(v) for k, v in (f.split("=", 1) for f in flags
+                                                        if "=" in f and not f.startswith("envs="))}
         emit({"kind": "trainer", "env": env_name,
-              **trainer_sps(env_name, algo, num_envs, a.steps, int(seeds), eval_every)})
+              **trainer_sps(env_name, algo, num_envs, a.steps, int(seeds), eval_every, overrides)})
 
 
 if __name__ == "__main__":
