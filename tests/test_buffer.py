@@ -28,6 +28,7 @@ def _fake_batch(b):
         behaviour_log_prob=jnp.asarray(-tag),
         behaviour_log_prob_per_dim=jnp.asarray(-tag[..., None]),
         behaviour_params=jnp.asarray(tag[..., None] * 2),  # e.g. logits; any pytree is stored
+        valid=jnp.asarray((tag.astype(np.int64) // 10 + b) % 3 != 0),  # masked rows (atari_engine=ffi) move too
     )
 
 
