@@ -314,9 +314,14 @@ def test_frames_stored_once_go_through_the_buffer():
     np.testing.assert_array_equal(np.asarray(jax.jit(acer.decode_frames)(newest.obs)), obs)
 
 
-def _baselines_loss(trainer, params, seg, hp):
-    """baselines' ``loss = loss_policy + q_coef·loss_q − ent_coef·entropy`` written out (``acer/acer.py``)."""
+def _baselines_loss(trainer, params, seg, hp, weight=None):
+    """baselines' ``loss = loss_policy + q_coef·loss_q − ent_coef·entropy`` written out (``acer/acer.py``);
+    ``weight`` [T, E]: every mean taken over the rows with weight 1 only (masked transitions)."""
     T = seg.action.shape[0]
+    if weight is not None:
+        jnp_mean = lambda x: jnp.sum(weight * x) / jnp.sum(weight)
+    else:
+        jnp_mean = jnp.mean
     logits, q_all = trainer.networks.logits_and_q(params, seg.obs)
     f_all = jax.nn.softmax(logits, -1)
     v_all = jnp.sum(f_all * q_all, -1)
@@ -332,11 +337,11 @@ def _baselines_loss(trainer, params, seg, hp):
         qret = jnp.minimum(1.0, rho_i[t]) * (qret - q_i[t]) + v[t]
     qret = jax.lax.stop_gradient(jnp.stack(qrets[::-1]))
     sg = jax.lax.stop_gradient
-    loss_f = -jnp.mean(jnp.log(f_i + EPS) * sg((qret - v) * jnp.minimum(hp.trunc_c, rho_i)))
-    loss_bc = -jnp.mean(jnp.sum(jnp.log(f + EPS) * sg((q - v[..., None]) * jax.nn.relu(1.0 - hp.trunc_c / (rho + EPS))
+    loss_f = -jnp_mean(jnp.log(f_i + EPS) * sg((qret - v) * jnp.minimum(hp.trunc_c, rho_i)))
+    loss_bc = -jnp_mean(jnp.sum(jnp.log(f + EPS) * sg((q - v[..., None]) * jax.nn.relu(1.0 - hp.trunc_c / (rho + EPS))
                                                        * f), -1))
-    loss_q = jnp.mean(jnp.square(qret - q_i) * 0.5)
-    entropy = jnp.mean(-jnp.sum(f * jnp.log(f + 1e-6), -1))
+    loss_q = jnp_mean(jnp.square(qret - q_i) * 0.5)
+    entropy = jnp_mean(-jnp.sum(f * jnp.log(f + 1e-6), -1))
     return loss_f + loss_bc + hp.q_coef * loss_q - hp.ent_coef * entropy
 
 
@@ -364,6 +369,40 @@ def test_gradients_are_baselines_loss_gradient_unless_the_trust_region_binds(tru
     else:
         assert float(metrics["trust_region_adj"]) == 0
         np.testing.assert_allclose(flat(grads), flat(want), rtol=2e-4, atol=1e-6)
+
+
+def test_gradients_leave_masked_rows_out():
+    """atari_engine=ffi's reset steps (Segment.valid False, each right after an episode end): the gradient is
+    that of baselines' loss with every mean over the valid rows, and no content of a masked row reaches it."""
+    trainer, hp = _tiny_trainer(trust_region=False, truncation="terminal", trunc_c=1.3)
+    hp = hp.as_arrays()
+    T, E, A = 20, 8, 2
+    ks = jax.random.split(jax.random.PRNGKey(4), 12)
+    params = trainer.networks.init(ks[0], (4,))
+    params = jax.tree_util.tree_map(lambda x: x + 0.3 * jax.random.normal(ks[1], x.shape), params)
+    term = jax.random.uniform(ks[6], (T, E)) < 0.15
+    valid = ~jnp.concatenate([jnp.zeros((1, E), bool), term[:-1]])  # the step after each termination
+    assert 5 <= int((~valid).sum()) < T * E // 3
+    seg = acer.Segment(obs=jax.random.normal(ks[3], (T + 1, E, 4)), final_obs=None,
+                       action=jax.random.randint(ks[4], (T, E), 0, A), reward=jax.random.normal(ks[5], (T, E)),
+                       termination=term, truncation=jnp.zeros((T, E), bool),
+                       mu=jax.random.dirichlet(ks[7], jnp.ones(A) * 0.7, (T, E)), valid=valid)
+    normalizer = Normalizer.create((4,), E, False, False)
+    gradients = jax.jit(trainer.gradients)
+    grads, metrics = gradients(params, params, seg, normalizer, hp)
+    flat = lambda tree: np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(tree)])
+    masked = jax.jit(jax.grad(lambda p: _baselines_loss(trainer, p, seg, hp, valid.astype(jnp.float32))))(params)
+    np.testing.assert_allclose(flat(grads), flat(masked), rtol=2e-4, atol=1e-6)
+    unmasked = jax.jit(jax.grad(lambda p: _baselines_loss(trainer, p, seg, hp)))(params)
+    assert not np.allclose(flat(grads), flat(unmasked), rtol=1e-2, atol=1e-4)  # the masked rows would count
+    bad = ~valid
+    other = seg.replace(obs=seg.obs.at[:T].set(jnp.where(bad[..., None], 50.0, seg.obs[:T])),
+                        action=jnp.where(bad, 1 - seg.action, seg.action), reward=jnp.where(bad, 9.0, seg.reward),
+                        mu=jnp.where(bad[..., None], jnp.asarray([0.99, 0.01]), seg.mu))
+    grads2, metrics2 = gradients(params, params, other, normalizer, hp)
+    np.testing.assert_allclose(flat(grads2), flat(grads), rtol=1e-5, atol=1e-7)
+    for k in ("policy_loss", "q_loss", "entropy", "mean_rho", "explained_variance"):
+        np.testing.assert_allclose(float(metrics2[k]), float(metrics[k]), rtol=1e-5, err_msg=k)
 
 
 def test_compare_plans_acer_by_name_with_its_presets(capsys):

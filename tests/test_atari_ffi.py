@@ -1,6 +1,6 @@
 """Atari on ale-py's XLA FFI engine (``atari_engine=ffi``, envs/atari_ffi.py): its stream is the host adapter's
 (tested against plain ale-py in test_atari.py) with one masked reset step after every game end; the rollout
-stores those steps as masked rows and books the games; the runner keeps such a run on one device."""
+stores those steps as masked rows and books the games; the runner keeps such a run on one device (PPO, ACER)."""
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -107,21 +107,28 @@ def test_rollout_stores_reset_steps_as_masked_rows_and_books_the_games(low_cap):
     np.testing.assert_allclose(float(norm.ret_rms.count), 1e-4 + valid.sum(), rtol=1e-6)
 
 
-def test_ffi_run_trains_on_one_device_and_acer_refuses_it(low_cap, capsys):
+def test_ffi_runs_train_on_one_device_with_ppo_and_acer(low_cap, capsys):
     from gedisc_jax.host.cli import resolve
     from gedisc_jax.host.runner import run, seed_sharding
 
     assert len(seed_sharding(2).mesh.devices.flat) == 2 and len(seed_sharding(2, one_device=True).mesh.devices.flat) == 1
     cfg, hp, _, _ = resolve(["env=atari/Breakout", "algo=ppo", "atari_engine=ffi", "num_envs=2", "batch_size=128",
-                             "epochs=1", "minibatches=2", "total_steps=256", "eval_every=128", "eval_episodes=1"])
+                             "epochs=1", "minibatches=2", "total_steps=256", "eval_every=128", "eval_episodes=1",
+                             "network=mlp"])  # an MLP on the frames: the engine, not the CNN, is under test
     result = run(cfg, hp, seeds=2, seed=0)
     assert all(len(x.sharding.device_set) == 1 for x in jax.tree_util.tree_leaves(result.final_state.params))
     assert result.eval_returns.shape == (2, 3) and np.isfinite(result.eval_returns).all()
     assert (result.eval_returns >= 0).all() and np.isfinite(result.metrics["value_loss"]).all()
     assert (result.train_episodes["train_episodes"] >= 1).all()  # a game is at most 150 steps under the low cap
-    for overrides, line in ((["algo=acer", "atari_engine=ffi"], "error: atari_engine=ffi (next-step resets as masked "
-                             "transitions) is not supported by algo=acer; use atari_engine=host"),
-                            (["atari_engine=fast"], "error: atari_engine='fast' is not valid; choose one of: host, ffi")):
-        with pytest.raises(SystemExit) as stop:  # one line, exit 2, before anything is built
-            resolve(["env=atari/Breakout"] + overrides)
-        assert stop.value.code == 2 and capsys.readouterr().err.strip() == line
+    # ACER keeps the reset steps in its replayed segments (Segment.valid) and leaves them out of its gradient
+    cfg, hp, _, _ = resolve(["env=atari/Breakout", "algo=acer", "atari_engine=ffi", "num_envs=2", "batch_size=64",
+                             "total_steps=512", "eval_every=256", "eval_episodes=1", "replay_size=96",
+                             "replay_start=64", "network=mlp"])
+    result = run(cfg, hp, seeds=1, seed=0)
+    assert result.final_state.buffer.data.valid.shape == (1, 3, 32, 2)  # seeds × slots × T × E
+    assert np.isfinite(result.metrics["q_loss"]).all() and result.metrics["updates"].sum() > 8  # replay ran
+    assert result.train_episodes["train_episodes"][0] >= 2  # each env's game was cut by the cap: reset steps
+    with pytest.raises(SystemExit) as stop:  # one line, exit 2, before anything is built
+        resolve(["env=atari/Breakout", "atari_engine=fast"])
+    assert stop.value.code == 2
+    assert capsys.readouterr().err.strip() == "error: atari_engine='fast' is not valid; choose one of: host, ffi"

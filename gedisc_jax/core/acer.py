@@ -268,6 +268,7 @@ class Segment(struct.PyTreeNode):
     termination: jax.Array  # [T, E] bool
     truncation: jax.Array  # [T, E] bool
     mu: jax.Array  # [T, E, A] behaviour probabilities at collection time
+    valid: jax.Array | None = None  # [T, E] bool: False at an engine's reset steps (atari_engine=ffi); None: all
 
 
 class AcerBuffer(struct.PyTreeNode):
@@ -373,10 +374,6 @@ class AcerTrainer(Trainer):
         if cfg.replay_frames_once and not cfg.env.startswith("atari/"):
             raise ConfigError(f"replay_frames_once=true needs stacked frames (env=atari/<Game>), not env={cfg.env!r}; "
                               f"use replay_frames_once=false")
-        if cfg.atari_engine == "ffi" and cfg.env.startswith("atari/"):
-            # ACER's replay of 20-step segments and its Retrace have no masked rows yet
-            raise ConfigError("atari_engine=ffi (next-step resets as masked transitions) is not supported by "
-                              "algo=acer; use atari_engine=host")
         if not isinstance(cfg.trust_region, bool):
             raise ConfigError(f"trust_region={cfg.trust_region!r} must be true or false")
         check_number("rmsprop_decay", cfg.rmsprop_decay, 0.0, 1.0, high_open=True)
@@ -402,7 +399,7 @@ class AcerTrainer(Trainer):
                        final_obs=batch.next_obs if self.cfg.truncation == "bootstrap" else None,
                        action=batch.action.astype(jnp.int32), reward=batch.reward,
                        termination=batch.termination, truncation=batch.truncation,
-                       mu=jax.nn.softmax(batch.behaviour_params, axis=-1))
+                       mu=jax.nn.softmax(batch.behaviour_params, axis=-1), valid=batch.valid)
 
     def init(self, key: jax.Array, hp: Hyperparams) -> AcerState:
         cfg = self.cfg
@@ -421,7 +418,8 @@ class AcerTrainer(Trainer):
         example = Segment(obs=jax.eval_shape(encode_frames, obs(T + 1)) if cfg.replay_frames_once else obs(T + 1),
                           final_obs=obs(T) if cfg.truncation == "bootstrap" else None,
                           action=jnp.zeros((T, E), jnp.int32), reward=jnp.zeros((T, E), jnp.float32),
-                          termination=flags, truncation=flags, mu=jnp.zeros((T, E, A), jnp.float32))
+                          termination=flags, truncation=flags, mu=jnp.zeros((T, E, A), jnp.float32),
+                          valid=flags if getattr(self.env, "masks_transitions", False) else None)
         return AcerState(params=params, avg_params=params, opt_state=rmsprop(0.0, cfg).init(params),
                          normalizer=normalizer, env_state=env_state, buffer=AcerBuffer.create(example, self.slots),
                          iteration=jnp.zeros((), jnp.int32), key=key, train_return=jnp.asarray(jnp.nan, jnp.float32),
@@ -456,12 +454,19 @@ class AcerTrainer(Trainer):
             q_ret = retrace_targets(rewards, seg.termination | seg.truncation, q_taken, v,
                                     jnp.minimum(1.0, rho_taken), v_all[T], hp.gamma)
         q_ret = jax.lax.stop_gradient(q_ret)
-        n = T * cfg.num_envs
+        # an engine's reset steps (seg.valid, docs/ALGORITHMS.md §1) are left out: their samples weigh 0 and the
+        # means are over the valid ones (a reset step follows an episode end, so Retrace never reads it)
+        if seg.valid is None:  # every row a transition: the plain sums and means (the program is unchanged)
+            weigh, n, mean = (lambda x: x), T * cfg.num_envs, jnp.mean
+        else:
+            w = seg.valid.astype(q_ret.dtype)
+            weigh, n = (lambda x: w * x), jnp.maximum(jnp.sum(w), 1.0)
+            mean = lambda x: jnp.sum(w * x) / n
 
         def policy_gain(probs):  # Σ over samples of the gain the policy ascends (f is the variable)
             gain = truncated_is_gain(take(probs), q_ret - v, rho_taken, hp.trunc_c)
             gain += bias_correction_gain(probs, q, v, rho, hp.trunc_c)
-            return jnp.sum(gain + hp.ent_coef * entropy_of_probs(probs)), gain
+            return jnp.sum(weigh(gain + hp.ent_coef * entropy_of_probs(probs))), gain
 
         g, gain = jax.grad(policy_gain, has_aux=True)(f)  # baselines: ∂(−(loss_policy − c_ent·H)·N)/∂f
         if cfg.trust_region:
@@ -472,14 +477,14 @@ class AcerTrainer(Trainer):
         # cotangents of (f, Q) for one backward pass: −z/N on the policy statistics (the bootstrap row's
         # statistics feed only held-constant targets: zero), and ∂(q_coef·½·mean (Q_ret − Q_a)²)/∂Q
         ct_f = jnp.concatenate([-g / n, jnp.zeros_like(f_all[:1])])
-        ct_q_taken = hp.q_coef * (q_taken - q_ret) / n
+        ct_q_taken = hp.q_coef * weigh(q_taken - q_ret) / n
         ct_q = jnp.concatenate([jax.nn.one_hot(seg.action, q.shape[-1]) * ct_q_taken[..., None],
                                 jnp.zeros_like(q_all[:1])])
         (grads,) = vjp((ct_f, ct_q))
-        metrics = dict(policy_loss=-jnp.mean(gain), q_loss=0.5 * jnp.mean((q_ret - q_taken) ** 2),
-                       entropy=jnp.mean(entropy_of_probs(f)), trust_region_adj=jnp.mean(jnp.abs(adj)),
-                       mean_rho=jnp.mean(rho_taken),
-                       explained_variance=explained_variance(q_taken, q_ret, jnp.ones_like(q_taken)))
+        metrics = dict(policy_loss=-mean(gain), q_loss=0.5 * mean((q_ret - q_taken) ** 2),
+                       entropy=mean(entropy_of_probs(f)), trust_region_adj=mean(jnp.abs(adj)),
+                       mean_rho=mean(rho_taken),
+                       explained_variance=explained_variance(q_taken, q_ret, weigh(jnp.ones_like(q_taken))))
         return grads, metrics
 
     def train_call(self, params, avg_params, opt_state, seg: Segment, normalizer: Normalizer, hp: Hyperparams, lr):

@@ -69,6 +69,9 @@ class FfiSet:
 
 _SETS: dict[tuple, FfiSet] = {}
 _SETS_LOCK = threading.Lock()
+# every set ever built, never freed: a compiled program holds its handle as a constant, and jax's caches may
+# run that program again after _SETS lost the set (tests replace _SETS), so the engine must outlive them
+_KEEP_ALIVE: list[FfiSet] = []
 
 
 def ffi_set(game: str, role: str, n: int) -> FfiSet:
@@ -76,6 +79,7 @@ def ffi_set(game: str, role: str, n: int) -> FfiSet:
     with _SETS_LOCK:
         if key not in _SETS:
             _SETS[key] = FfiSet(game, n, train=(role == "train"))
+            _KEEP_ALIVE.append(_SETS[key])
         return _SETS[key]
 
 
