@@ -1,6 +1,7 @@
 """Host envs (gymnasium stepped through a host callback inside the compiled program): each instance
 steps exactly once per step and in order, flags and final observations match a plain gymnasium loop
-with the same actions and seeds, PPO and GeDISC learn gym/InvertedPendulum-v5, and a seed repeats."""
+with the same actions and seeds, PPO and GeDISC learn gym/InvertedPendulum-v5, a seed repeats, and a run
+resumed in a new process resets its envs afresh and says that it is not exact."""
 import gymnasium as gym
 import jax
 import jax.numpy as jnp
@@ -225,3 +226,49 @@ def test_cli_accepts_gym_names_and_rejects_unknown_ones(capsys):
     assert e.value.code == 2
     err = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
     assert len(err) == 1 and "env='gym/Nope-v0'" in err[0] and "gym/Hopper-v5" in err[0]
+
+
+
+# -- resume in a new process, whose host instances were never reset -----------------------------------
+def test_resumed_host_env_run_restarts_its_envs_and_says_it_is_not_exact(tmp_path, ppo_run):
+    """ppo_run's config and program (2 chunks of 4 blocks, two seeds on the two devices) through the CLI with a
+    checkpoint after each chunk, cut back to chunk 0's checkpoint as if stopped there, and resumed with
+    ``resume=`` in a new process. That used to fail inside the first chunk ("host env InvertedPendulum-v5:
+    stepped before any reset"); now the envs are reset afresh, the note is printed, the run finishes and writes
+    the remaining rows, and the restored rows are the uninterrupted run's."""
+    import os
+    import shutil
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from experiments.run import main
+    from gedisc_jax.envs.registry import host_stepped
+    from gedisc_jax.host.cli import resolve, resume_note
+
+    assert host_stepped("gym/Hopper-v5") and host_stepped("atari/Pong") and not host_stepped("cartpole")
+    assert resume_note(resolve(["env=cartpole"])[0]) is None  # JAX-native envs resume exactly, without the note
+    main(HOST_SMALL + ALGO_SMALL["ppo"] + ["seeds=2", "checkpoint_every=1", "progress=false",
+                                           f"out={tmp_path / 'ref'}"])  # uninterrupted: ppo_run's program
+    (ref,) = (tmp_path / "ref").iterdir()
+    run_dir = tmp_path / "cut"  # as it was when stopped after chunk 0's checkpoint
+    shutil.copytree(ref, run_dir)
+    for name in ("summary.json", "curve.png", "eval.csv", "metrics.csv"):
+        (run_dir / name).unlink()
+    shutil.rmtree(run_dir / "checkpoints" / "1")
+
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=str(root), PYTHONUNBUFFERED="1")
+    res = subprocess.run([sys.executable, "-m", "experiments.run", f"resume={run_dir}", "progress=false"],
+                         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    notes = [line for line in res.stdout.splitlines() if line.startswith("note: env=gym/InvertedPendulum-v5")]
+    assert len(notes) == 1 and "stepped outside JAX" in notes[0] and "not bit-identical" in notes[0], res.stdout
+    assert (run_dir / "summary.json").is_file() and sorted(os.listdir(run_dir / "checkpoints")) == ["0", "1"]
+    for name, restored in (("eval.csv", 1 + 2 * 5), ("metrics.csv", 1 + 2 * 16)):  # header + rows up to chunk 0
+        lines, ref_lines = (run_dir / name).read_text().splitlines(), (ref / name).read_text().splitlines()
+        assert len(lines) == len(ref_lines) == restored + {"eval.csv": 2 * 4, "metrics.csv": 2 * 16}[name], name
+        assert lines[:restored] == ref_lines[:restored], name
+        assert name == "eval.csv" or lines != ref_lines  # new episodes after the resume: a different run
+    rows = [line.split(",") for line in (run_dir / "eval.csv").read_text().splitlines()[1:]]
+    assert sorted((int(s), int(t)) for s, t, _ in rows) == [(s, t) for s in (0, 1) for t in range(0, 16385, 2048)]

@@ -75,6 +75,9 @@ def estimate_run_bytes(cfg: TrainConfig, obs_size: int, action_size: int, obs_it
     return int(1.1 * rows * (stored + temporaries))
 
 
+FRESH_ENVS_SALT = 0x7E5E7  # Trainer.fresh_envs: folded into the state's key for the new resets
+
+
 class Trainer:
     """Holds the static parts of a run (env, networks, config) and exposes pure functions."""
 
@@ -133,6 +136,21 @@ class Trainer:
             train_return=jnp.asarray(jnp.nan, jnp.float32),
             episodes=EpisodeLog.create(),
         )
+
+    def fresh_envs(self, state):
+        """``state`` (this trainer's, or ``acer.AcerState``: anything with ``env_state``, ``normalizer`` and
+        ``key``) with its training envs reset afresh, as ``init`` resets them (staggered starts included), from a
+        key derived from ``state.key`` (which is left as it is). For a checkpoint of a host-stepped env
+        (gym/, atari/) resumed in a new process, where the engine instances behind ``state.env_state`` were
+        never reset: the episodes in flight at the checkpoint are cut off there (their steps so far stay in the
+        buffer; they never finish, so they are not counted as episodes), the per-env running returns of the
+        reward scaling restart with the new episodes, and everything else (params, optimiser, statistics,
+        buffer, keys, counters, episode log) is kept."""
+        env_state = self.env.reset(jax.random.fold_in(state.key, FRESH_ENVS_SALT), self.cfg.num_envs)
+        if self.cfg.stagger_starts:
+            env_state = stagger_starts(self.env, env_state)
+        normalizer = state.normalizer.replace(running_return=jnp.zeros_like(state.normalizer.running_return))
+        return state.replace(env_state=env_state, normalizer=normalizer)
 
     # -- one iteration -------------------------------------------------------------------------
     def pre_update(self, params, normalizer: Normalizer, buffer: ReplayBuffer, hp: Hyperparams) -> PreUpdate:

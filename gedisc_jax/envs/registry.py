@@ -18,6 +18,12 @@ ENV_NAMES = tuple(sorted(BRAX_ENVS)) + tuple(sorted(GYMNAX_ENVS)) + GYM_ENVS + A
 ENV_LISTS = {"atari49": ATARI_ENVS}  # names that stand for a list of envs (experiments.compare envs=atari49)
 
 
+def host_stepped(name: str) -> bool:
+    """Whether ``make_env(name)`` is stepped outside JAX, its engine state kept in this process (the adapter's
+    ``host_stepped``: gym/<id>, and atari/<Game> with either atari_engine), so a checkpoint cannot hold it."""
+    return name.startswith((GYM_PREFIX, ATARI_PREFIX))
+
+
 def make_env(name: str, episode_length: int | None = None, host_vector: str = "auto", atari_engine: str = "host"):
     """The adapter for ``name``: Brax/MJX (continuous), gymnax (discrete), a host env (gym/<id>; stepped in
     worker processes or in this one, as ``host_vector`` says) or an Atari game (atari/<Game>; by a host call

@@ -3,8 +3,10 @@
 A checkpoint holds everything the rest of the run depends on: the vmapped train state (network params,
 optimiser state, normaliser statistics, env state, replay buffer, α_IS, RNG keys, iteration counter) and
 the logs so far (eval returns and per-iteration metrics), so a resumed run recomputes nothing and its
-results are bit-identical to an uninterrupted run with the same seed. Saves are atomic (orbax writes
-into a temporary directory and renames it) and only the last ``keep`` are kept.
+results are bit-identical to an uninterrupted run with the same seed — for envs stepped inside JAX. A
+host-stepped env's engine (gym/, atari/) lives in the process, outside the state: a resume resets its
+envs afresh (``runner.CompiledRun.fresh_envs``), so that run goes on but is not exact. Saves are atomic
+(orbax writes into a temporary directory and renames it) and only the last ``keep`` are kept.
 
 Once orbax has finished a save, the SHA256 of every file of the step is written to its SHA256SUMS; a
 step without it, or whose files no longer match it (a truncated or bit-flipped file), or that orbax

@@ -131,6 +131,17 @@ def steps_note(cfg) -> str | None:
             f"{cfg.env_steps:,} env steps ({periods}); choose a multiple of eval_every to train exactly total_steps")
 
 
+def resume_note(cfg) -> str | None:
+    """The line a resumed run of a host-stepped env prints: its engines' state was not in the checkpoint, so
+    the runner resets its envs afresh (``runner.CompiledRun.fresh_envs``) and the run is not exact."""
+    from gedisc_jax.envs.registry import host_stepped
+
+    if not host_stepped(cfg.env):
+        return None
+    return (f"note: env={cfg.env} is stepped outside JAX; its episodes in flight at the checkpoint are lost and "
+            f"restart from new resets, so the resumed run is not bit-identical to an uninterrupted one")
+
+
 def autotune_note(cfg, backend: str, xla_flags: str) -> str | None:
     """The line that says XLA's GPU autotuning is off for a network with convolutions: with
     ``--xla_gpu_autotune_level=0`` XLA takes cuDNN's first-listed conv algorithms, and GeDISC's Atari
@@ -231,7 +242,8 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
     print(run_header(cfg, seeds, run_dir), flush=True)
     import jax
 
-    for note in (steps_note(cfg), autotune_note(cfg, jax.default_backend(), os.environ.get("XLA_FLAGS", ""))):
+    for note in (steps_note(cfg), autotune_note(cfg, jax.default_backend(), os.environ.get("XLA_FLAGS", "")),
+                 resume_note(cfg) if resume_dir is not None else None):
         if note is not None:
             print(note, flush=True)
     devices = jax.devices()

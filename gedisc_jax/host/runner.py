@@ -134,7 +134,9 @@ class CompiledRun:
         self.padded_runs = padded = padded_runs(runs, one_device)
         self.blocks = blocks = blocks_per_chunk(cfg.num_evals, chunks)
         self.num_chunks = cfg.num_evals // blocks
-        self.eval_group = eval_group_chunks(cfg, blocks, self.num_chunks, getattr(trainer.env, "host_stepped", False))
+        # gym/, atari/: the engine's state lives in this process, outside the train state (see fresh_envs)
+        self.host_stepped = getattr(trainer.env, "host_stepped", False)
+        self.eval_group = eval_group_chunks(cfg, blocks, self.num_chunks, self.host_stepped)
         self.sharding = sharding = seed_sharding(runs, one_device)  # every leaf of the vmapped state: run axis first
         self.replicated = replicated = NamedSharding(sharding.mesh, PartitionSpec())
         # the same seed keys at every grid point: points differ only in their hyperparameters
@@ -183,6 +185,20 @@ class CompiledRun:
         with concurrent.futures.ThreadPoolExecutor(len(lowered)) as pool:
             self.init, self._evaluate, self.chunk = pool.map(compile_one, lowered)
         self.compile_s = time.perf_counter() - t0
+        self._fresh_envs = None  # compiled at the first resume that needs it (host-stepped envs only)
+
+    def fresh_envs(self, state):
+        """A restored state with its training envs reset afresh (``Trainer.fresh_envs``, vmapped over the run
+        axis like ``init``), for host-stepped envs resumed in a new process: their engine instances hold no
+        state of the checkpoint (they were never reset there), so the episodes in flight restart and the
+        resumed run is not bit-identical to an uninterrupted one. Donates ``state``. Compiled on first use."""
+        if self._fresh_envs is None:
+            t = time.perf_counter()
+            fresh = jax.jit(jax.vmap(self.trainer.fresh_envs), in_shardings=(self.sharding,),
+                            out_shardings=self.sharding, donate_argnums=0)
+            self._fresh_envs = fresh.lower(self.state_shape).compile()
+            self.compile_times["fresh_envs"] = time.perf_counter() - t
+        return self._fresh_envs(state)
 
     def evaluate(self, stacks: list):
         """Returns of up to ``eval_group`` point stacks, [padded runs, eval_group·blocks] on device, the
@@ -235,8 +251,10 @@ def run(cfg: TrainConfig, hp: Hyperparams, seeds: int = 1, seed: int = 0, chunks
     ``on_chunk(done_evals, eval_steps, eval_returns [seeds, n], metrics {name: [seeds, iters]})``
     is called on the host after each chunk with the new rows only (for progress bars and logs).
     ``checkpoints`` (a ``checkpoint.Checkpoints``) saves the whole state when due; with ``resume`` the
-    run continues from its latest checkpoint (``on_chunk`` first receives the restored rows at once).
-    A NaN/Inf raises ``NonFiniteError`` after the chunk it appears in; the last checkpoint stays."""
+    run continues from its latest checkpoint (``on_chunk`` first receives the restored rows at once); a
+    host-stepped env's training envs are then reset afresh (``CompiledRun.fresh_envs``), so only JAX-native
+    envs resume bit-identically. A NaN/Inf raises ``NonFiniteError`` after the chunk it appears in; the last
+    checkpoint stays."""
     validate(cfg, hp)
     return _train(cfg, hp, seeds, seed, chunks, on_chunk, points=0, checkpoints=checkpoints, resume=resume)
 
@@ -288,6 +306,8 @@ def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None
 
     if resume:
         last, state, old_evals, old_metrics = checkpoints.restore(compiled.state_shape)
+        if compiled.host_stepped:  # the engine instances of this process were never reset: new episodes
+            state = compiled.fresh_envs(state)
         start = last + 1
         trained[0] = start * blocks
         evals.append(old_evals)
