@@ -335,6 +335,11 @@ def validate_run_options(run_opts: Mapping[str, Any]) -> None:
     if not isinstance(v, bool):
         raise ConfigError(f"preempt_checkpoint={v!r} must be true or false (whether SIGTERM saves a checkpoint "
                           f"with checkpoint_every=0)")
+    env = run_opts.get("env")
+    if run_opts.get("distributed") is True and isinstance(env, str) and env.startswith("atari/") \
+            and run_opts.get("atari_engine") == "ffi":
+        raise ConfigError("atari_engine=ffi runs on one device of one process (XLA cannot split its custom calls); "
+                          "use atari_engine=host with distributed=true")
 
 
 def suite_of(env: str) -> str | None:

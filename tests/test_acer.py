@@ -371,10 +371,12 @@ def test_gradients_are_baselines_loss_gradient_unless_the_trust_region_binds(tru
         np.testing.assert_allclose(flat(grads), flat(want), rtol=2e-4, atol=1e-6)
 
 
-def test_gradients_leave_masked_rows_out():
+@pytest.mark.parametrize("trust_region,delta", [(False, 1.0), (True, 1e-3)])
+def test_gradients_leave_masked_rows_out(trust_region, delta):
     """atari_engine=ffi's reset steps (Segment.valid False, each right after an episode end): the gradient is
-    that of baselines' loss with every mean over the valid rows, and no content of a masked row reaches it."""
-    trainer, hp = _tiny_trainer(trust_region=False, truncation="terminal", trunc_c=1.3)
+    that of baselines' loss with every mean over the valid rows (without a binding trust region), and no
+    content of a masked row reaches it (with one too: a masked row's g is 0, so is its projection)."""
+    trainer, hp = _tiny_trainer(trust_region=trust_region, trust_delta=delta, truncation="terminal", trunc_c=1.3)
     hp = hp.as_arrays()
     T, E, A = 20, 8, 2
     ks = jax.random.split(jax.random.PRNGKey(4), 12)
@@ -389,19 +391,23 @@ def test_gradients_leave_masked_rows_out():
                        mu=jax.random.dirichlet(ks[7], jnp.ones(A) * 0.7, (T, E)), valid=valid)
     normalizer = Normalizer.create((4,), E, False, False)
     gradients = jax.jit(trainer.gradients)
-    grads, metrics = gradients(params, params, seg, normalizer, hp)
+    avg_params = jax.tree_util.tree_map(lambda x: x + 0.2 * jax.random.normal(ks[2], x.shape), params)
+    grads, metrics = gradients(params, avg_params, seg, normalizer, hp)
     flat = lambda tree: np.concatenate([np.ravel(x) for x in jax.tree_util.tree_leaves(tree)])
-    masked = jax.jit(jax.grad(lambda p: _baselines_loss(trainer, p, seg, hp, valid.astype(jnp.float32))))(params)
-    np.testing.assert_allclose(flat(grads), flat(masked), rtol=2e-4, atol=1e-6)
-    unmasked = jax.jit(jax.grad(lambda p: _baselines_loss(trainer, p, seg, hp)))(params)
-    assert not np.allclose(flat(grads), flat(unmasked), rtol=1e-2, atol=1e-4)  # the masked rows would count
+    if not trust_region:
+        masked = jax.jit(jax.grad(lambda p: _baselines_loss(trainer, p, seg, hp, valid.astype(jnp.float32))))(params)
+        np.testing.assert_allclose(flat(grads), flat(masked), rtol=2e-4, atol=1e-6)
+        unmasked = jax.jit(jax.grad(lambda p: _baselines_loss(trainer, p, seg, hp)))(params)
+        assert not np.allclose(flat(grads), flat(unmasked), rtol=1e-2, atol=1e-4)  # the masked rows would count
+    else:
+        assert float(metrics["trust_region_adj"]) > 0  # the projection binds on valid rows
     bad = ~valid
     other = seg.replace(obs=seg.obs.at[:T].set(jnp.where(bad[..., None], 50.0, seg.obs[:T])),
                         action=jnp.where(bad, 1 - seg.action, seg.action), reward=jnp.where(bad, 9.0, seg.reward),
                         mu=jnp.where(bad[..., None], jnp.asarray([0.99, 0.01]), seg.mu))
-    grads2, metrics2 = gradients(params, params, other, normalizer, hp)
+    grads2, metrics2 = gradients(params, avg_params, other, normalizer, hp)
     np.testing.assert_allclose(flat(grads2), flat(grads), rtol=1e-5, atol=1e-7)
-    for k in ("policy_loss", "q_loss", "entropy", "mean_rho", "explained_variance"):
+    for k in ("policy_loss", "q_loss", "entropy", "mean_rho", "explained_variance", "trust_region_adj"):
         np.testing.assert_allclose(float(metrics2[k]), float(metrics[k]), rtol=1e-5, err_msg=k)
 
 

@@ -79,6 +79,30 @@ def test_ffi_stream_is_the_host_stream_with_a_masked_reset_step_after_each_game(
     assert games >= 2 * E and truncations > 0 and f_term.sum() > games  # lives lost, games over, games cut
 
 
+def test_evaluations_equal_the_host_engines(low_cap):
+    """Whole games with raw scores on the eval instances (role "eval"): the same returns from both engines,
+    for one point and for a vmapped stack of points evaluated twice on the same instances."""
+    from gedisc_jax.core.evaluation import evaluate
+    from gedisc_jax.core.networks import make_networks
+    from gedisc_jax.core.normalization import RunningMeanStd
+
+    ffi, host = make_env("atari/Breakout", atari_engine="ffi"), make_env("atari/Breakout")
+    nets = make_networks(ffi.action_size, (8,), True, 3, "mlp")
+    params = jax.vmap(lambda k: nets.init(k, ffi.obs_shape))(jax.random.split(jax.random.PRNGKey(0), 2))
+    rms = RunningMeanStd.create(enabled=False)
+    keys = jax.random.split(jax.random.PRNGKey(7), 2)
+
+    def returns(env):
+        one = lambda p, k: evaluate(env, nets, p, rms, k, 3, "sample")
+        stack = jax.jit(jax.vmap(one))
+        return np.asarray(stack(params, keys)), np.asarray(stack(params, keys[::-1]))
+
+    got, want = returns(ffi), returns(host)
+    np.testing.assert_array_equal(got[0], want[0])
+    np.testing.assert_array_equal(got[1], want[1])
+    assert (want[0] > 0).all() and (want[1] > 0).all()  # whole games scored (a lost life does not end them)
+
+
 def test_rollout_stores_reset_steps_as_masked_rows_and_books_the_games(low_cap):
     from gedisc_jax.core.networks import make_networks
     from gedisc_jax.core.normalization import Normalizer

@@ -12,8 +12,8 @@ Design (as ``host``): reset and step are ``jax.pure_callback`` calls with
 seeds × envs batch at once; the instances live on the host, one ``AtariVectorEnv`` per (game, role,
 batch size); a per-instance tick threads through the calls so XLA can neither reorder nor merge steps.
 ale-py also offers an XLA FFI step, but only with next-step auto-reset (the step after an episode end
-is a reset that ignores the action), which this pipeline's buffer does not model; the host call keeps
-the same-step contract of every other adapter. Observations stay uint8 ([84, 84, 4], channels last),
+is a reset that ignores the action): ``atari_engine=ffi`` (atari_ffi.py) uses it, with those steps masked
+out of training; this host call (the default) keeps the same-step contract of every other adapter. Observations stay uint8 ([84, 84, 4], channels last),
 so the replay buffer holds 1 byte per pixel.
 """
 from __future__ import annotations

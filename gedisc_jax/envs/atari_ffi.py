@@ -105,6 +105,7 @@ class FfiPhysics(struct.PyTreeNode):
     obs: jax.Array  # [E, 84, 84, 4] uint8
     episode_frame: jax.Array  # [E] int32, the engine's frame counter of the current game (a reset sends it back)
     game_return: jax.Array  # [E] float32, raw score of the current game so far
+    ended: jax.Array  # [E] bool, the last step ended an episode (only then may the engine reset at the next)
     role: str = struct.field(pytree_node=False, default="train")
 
 
@@ -147,19 +148,22 @@ class AtariFfiEnv(AtariEnv):
     def reset(self, key: jax.Array, num_envs: int, with_pool: bool = True) -> EnvState:
         role = self._role(with_pool)
         obs, episode_frame = self._reset_call[role](instance_keys(key, num_envs))
-        physics = FfiPhysics(obs, episode_frame, jnp.zeros((num_envs,), jnp.float32), role)
+        physics = FfiPhysics(obs, episode_frame, jnp.zeros((num_envs,), jnp.float32), jnp.zeros((num_envs,), bool),
+                             role)
         return EnvState(physics=physics, reset_pool=None, step_count=jnp.zeros((num_envs,), jnp.int32),
                         episode_return=jnp.zeros((num_envs,), jnp.float32))
 
     def step(self, state: EnvState, action: jax.Array) -> tuple[EnvState, StepResult]:
         phys = state.physics
         obs, raw_reward, term, trunc, episode_frame = self._step_call[phys.role](action)
-        reset_step = episode_frame < phys.episode_frame  # the engine started a new game instead of acting
+        # the engine started a new game instead of acting: only right after an episode end, where its frame
+        # counter goes back (so a reset row always follows a cut trace: docs/ALGORITHMS.md §1)
+        reset_step = phys.ended & (episode_frame < phys.episode_frame)
         raw_reward = raw_reward.astype(jnp.float32)
         finished = jnp.where(reset_step, phys.game_return, 0.0)
         game_return = jnp.where(reset_step, 0.0, phys.game_return + raw_reward)
         reward = jnp.sign(raw_reward) if phys.role == "train" else raw_reward
-        physics = phys.replace(obs=obs, episode_frame=episode_frame, game_return=game_return)
+        physics = phys.replace(obs=obs, episode_frame=episode_frame, game_return=game_return, ended=term | trunc)
         new_state, result = record_step(state, physics, obs, reward, term, trunc & ~term, episode_end=reset_step,
                                         finished_return=finished)
         return new_state, result.replace(valid=~reset_step)

@@ -3,6 +3,7 @@ reporting progress and streaming logs between chunks (the only host round-trips)
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
 import dataclasses
 import time
 from typing import Callable, Sequence
@@ -115,6 +116,22 @@ def eval_group_chunks(cfg: TrainConfig, blocks: int, num_chunks: int, host_stepp
     return max(1, min(num_chunks, -(-cfg.eval_batch // blocks)))
 
 
+@contextlib.contextmanager
+def no_persistent_cache(active: bool):
+    """JAX's persistent compilation cache off while compiling (``active``): atari_ffi's programs hold the
+    engine's address as a constant, so no other process could reuse them, and with address randomisation off
+    one might be handed another engine's address. Global, not thread-local, as XLA compiles in threads."""
+    if not active:
+        yield
+        return
+    before = jax.config.jax_enable_compilation_cache
+    jax.config.update("jax_enable_compilation_cache", False)
+    try:
+        yield
+    finally:
+        jax.config.update("jax_enable_compilation_cache", before)
+
+
 class CompiledRun:
     """AOT-compiled programs for one (config, seeds, seed, chunks): ``init`` (train state and the
     step-0 eval points), ``chunk`` (``blocks`` blocks of iterations → metrics and eval points) and
@@ -182,8 +199,9 @@ class CompiledRun:
 
         # XLA compiles outside the GIL: the programs (each with its own copy of the physics) compile
         # in parallel, so compile time is the longest of them, not their sum.
-        with concurrent.futures.ThreadPoolExecutor(len(lowered)) as pool:
+        with no_persistent_cache(one_device), concurrent.futures.ThreadPoolExecutor(len(lowered)) as pool:
             self.init, self._evaluate, self.chunk = pool.map(compile_one, lowered)
+        self.one_device = one_device
         self.compile_s = time.perf_counter() - t0
         self._fresh_envs = None  # compiled at the first resume that needs it (host-stepped envs only)
 
@@ -196,7 +214,8 @@ class CompiledRun:
             t = time.perf_counter()
             fresh = jax.jit(jax.vmap(self.trainer.fresh_envs), in_shardings=(self.sharding,),
                             out_shardings=self.sharding, donate_argnums=0)
-            self._fresh_envs = fresh.lower(self.state_shape).compile()
+            with no_persistent_cache(self.one_device):
+                self._fresh_envs = fresh.lower(self.state_shape).compile()
             self.compile_times["fresh_envs"] = time.perf_counter() - t
         return self._fresh_envs(state)
 

@@ -133,14 +133,16 @@ def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float
         hps = [hp.replace(value_clip=hp.eps1) for hp in hps]
     for hp in hps:
         validate(cfg, hp)
-    env = make_env(cfg.env, cfg.episode_length)
+    env = make_env(cfg.env, cfg.episode_length, cfg.host_vector, cfg.atari_engine)
     # the algorithm's trainer says what one run holds (train.estimate_run_bytes: M batches; ACER: its replay)
     trainer = ALGORITHMS[cfg.algo].trainer_class()
     run_bytes = trainer.run_bytes(cfg, env, 1 if cfg.network == "nature_cnn" else 4)
     budget = int(MEMORY_FRACTION * (memory_bytes or device_memory_bytes()))
     import jax
 
-    plan = plan_sweep(len(points), seeds, run_bytes, budget, jax.device_count())
+    # atari_engine=ffi keeps every run on one device (runner.run_devices)
+    devices = 1 if getattr(env, "single_device", False) else jax.device_count()
+    plan = plan_sweep(len(points), seeds, run_bytes, budget, devices)
     if points_per_program is not None:
         if points_per_program <= 0 or len(points) % points_per_program:
             raise ConfigError(f"points_per_program={points_per_program} must divide the {len(points)} points")
