@@ -51,3 +51,25 @@ def final_checkpoint(run_dir) -> dict:
         restored = manager.restore(steps[-1], args=ocp.args.Composite(state=ocp.args.StandardRestore(),
                                                                       logs=ocp.args.StandardRestore()))
     return {k: np.asarray(v) for k, v in restored["state"].items()}
+
+
+def cnn_rollout(env, num_envs: int, steps: int, reward_scale: bool = False):
+    """A Nature-CNN policy (fixed random weights) acting ``steps`` steps in ``num_envs`` envs of an Atari
+    adapter through the rollout stage: (batch, stats, EpisodeLog of the rollout, normaliser after it)."""
+    import jax
+
+    from gedisc_jax.core.networks import make_networks
+    from gedisc_jax.core.normalization import Normalizer
+    from gedisc_jax.core.rollout import EpisodeLog, collect_rollout
+
+    nets = make_networks(env.action_size, discrete=True, obs_ndim=3, network="nature_cnn")
+    params = nets.init(jax.random.PRNGKey(0), env.obs_shape)
+
+    @jax.jit
+    def go(key):
+        state = env.reset(key, num_envs)
+        norm = Normalizer.create(env.obs_shape, num_envs, obs_norm=False, reward_scale=reward_scale)
+        _, norm, batch, stats = collect_rollout(env, nets, params, state, norm, key, steps, 0.99)
+        return batch, stats, EpisodeLog.create().record(stats), norm
+
+    return go(jax.random.PRNGKey(1))

@@ -76,22 +76,10 @@ def test_atari_names_and_presets():
 
 
 def test_nature_cnn_policy_acts_on_frames_in_a_rollout():
-    from gedisc_jax.core.networks import make_networks
-    from gedisc_jax.core.normalization import Normalizer
-    from gedisc_jax.core.rollout import EpisodeLog, collect_rollout
+    from helpers import cnn_rollout
 
     env = make_env("atari/Breakout")
-    nets = make_networks(env.action_size, discrete=True, obs_ndim=3, network="nature_cnn")
-    params = nets.init(jax.random.PRNGKey(0), env.obs_shape)
-
-    @jax.jit
-    def go(key):
-        state = env.reset(key, E)
-        norm = Normalizer.create(env.obs_shape, E, obs_norm=False, reward_scale=False)
-        _, _, batch, stats = collect_rollout(env, nets, params, state, norm, key, 64, 0.99)
-        return batch, stats, EpisodeLog.create().record(stats)
-
-    batch, stats, log = go(jax.random.PRNGKey(1))
+    batch, stats, log, _ = cnn_rollout(env, E, 64)
     assert batch.obs.dtype == jnp.uint8 and batch.obs.shape == (64, E, 84, 84, 4)
     assert batch.behaviour_params.shape == (64, E, env.action_size)  # logits stored as the behaviour policy
     np.testing.assert_allclose(np.exp(batch.behaviour_log_prob), np.take_along_axis(

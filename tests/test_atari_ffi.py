@@ -104,22 +104,10 @@ def test_evaluations_equal_the_host_engines(low_cap):
 
 
 def test_rollout_stores_reset_steps_as_masked_rows_and_books_the_games(low_cap):
-    from gedisc_jax.core.networks import make_networks
-    from gedisc_jax.core.normalization import Normalizer
-    from gedisc_jax.core.rollout import EpisodeLog, collect_rollout
+    from helpers import cnn_rollout
 
     env = make_env("atari/Breakout", atari_engine="ffi")
-    nets = make_networks(env.action_size, discrete=True, obs_ndim=3, network="nature_cnn")
-    params = nets.init(jax.random.PRNGKey(0), env.obs_shape)
-
-    @jax.jit
-    def go(key):
-        state = env.reset(key, E)
-        norm = Normalizer.create(env.obs_shape, E, obs_norm=False, reward_scale=True)
-        _, norm, batch, stats = collect_rollout(env, nets, params, state, norm, key, 200, 0.99)
-        return batch, stats, EpisodeLog.create().record(stats), norm
-
-    batch, stats, log, norm = go(jax.random.PRNGKey(1))
+    batch, stats, log, norm = cnn_rollout(env, E, 200, reward_scale=True)
     valid = np.asarray(batch.valid)
     assert valid.shape == (200, E) and 0 < (~valid).sum() < valid.size
     np.testing.assert_array_equal(np.asarray(stats.finished), ~valid)  # a game is booked at its reset step
