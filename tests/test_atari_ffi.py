@@ -140,7 +140,24 @@ def test_ffi_runs_train_on_one_device_with_ppo_and_acer(low_cap, capsys):
     assert result.final_state.buffer.data.valid.shape == (1, 3, 32, 2)  # seeds × slots × T × E
     assert np.isfinite(result.metrics["q_loss"]).all() and result.metrics["updates"].sum() > 8  # replay ran
     assert result.train_episodes["train_episodes"][0] >= 2  # each env's game was cut by the cap: reset steps
-    with pytest.raises(SystemExit) as stop:  # one line, exit 2, before anything is built
-        resolve(["env=atari/Breakout", "atari_engine=fast"])
-    assert stop.value.code == 2
-    assert capsys.readouterr().err.strip() == "error: atari_engine='fast' is not valid; choose one of: host, ffi"
+    for overrides, line in ((["atari_engine=fast"], "error: atari_engine='fast' is not valid; choose one of: host, ffi"),
+                            (["atari_engine=ffi", "distributed=true"], "error: atari_engine=ffi runs on one device of "
+                             "one process (XLA cannot split its custom calls); use atari_engine=host with "
+                             "distributed=true")):
+        with pytest.raises(SystemExit) as stop:  # one line, exit 2, before anything is built
+            resolve(["env=atari/Breakout"] + overrides)
+        assert stop.value.code == 2 and capsys.readouterr().err.strip() == line
+
+
+def test_ffi_programs_bypass_the_persistent_compilation_cache():
+    """Their constants hold the engine's address, valid in this process only (host/runner.no_persistent_cache)."""
+    from gedisc_jax.host.runner import no_persistent_cache
+
+    before = jax.config.jax_enable_compilation_cache
+    with no_persistent_cache(False):
+        assert jax.config.jax_enable_compilation_cache == before
+    with pytest.raises(RuntimeError):
+        with no_persistent_cache(True):
+            assert jax.config.jax_enable_compilation_cache is False
+            raise RuntimeError("a failed compile")
+    assert jax.config.jax_enable_compilation_cache == before  # restored, even after an error
