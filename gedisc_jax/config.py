@@ -39,6 +39,8 @@ NETWORKS = ("auto", "mlp", "nature_cnn", "minatar_cnn")  # see networks.choose_n
 ACTIVATIONS = tuple(_ACTIVATIONS)
 HOST_VECTORS = HOST_VECTOR_MODES
 ATARI_ENGINES = ("host", "ffi")  # envs.registry.make_env: atari.AtariEnv, atari_ffi.AtariFfiEnv
+FFI_ONE_PROCESS = ("atari_engine=ffi runs on one device of one process (XLA cannot split its custom calls); "
+                   "use atari_engine=host with distributed=true")
 
 
 class ConfigError(ValueError):
@@ -338,8 +340,7 @@ def validate_run_options(run_opts: Mapping[str, Any]) -> None:
     env = run_opts.get("env")
     if run_opts.get("distributed") is True and isinstance(env, str) and env.startswith("atari/") \
             and run_opts.get("atari_engine") == "ffi":
-        raise ConfigError("atari_engine=ffi runs on one device of one process (XLA cannot split its custom calls); "
-                          "use atari_engine=host with distributed=true")
+        raise ConfigError(FFI_ONE_PROCESS)
 
 
 def suite_of(env: str) -> str | None:

@@ -13,8 +13,8 @@ seeds × envs batch at once; the instances live on the host, one ``AtariVectorEn
 batch size); a per-instance tick threads through the calls so XLA can neither reorder nor merge steps.
 ale-py also offers an XLA FFI step, but only with next-step auto-reset (the step after an episode end
 is a reset that ignores the action): ``atari_engine=ffi`` (atari_ffi.py) uses it, with those steps masked
-out of training; this host call (the default) keeps the same-step contract of every other adapter. Observations stay uint8 ([84, 84, 4], channels last),
-so the replay buffer holds 1 byte per pixel.
+out of training; this host call (the default) keeps the same-step contract of every other adapter.
+Observations stay uint8 ([84, 84, 4], channels last), so the replay buffer holds 1 byte per pixel.
 """
 from __future__ import annotations
 
@@ -49,20 +49,27 @@ def rom_name(game: str) -> str:
     return re.sub(r"(?<!^)(?=[A-Z])", "_", game).lower()
 
 
+def ale_vector_env(game: str, n: int, train: bool, autoreset_mode: str):
+    """ale-py's vector engine with the DeepMind preprocessing of this module's docstring, for both engines
+    (``AtariSet``: same-step auto-reset; atari_ffi: next-step, the only mode of its FFI targets). ``train``:
+    a lost life is reported as a termination (the game goes on); rewards are always raw here. The frame cap
+    is read at call time (tests lower MAX_FRAMES)."""
+    from ale_py.vector_env import AtariVectorEnv
+
+    return AtariVectorEnv(rom_name(game), n, autoreset_mode=autoreset_mode, episodic_life=False,
+                          life_loss_info=train, reward_clipping=False, repeat_action_probability=0.0, noop_max=30,
+                          frameskip=FRAME_SKIP, maxpool=True, stack_num=4, img_height=84, img_width=84,
+                          grayscale=True, use_fire_reset=True, max_num_frames_per_episode=MAX_FRAMES)
+
+
 class AtariSet:
     """``n`` instances of one game for one role, stepped together. ``train``: life loss terminates and
     rewards are clipped; otherwise whole games and raw rewards."""
 
     def __init__(self, game: str, n: int, train: bool):
-        from ale_py.vector_env import AtariVectorEnv
-
         self.n, self.train = n, train
         self.lock = threading.Lock()
-        self.vec = AtariVectorEnv(rom_name(game), n, autoreset_mode="SameStep", episodic_life=False,
-                                  life_loss_info=train, reward_clipping=False, repeat_action_probability=0.0,
-                                  noop_max=30, frameskip=FRAME_SKIP, maxpool=True, stack_num=4, img_height=84,
-                                  img_width=84, grayscale=True, use_fire_reset=True,
-                                  max_num_frames_per_episode=MAX_FRAMES)
+        self.vec = ale_vector_env(game, n, train, "SameStep")
         self.game_return = np.zeros(n, np.float64)
         self.episode_frame = np.zeros(n, np.int64)
 

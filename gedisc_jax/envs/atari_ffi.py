@@ -32,8 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from . import atari
-from .atari import FRAME_SKIP, AtariEnv, rom_name
+from .atari import AtariEnv, ale_vector_env
 from .base import EnvState, StepResult, record_step
 from .host import instance_keys
 
@@ -54,15 +53,8 @@ class FfiSet:
     """``n`` engine instances of one game for one role in next-step auto-reset mode, and their handle."""
 
     def __init__(self, game: str, n: int, train: bool):
-        from ale_py.vector_env import AtariVectorEnv
-
         self.n = n
-        # the host adapter's settings (atari.AtariSet), in the only auto-reset mode the FFI targets support
-        self.vec = AtariVectorEnv(rom_name(game), n, autoreset_mode="NextStep", episodic_life=False,
-                                  life_loss_info=train, reward_clipping=False, repeat_action_probability=0.0,
-                                  noop_max=30, frameskip=FRAME_SKIP, maxpool=True, stack_num=4, img_height=84,
-                                  img_width=84, grayscale=True, use_fire_reset=True,
-                                  max_num_frames_per_episode=atari.MAX_FRAMES)  # read here: tests lower it
+        self.vec = ale_vector_env(game, n, train, "NextStep")  # the only auto-reset mode of the FFI targets
         _register_targets(self.vec)
         self.handle = np.frombuffer(self.vec.ale.handle(), np.uint8).copy()
 

@@ -15,7 +15,7 @@ from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from gedisc_jax import faults
-from gedisc_jax.config import HYPERPARAM_KEYS, ConfigError, Hyperparams, TrainConfig, validate
+from gedisc_jax.config import FFI_ONE_PROCESS, HYPERPARAM_KEYS, ConfigError, Hyperparams, TrainConfig, validate
 from gedisc_jax.core.train import Trainer, make_train
 
 
@@ -25,17 +25,21 @@ def seed_keys(seed: int, seeds: int) -> jax.Array:
     return jnp.stack([jax.random.fold_in(base, i) for i in range(seeds)])
 
 
+def usable_devices(one_device: bool = False) -> int:
+    """The devices a run axis may use: all of them, or 1 where the env's engine is a side-effecting custom
+    call that XLA cannot split over devices (``one_device``: atari_ffi.AtariFfiEnv.single_device; one
+    process only)."""
+    if not one_device:
+        return jax.device_count()
+    if jax.process_count() > 1:  # config.validate_run_options says so before anything starts
+        raise ConfigError(FFI_ONE_PROCESS)
+    return 1
+
+
 def run_devices(runs: int, one_device: bool = False) -> int:
     """How many devices the run axis spreads over: every device of every process in a distributed run
-    (each process must drive its own); in one process, all local devices but never more than ``runs``.
-    ``one_device``: the env's engine is a side-effecting custom call that XLA cannot split over devices
-    (atari_ffi.AtariFfiEnv.single_device), so one device of one process."""
-    n = jax.device_count()
-    if one_device:
-        if jax.process_count() > 1:
-            raise ConfigError("atari_engine=ffi runs on one device of one process; use atari_engine=host for a "
-                              "distributed run")
-        return 1
+    (each process must drive its own); in one process, all usable devices but never more than ``runs``."""
+    n = usable_devices(one_device)
     return n if jax.process_count() > 1 else min(n, runs)
 
 

@@ -125,7 +125,7 @@ def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float
 
     from gedisc_jax.core.parts import ALGORITHMS
     from gedisc_jax.envs.registry import make_env
-    from .runner import run_sweep
+    from .runner import run_sweep, usable_devices
 
     points = grid_points(grid)
     hps = [base.replace(**p) for p in points]
@@ -138,11 +138,8 @@ def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float
     trainer = ALGORITHMS[cfg.algo].trainer_class()
     run_bytes = trainer.run_bytes(cfg, env, 1 if cfg.network == "nature_cnn" else 4)
     budget = int(MEMORY_FRACTION * (memory_bytes or device_memory_bytes()))
-    import jax
-
-    # atari_engine=ffi keeps every run on one device (runner.run_devices)
-    devices = 1 if getattr(env, "single_device", False) else jax.device_count()
-    plan = plan_sweep(len(points), seeds, run_bytes, budget, devices)
+    # atari_engine=ffi keeps every run on one device
+    plan = plan_sweep(len(points), seeds, run_bytes, budget, usable_devices(getattr(env, "single_device", False)))
     if points_per_program is not None:
         if points_per_program <= 0 or len(points) % points_per_program:
             raise ConfigError(f"points_per_program={points_per_program} must divide the {len(points)} points")
