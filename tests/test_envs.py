@@ -24,6 +24,24 @@ def test_unknown_env_is_rejected():
         BraxEnv("nope")
 
 
+def test_adapter_class_and_host_stepped_follow_the_adapters():
+    """registry.host_stepped reads the adapter's own flag (nothing built): gym/ and both Atari engines are
+    stepped outside JAX, Brax and gymnax are not; an unknown name is the one-line ValueError."""
+    from gedisc_jax.envs.atari import AtariEnv
+    from gedisc_jax.envs.atari_ffi import AtariFfiEnv
+    from gedisc_jax.envs.gymnax import GymnaxEnv
+    from gedisc_jax.envs.host import HostEnv
+    from gedisc_jax.envs.registry import adapter_class, host_stepped
+
+    cases = {("humanoid", "host"): (BraxEnv, False), ("cartpole", "host"): (GymnaxEnv, False),
+             ("gym/Hopper-v5", "host"): (HostEnv, True), ("atari/Pong", "host"): (AtariEnv, True),
+             ("atari/Pong", "ffi"): (AtariFfiEnv, True)}
+    for (name, engine), (cls, stepped) in cases.items():
+        assert adapter_class(name, engine) is cls and host_stepped(name, engine) is stepped, (name, engine)
+    with pytest.raises(ValueError, match="unknown env 'nope'; valid: "):
+        make_env("nope")
+
+
 def test_registry_uses_mjx_where_brax_supports_it():
     assert BRAX_ENVS["humanoid"] == BRAX_ENVS["ant"] == BRAX_ENVS["inverted_pendulum"] == "mjx"
 

@@ -18,22 +18,32 @@ ENV_NAMES = tuple(sorted(BRAX_ENVS)) + tuple(sorted(GYMNAX_ENVS)) + GYM_ENVS + A
 ENV_LISTS = {"atari49": ATARI_ENVS}  # names that stand for a list of envs (experiments.compare envs=atari49)
 
 
-def host_stepped(name: str) -> bool:
+def adapter_class(name: str, atari_engine: str = "host") -> type:
+    """The adapter class that runs ``name`` (nothing is built): Brax/MJX, gymnax, a host env (gym/<id>) or an
+    Atari game (atari/<Game>, by a host call or by ale-py's XLA FFI targets, as ``atari_engine`` says)."""
+    if name.startswith(GYM_PREFIX):
+        return HostEnv
+    if name.startswith(ATARI_PREFIX):
+        return AtariFfiEnv if atari_engine == "ffi" else AtariEnv
+    if name in GYMNAX_ENVS:
+        return GymnaxEnv
+    if name not in BRAX_ENVS:
+        raise ValueError(f"unknown env {name!r}; valid: {', '.join(ENV_NAMES)}")
+    return BraxEnv
+
+
+def host_stepped(name: str, atari_engine: str = "host") -> bool:
     """Whether ``make_env(name)`` is stepped outside JAX, its engine state kept in this process (the adapter's
-    ``host_stepped``: gym/<id>, and atari/<Game> with either atari_engine), so a checkpoint cannot hold it."""
-    return name.startswith((GYM_PREFIX, ATARI_PREFIX))
+    ``host_stepped``), so a checkpoint cannot hold it."""
+    return getattr(adapter_class(name, atari_engine), "host_stepped", False)
 
 
 def make_env(name: str, episode_length: int | None = None, host_vector: str = "auto", atari_engine: str = "host"):
-    """The adapter for ``name``: Brax/MJX (continuous), gymnax (discrete), a host env (gym/<id>; stepped in
-    worker processes or in this one, as ``host_vector`` says) or an Atari game (atari/<Game>; by a host call
-    or by ale-py's XLA FFI targets, as ``atari_engine`` says)."""
-    if name.startswith(GYM_PREFIX):
+    """The adapter for ``name`` (``adapter_class``); a host env is stepped in worker processes or in this one,
+    as ``host_vector`` says."""
+    cls = adapter_class(name, atari_engine)
+    if cls is HostEnv:
         return HostEnv(name, episode_length, host_vector)
-    if name.startswith(ATARI_PREFIX):
-        return (AtariFfiEnv if atari_engine == "ffi" else AtariEnv)(name, episode_length)
-    if name in GYMNAX_ENVS:
-        return GymnaxEnv(name, episode_length)
-    if name not in BRAX_ENVS:
-        raise ValueError(f"unknown env {name!r}; valid: {', '.join(ENV_NAMES)}")
-    return BraxEnv(name, episode_length or 1000)
+    if cls is BraxEnv:
+        return BraxEnv(name, episode_length or 1000)
+    return cls(name, episode_length)

@@ -136,7 +136,7 @@ def resume_note(cfg) -> str | None:
     the runner resets its envs afresh (``runner.CompiledRun.fresh_envs``) and the run is not exact."""
     from gedisc_jax.envs.registry import host_stepped
 
-    if not host_stepped(cfg.env):
+    if not host_stepped(cfg.env, cfg.atari_engine):
         return None
     return (f"note: env={cfg.env} is stepped outside JAX; its episodes in flight at the checkpoint are lost and "
             f"restart from new resets, so the resumed run is not bit-identical to an uninterrupted one")
