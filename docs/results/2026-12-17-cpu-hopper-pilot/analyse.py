@@ -9,25 +9,21 @@ from pathlib import Path
 
 import numpy as np
 
+from gedisc_jax.reporting.report import load_run
 from gedisc_jax.reporting.stats import bootstrap_ci, final_return, mean_return, welch_t_test
 
 HERE = Path(__file__).resolve().parent
 
 
-def steps(run_dir: Path) -> np.ndarray:
-    rows = list(csv.DictReader(open(run_dir / "eval.csv")))
-    return np.array(sorted({int(r["env_steps"]) for r in rows}))
-
-
-def returns(run_dir: Path) -> np.ndarray:
-    rows = list(csv.DictReader(open(run_dir / "eval.csv")))
-    seeds = sorted({int(r["seed"]) for r in rows})
-    return np.array([[float(r["return"]) for r in rows if int(r["seed"]) == s] for s in seeds])
+def curve(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
+    """[seeds, evaluations] returns and their env steps, read as experiments.plot reads a run directory."""
+    run = load_run(run_dir)
+    return run.eval_returns, run.eval_steps
 
 
 def runs():
     (ppo,) = HERE.glob("hopper_ppo_*")
-    yield "PPO (preset, seeds 0–2)", returns(ppo), steps(ppo)
+    yield ("PPO (preset, seeds 0–2)", *curve(ppo))
     for sweep in sorted(HERE.glob("sweep_hopper_gedisc_*")):
         if not (sweep / "sweep.csv").is_file():  # not finished
             continue
@@ -37,7 +33,7 @@ def runs():
         axes = reader.fieldnames[1:reader.fieldnames.index("seeds")]  # point, <grid axes>, seeds, ...
         for row in reader:
             label = "GeDISC " + ", ".join(f"{k}={row[k]}" for k in row if k in axes)
-            yield f"{label} (seeds {first}–{first + int(row['seeds']) - 1})", returns(sweep / f"point_{row['point']}"), steps(sweep / f"point_{row['point']}")
+            yield f"{label} (seeds {first}–{first + int(row['seeds']) - 1})", *curve(sweep / f"point_{row['point']}")
 
 
 def main():
