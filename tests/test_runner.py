@@ -7,6 +7,7 @@ import dataclasses
 import numpy as np
 
 from gedisc_jax import preset
+from gedisc_jax.host import runner
 from gedisc_jax.host.runner import compiled_run, eval_group_chunks, run
 
 from helpers import CARTPOLE_TINY, CHECKPOINT_ARGS, config_from_overrides
@@ -14,21 +15,31 @@ from helpers import CARTPOLE_TINY, CHECKPOINT_ARGS, config_from_overrides
 
 def test_eval_group_chunks():
     cfg, _ = preset("gedisc", **{**CARTPOLE_TINY, "total_steps": 8192, "eval_batch": 6})
-    assert eval_group_chunks(cfg, blocks=2, num_chunks=4, host_stepped=False) == 3  # ⌈6 / 2⌉
-    assert eval_group_chunks(cfg, blocks=2, num_chunks=2, host_stepped=False) == 2  # never more than the run has
-    assert eval_group_chunks(cfg, blocks=8, num_chunks=4, host_stepped=False) == 1  # a chunk holds enough points
-    assert eval_group_chunks(cfg, blocks=2, num_chunks=4, host_stepped=True) == 1  # host envs: one chunk per call
+    assert runner.EVAL_CALLS_MIN == 4
+    assert eval_group_chunks(cfg, blocks=2, num_chunks=16, host_stepped=False) == 3  # ⌈6 / 2⌉
+    assert eval_group_chunks(cfg, blocks=2, num_chunks=8, host_stepped=False) == 2  # at least 4 calls: ⌈8 / 4⌉
+    assert eval_group_chunks(cfg, blocks=2, num_chunks=9, host_stepped=False) == 3  # ⌈9 / 4⌉: calls of 3, 3, 3
+    assert eval_group_chunks(cfg, blocks=2, num_chunks=3, host_stepped=False) == 1  # fewer chunks than calls: one each
+    assert eval_group_chunks(cfg, blocks=8, num_chunks=16, host_stepped=False) == 1  # a chunk holds enough points
+    assert eval_group_chunks(cfg, blocks=2, num_chunks=16, host_stepped=True) == 1  # host envs: one chunk per call
+    # the paper's 1M run (244 evaluations: 61 chunks of 4) keeps its 4 calls of 16 chunks (64 points)
+    paper, _ = preset("gedisc", env="humanoid")
+    assert eval_group_chunks(paper, blocks=4, num_chunks=61, host_stepped=False) == 16
+    # the CPU hopper pilot's 196,608 steps (48 evaluations: 16 chunks of 3) evaluate every 4 chunks, not at the end
+    assert eval_group_chunks(paper, blocks=3, num_chunks=16, host_stepped=False) == 4
 
 
-def test_grouped_evaluations_equal_per_chunk_evaluations(checkpoint_reference):
+def test_grouped_evaluations_equal_per_chunk_evaluations(checkpoint_reference, monkeypatch):
     """CHECKPOINT_ARGS's config (8 evaluations in 8 chunks of one block: the session's init and chunk programs,
     so only the evaluate programs are new) evaluated one chunk per call (eval_batch=1) and 3 chunks per call
     (eval_batch=3: calls of 3, 3 and 2 chunks, the last padded to 3) must log the same evaluations, metrics and
-    callbacks; both equal the checkpoint reference's eval.csv (its calls: one chunk's points padded to the 8 of
+    callbacks; both equal the checkpoint reference's eval.csv (its calls: one chunk's points padded to the 2 of
     its program, since a checkpoint after every chunk evaluates what waits). The same run in 4 chunks of 2 blocks
     (its own small programs) with eval_batch 1 and 6 (calls of 3 chunks = 6 points, then 1 chunk padded to 3)
     must log them too: with several blocks per chunk a call's points are stacked chunk by chunk and its
-    callback steps are chunk index × blocks, which one block per chunk cannot tell apart."""
+    callback steps are chunk index × blocks, which one block per chunk cannot tell apart. The groups are those of
+    eval_batch alone (EVAL_CALLS_MIN = 1; with the default 4, 8 chunks would be evaluated at most 2 per call)."""
+    monkeypatch.setattr(runner, "EVAL_CALLS_MIN", 1)
     cfg0, hp, opts = config_from_overrides(CHECKPOINT_ARGS)
     seeds, seed, chunks = opts["seeds"], opts["seed"], opts["chunks"]
     results, calls = {}, {}

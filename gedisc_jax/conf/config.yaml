@@ -29,7 +29,7 @@ total_steps: 1000000
 lr_horizon_steps: null  # null: the lr anneals over total_steps; N: over a run of N steps (a cut run keeps the full run's schedule)
 eval_every: 4096
 eval_episodes: 5
-eval_batch: 64      # evaluation points per run evaluated side by side in one call (every few chunks and at the end)
+eval_batch: 64      # evaluation points per run evaluated side by side in one call (every few chunks, at least 4 calls a run)
 eval_policy: mode       # mode (deterministic: mean / most likely action) | sample (drawn from the policy; Atari)
 episode_length: null   # null: the env's own limit (MuJoCo 1000, CartPole 500)
 stagger_starts: true    # env i starts its first episode at step floor(i·L/E) (cut short, left out of the training-episode stats), so the E envs do not hit the time limit together; false: all start at 0

@@ -110,14 +110,18 @@ class RunResult:
         return self.seeds * self.cfg.env_steps / max(self.train_s, 1e-9)
 
 
+EVAL_CALLS_MIN = 4  # a run evaluates in at least this many calls after step 0, so its progress line follows
+
+
 def eval_group_chunks(cfg: TrainConfig, blocks: int, num_chunks: int, host_stepped: bool) -> int:
-    """How many chunks' eval points one evaluation call takes: ⌈eval_batch / blocks⌉ (at most every
-    chunk). Evaluating many points side by side costs about as much as one (a call lasts as long as
+    """How many chunks' eval points one evaluation call takes: ⌈eval_batch / blocks⌉, but no more than
+    ⌈num_chunks / EVAL_CALLS_MIN⌉, so that even a short run reports its returns as it goes (and at least
+    one chunk). Evaluating many points side by side costs about as much as one (a call lasts as long as
     its longest episode), so fewer, wider calls take most of the evaluation time away. Host-stepped
     envs (gym/, atari/) keep one chunk per call: their eval instances live on the CPU, one per env."""
     if host_stepped:
         return 1
-    return max(1, min(num_chunks, -(-cfg.eval_batch // blocks)))
+    return max(1, min(-(-num_chunks // EVAL_CALLS_MIN), -(-cfg.eval_batch // blocks)))
 
 
 @contextlib.contextmanager
