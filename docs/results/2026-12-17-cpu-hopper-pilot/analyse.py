@@ -1,53 +1,97 @@
-"""The pilot's table from its run directories (eval.csv of every sweep point and of the PPO run):
+"""The pilot's table from its run directories (eval.csv and config.yaml of every sweep point and PPO run):
     python docs/results/2026-12-17-cpu-hopper-pilot/analyse.py
-Per row: final = mean of each seed's last 5 evaluations (the sweep's and compare's definition), at 196,608 =
-the last evaluation, mean = whole-training mean; mean ± std over seeds (ddof 0, as the project's tables), 95 % percentile-bootstrap CI, and
-Welch's t-test against PPO (gedisc_jax.reporting.stats)."""
-import csv
-import json
+Runs with the same config (all keys but seed, output and progress settings) are one row, their seeds pooled
+(each sweep point and run starts from seed= of its command, so no two hold the same seed). A row's label is
+its algorithm and the keys where it differs from that algorithm's preset. Per row: final = mean of each
+seed's last 5 evaluations (the sweep's and compare's definition), last eval = at 196,608 steps, mean =
+whole-training mean; mean ± std over seeds (ddof 0, as the project's tables), 95 % percentile-bootstrap CI,
+and Welch's t-test against PPO's row (gedisc_jax.reporting.stats)."""
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 
+from gedisc_jax import preset
 from gedisc_jax.reporting.report import load_run
 from gedisc_jax.reporting.stats import bootstrap_ci, final_return, mean_return, welch_t_test
 
 HERE = Path(__file__).resolve().parent
+BUDGET = dict(env="hopper", total_steps=196608, lr_horizon_steps=1000000)
+# keys that do not change what a run computes (or that the grouping handles)
+IGNORED = {"seed", "seeds", "out", "progress", "chunks", "checkpoint_every", "keep_checkpoints", "resume",
+           "distributed", "compile_cache", "preempt_checkpoint", "grid", "eval_batch", "host_vector"}
 
 
-def curve(run_dir: Path) -> tuple[np.ndarray, np.ndarray]:
-    """[seeds, evaluations] returns and their env steps, read as experiments.plot reads a run directory."""
-    run = load_run(run_dir)
-    return run.eval_returns, run.eval_steps
+def resolved(config: dict) -> dict:
+    """The keys that define a run, with value_clip = null resolved to eps1 (what the run used)."""
+    out = {k: tuple(v) if isinstance(v, list) else v for k, v in config.items() if k not in IGNORED}
+    if out.get("value_clip") is None:
+        out["value_clip"] = out["eps1"]
+    return out
 
 
-def runs():
-    (ppo,) = HERE.glob("hopper_ppo_*")
-    yield ("PPO (preset, seeds 0–2)", *curve(ppo))
-    for sweep in sorted(HERE.glob("sweep_hopper_gedisc_*")):
-        if not (sweep / "sweep.csv").is_file():  # not finished
-            continue
-        command = json.load(open(sweep / "sweep.json"))["command"]
-        first = int(next((a.split("=", 1)[1] for a in command if a.startswith("seed=")), 0))
-        reader = csv.DictReader(open(sweep / "sweep.csv"))
-        axes = reader.fieldnames[1:reader.fieldnames.index("seeds")]  # point, <grid axes>, seeds, ...
-        for row in reader:
-            label = "GeDISC " + ", ".join(f"{k}={row[k]}" for k in row if k in axes)
-            yield f"{label} (seeds {first}–{first + int(row['seeds']) - 1})", *curve(sweep / f"point_{row['point']}")
+def preset_keys(algo: str) -> dict:
+    cfg, hp = preset(algo, **BUDGET)
+    return resolved({**dataclasses.asdict(cfg), **dataclasses.asdict(hp)})
+
+
+def run_dirs():
+    yield from sorted(HERE.glob("hopper_*_2*"))
+    for sweep in sorted(HERE.glob("sweep_hopper_*")):
+        if (sweep / "sweep.csv").is_file():  # finished
+            yield from sorted(sweep.glob("point_*"))
+
+
+def same(a, b) -> bool:
+    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
+        return float(a) == float(b)
+    return a == b
+
+
+def label_of(keys: dict) -> str:
+    algo = keys["algo"]
+    base = preset_keys(algo)
+    diff = [f"{k}={keys[k]}" for k in keys if k in base and not same(keys[k], base[k])]
+    return {"ppo": "PPO", "gedisc": "GeDISC"}.get(algo, algo) + (" " + ", ".join(diff) if diff else " preset")
+
+
+def rows():
+    """[(label, seeds, returns [seeds, evals], steps)], PPO's preset first."""
+    groups: dict = {}
+    for d in run_dirs():
+        run = load_run(d)
+        keys = resolved(run.config)
+        first = int(run.config["seed"])
+        key = tuple(sorted((k, str(float(v)) if isinstance(v, int) and not isinstance(v, bool) else str(v))
+                           for k, v in keys.items()))
+        g = groups.setdefault(key, {"keys": keys, "seeds": [], "returns": [], "steps": run.eval_steps})
+        assert np.array_equal(g["steps"], run.eval_steps), d
+        g["seeds"] += list(range(first, first + run.seeds))
+        g["returns"].append(run.eval_returns)
+    out = []
+    for g in groups.values():
+        assert len(set(g["seeds"])) == len(g["seeds"]), g["seeds"]
+        out.append((label_of(g["keys"]), g["seeds"], np.concatenate(g["returns"]), g["steps"]))
+    return sorted(out, key=lambda r: (not r[0].startswith("PPO preset"), r[0]))
+
+
+def seed_text(seeds) -> str:
+    s = sorted(seeds)
+    return f"{s[0]}–{s[-1]}" if s == list(range(s[0], s[-1] + 1)) else ",".join(map(str, s))
 
 
 def main():
-    table = list(runs())
+    table = rows()
     plot(table)
-    ppo_final = final_return(table[0][1])
+    ppo_final = final_return(table[0][2])
     print("| run | seeds | final (last 5 evals) | 95% CI | last eval | whole-training mean | Welch t, p vs PPO (final) |")
     print("|---|---|---|---|---|---|---|")
-    for label, r, _ in table:
+    for label, seeds, r, _ in table:
         f, last, m = final_return(r), r[:, -1], mean_return(r)
         lo, hi = bootstrap_ci(f)
         t, _, p = welch_t_test(f, ppo_final)
-        vs = "—" if label.startswith("PPO") else f"{t:.2f}, {p:.3f}"
-        print(f"| {label} | {len(r)} | {f.mean():.1f} ± {f.std():.1f} | [{lo:.1f}, {hi:.1f}] | "
+        vs = "—" if label.startswith("PPO preset") else f"{t:.2f}, {p:.3f}"
+        print(f"| {label} | {seed_text(seeds)} | {f.mean():.1f} ± {f.std():.1f} | [{lo:.1f}, {hi:.1f}] | "
               f"{last.mean():.1f} ± {last.std():.1f} | {m.mean():.1f} ± {m.std():.1f} | {vs} |")
 
 
@@ -58,14 +102,14 @@ def plot(table) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(9, 5))
-    for label, r, x in table:
-        kw = dict(color="black", linewidth=2.5) if label.startswith("PPO") else dict(linewidth=1.2)
-        ax.plot(x, r.mean(axis=0), label=label, **kw)
+    fig, ax = plt.subplots(figsize=(10, 6))
+    for label, seeds, r, x in table:
+        kw = dict(color="black", linewidth=2.5) if label.startswith("PPO preset") else dict(linewidth=1.2)
+        ax.plot(x, r.mean(axis=0), label=f"{label} ({len(seeds)} seeds)", **kw)
     ax.set_xlabel("env steps")
-    ax.set_ylabel("eval return (mean over 3 seeds)")
+    ax.set_ylabel("eval return (mean over seeds)")
     ax.set_title("hopper, 196,608 steps with the 1M run's lr schedule (CPU pilot)")
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=6)
     fig.tight_layout()
     fig.savefig(HERE / "curves.png", dpi=110)
 

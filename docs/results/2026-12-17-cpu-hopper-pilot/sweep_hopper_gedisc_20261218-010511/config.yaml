@@ -1,0 +1,79 @@
+env: hopper
+num_envs: 64
+batch_size: 2048
+epochs: 10
+minibatches: 32
+minibatch_buckets: 4
+total_steps: 196608
+lr_horizon_steps: 1000000
+eval_every: 4096
+eval_episodes: 5
+eval_batch: 64
+eval_policy: mode
+episode_length: null
+stagger_starts: true
+host_vector: auto
+atari_engine: host
+truncation: bootstrap
+alpha_rule: code
+hidden:
+- 64
+- 64
+critic_hidden: null
+activation: tanh
+network: auto
+policy_head_gain: 0.1
+obs_norm: true
+reward_scale: true
+gamma: 0.99
+lam: 0.95
+lr_init: 0.0003
+lr_floor: 0.0001
+j_target: 0.001
+alpha_init: 1.0
+vf_coef: 0.5
+ent_coef: 0.0
+lr_critic: 0.0003
+lr_scale: 1.0
+reward_multiplier: 1.0
+batch_filter: joint
+filter_inclusive: true
+objective: clip
+adv_norm: truncated
+optimizer: joint
+lr_rule: anneal
+sample_weights: uniform
+policy_weights:
+- 0.1
+- 0.2
+- 0.3
+- 0.4
+adam_eps: 1.0e-05
+algo: gedisc
+num_batches: 64
+center: behaviour
+is_penalty: false
+sampler: shuffle
+eps1: 0.4
+eps2: 0.8
+eps_b: 0
+value_clip: null
+max_grad_norm: 0.5
+seeds: 3
+seed: 3
+out: docs/results/2026-12-17-cpu-hopper-pilot
+progress: true
+chunks: 20
+checkpoint_every: 0
+keep_checkpoints: 2
+resume: null
+distributed: false
+compile_cache: ~/.cache/gedisc_jax/xla
+preempt_checkpoint: true
+grid:
+  eps1:
+  - 0.2
+  - 0.4
+  value_clip:
+  - 0.2
+  - 0.4
