@@ -1,7 +1,8 @@
 """The pilot's table from its run directories (eval.csv and config.yaml of every sweep point and PPO run):
     python docs/results/2026-12-17-cpu-hopper-pilot/analyse.py
-Runs with the same config (all keys but seed, output and progress settings) are one row, their seeds pooled
-(each sweep point and run starts from seed= of its command, so no two hold the same seed). A row's label is
+Runs with the same config (all keys but seed, output and progress settings) are one row, their seeds pooled.
+A seed is (base, i): run i of a command with seed=base has the key fold_in(PRNGKey(base), i) (runner.seed_keys),
+so every command of the pilot runs 3 seeds of base 0 or of base 3, written 0:0–2 and 3:0–2. A row's label is
 its algorithm and the keys where it differs from that algorithm's preset. Per row: final = mean of each
 seed's last 5 evaluations (the sweep's and compare's definition), last eval = at 196,608 steps, mean =
 whole-training mean; mean ± std over seeds (ddof 0, as the project's tables), 95 % percentile-bootstrap CI,
@@ -48,10 +49,14 @@ def same(a, b) -> bool:
     return a == b
 
 
+def text(v) -> str:
+    return f"{float(v):g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else str(v).lower()
+
+
 def label_of(keys: dict) -> str:
     algo = keys["algo"]
     base = preset_keys(algo)
-    diff = [f"{k}={keys[k]}" for k in keys if k in base and not same(keys[k], base[k])]
+    diff = [f"{k}={text(keys[k])}" for k in keys if k in base and not same(keys[k], base[k])]
     return {"ppo": "PPO", "gedisc": "GeDISC"}.get(algo, algo) + (" " + ", ".join(diff) if diff else " preset")
 
 
@@ -66,7 +71,7 @@ def rows():
                            for k, v in keys.items()))
         g = groups.setdefault(key, {"keys": keys, "seeds": [], "returns": [], "steps": run.eval_steps})
         assert np.array_equal(g["steps"], run.eval_steps), d
-        g["seeds"] += list(range(first, first + run.seeds))
+        g["seeds"] += [(first, i) for i in range(run.seeds)]
         g["returns"].append(run.eval_returns)
     out = []
     for g in groups.values():
@@ -76,8 +81,13 @@ def rows():
 
 
 def seed_text(seeds) -> str:
-    s = sorted(seeds)
-    return f"{s[0]}–{s[-1]}" if s == list(range(s[0], s[-1] + 1)) else ",".join(map(str, s))
+    """'0:0–2 3:0–2' for bases 0 and 3 with indices 0..2 each."""
+    parts = []
+    for base in sorted({b for b, _ in seeds}):
+        idx = sorted(i for b, i in seeds if b == base)
+        run = idx == list(range(idx[0], idx[-1] + 1))
+        parts.append(f"{base}:{idx[0]}–{idx[-1]}" if run and len(idx) > 1 else f"{base}:" + ",".join(map(str, idx)))
+    return " ".join(parts)
 
 
 def main():
