@@ -37,7 +37,7 @@ def preset_keys(algo: str) -> dict:
 
 
 def run_dirs():
-    yield from sorted(HERE.glob("hopper_*_2*"))
+    yield from sorted(d for d in HERE.glob("hopper_*_2*") if (d / "summary.json").is_file())  # finished
     for sweep in sorted(HERE.glob("sweep_hopper_*")):
         if (sweep / "sweep.csv").is_file():  # finished
             yield from sorted(sweep.glob("point_*"))
