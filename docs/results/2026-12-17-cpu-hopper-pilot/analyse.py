@@ -5,7 +5,8 @@ A seed is (base, i): run i of a command with seed=base has the key fold_in(PRNGK
 so every command of the pilot runs 3 seeds of base 0 or of base 3, written 0:0–2 and 3:0–2. A row's label is
 its algorithm and the keys where it differs from that algorithm's preset. Per row: final = mean of each
 seed's last 5 evaluations (the sweep's and compare's definition), last eval = at 196,608 steps, mean =
-whole-training mean; mean ± std over seeds (ddof 0, as the project's tables), 95 % percentile-bootstrap CI,
+whole-training mean; "final > 1,500" counts the seeds that learned to hop by then (the final returns are
+skewed: most seeds end at 400-1,300, a few at 1,450-3,400); mean ± std over seeds (ddof 0, as the project's tables), 95 % percentile-bootstrap CI,
 and Welch's t-test against PPO's row (gedisc_jax.reporting.stats)."""
 import dataclasses
 from pathlib import Path
@@ -18,6 +19,7 @@ from gedisc_jax.reporting.stats import bootstrap_ci, final_return, mean_return, 
 
 HERE = Path(__file__).resolve().parent
 BUDGET = dict(env="hopper", total_steps=196608, lr_horizon_steps=1000000)
+HOPS = 1500.0  # a seed's final return above this: it learned to hop (descriptive; the final returns are right-skewed here)
 # keys that do not change what a run computes (or that the grouping handles)
 IGNORED = {"seed", "seeds", "out", "progress", "chunks", "checkpoint_every", "keep_checkpoints", "resume",
            "distributed", "compile_cache", "preempt_checkpoint", "grid", "eval_batch", "host_vector"}
@@ -94,15 +96,16 @@ def main():
     table = rows()
     plot(table)
     ppo_final = final_return(table[0][2])
-    print("| run | seeds | final (last 5 evals) | 95% CI | last eval | whole-training mean | Welch t, p vs PPO (final) |")
-    print("|---|---|---|---|---|---|---|")
+    print("| run | seeds | final (last 5 evals) | 95% CI | final > 1,500 | last eval | whole-training mean | "
+          "Welch t, p vs PPO (final) |")
+    print("|---|---|---|---|---|---|---|---|")
     for label, seeds, r, _ in table:
         f, last, m = final_return(r), r[:, -1], mean_return(r)
         lo, hi = bootstrap_ci(f)
         t, _, p = welch_t_test(f, ppo_final)
         vs = "—" if label.startswith("PPO preset") else f"{t:.2f}, {p:.3f}"
         print(f"| {label} | {seed_text(seeds)} | {f.mean():.1f} ± {f.std():.1f} | [{lo:.1f}, {hi:.1f}] | "
-              f"{last.mean():.1f} ± {last.std():.1f} | {m.mean():.1f} ± {m.std():.1f} | {vs} |")
+              f"{(f > HOPS).sum()}/{len(f)} | {last.mean():.1f} ± {last.std():.1f} | {m.mean():.1f} ± {m.std():.1f} | {vs} |")
 
 
 def plot(table) -> None:
