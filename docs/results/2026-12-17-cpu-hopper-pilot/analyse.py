@@ -109,15 +109,21 @@ def main():
 
 
 def plot(table) -> None:
-    """curves.png: mean eval return over seeds against env steps, one line per row (PPO in black)."""
+    """curves.png: mean eval return over seeds against env steps, one line per row (PPO in black; GeDISC
+    dashed with the J_IS penalty at J_targ = 1e-3, dotted at a looser j_target, solid without the penalty)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(10, 6))
-    for label, seeds, r, x in table:
-        kw = dict(color="black", linewidth=2.5) if label.startswith("PPO preset") else dict(linewidth=1.2)
+    colours = plt.get_cmap("tab20").colors
+    for i, (label, seeds, r, x) in enumerate(table):
+        if label.startswith("PPO preset"):
+            kw = dict(color="black", linewidth=2.5)
+        else:  # dashed: the J_IS penalty at the preset's target; dotted: a looser target; solid: no penalty
+            style = "-" if "is_penalty=false" in label else ":" if "j_target" in label else "--"
+            kw = dict(linewidth=1.3, linestyle=style, color=colours[i % len(colours)])
         ax.plot(x, r.mean(axis=0), label=f"{label} ({len(seeds)} seeds)", **kw)
     ax.set_xlabel("env steps")
     ax.set_ylabel("eval return (mean over seeds)")
