@@ -13,29 +13,24 @@ from pathlib import Path
 
 import numpy as np
 
-from gedisc_jax import preset
+from gedisc_jax import Hyperparams, TrainConfig, preset
+from gedisc_jax.config import RUN_KEYS, split_config
 from gedisc_jax.reporting.report import load_run
 from gedisc_jax.reporting.stats import bootstrap_ci, final_return, mean_return, welch_t_test
 
 HERE = Path(__file__).resolve().parent
 BUDGET = dict(env="hopper", total_steps=196608, lr_horizon_steps=1000000)
 HOPS = 1500.0  # a seed's final return above this: it learned to hop (descriptive; the final returns are right-skewed here)
-# keys that do not change what a run computes (or that the grouping handles)
-IGNORED = {"seed", "seeds", "out", "progress", "chunks", "checkpoint_every", "keep_checkpoints", "resume",
-           "distributed", "compile_cache", "preempt_checkpoint", "grid", "eval_batch", "host_vector"}
+SWEEP_KEYS = ("grid",)  # what a sweep point's config.yaml holds beyond a run's
+SAME_RUN = dict(eval_batch=64, host_vector="auto")  # when evaluations run and how host envs step: not what is computed
 
 
-def resolved(config: dict) -> dict:
-    """The keys that define a run, with value_clip = null resolved to eps1 (what the run used)."""
-    out = {k: tuple(v) if isinstance(v, list) else v for k, v in config.items() if k not in IGNORED}
-    if out.get("value_clip") is None:
-        out["value_clip"] = out["eps1"]
-    return out
-
-
-def preset_keys(algo: str) -> dict:
-    cfg, hp = preset(algo, **BUDGET)
-    return resolved({**dataclasses.asdict(cfg), **dataclasses.asdict(hp)})
+def run_config(config: dict) -> tuple[TrainConfig, Hyperparams]:
+    """A run directory's config.yaml as the (TrainConfig, Hyperparams) it trained with (config.split_config:
+    value_clip = null resolved to eps1), without the CLI's keys (seed, output, progress)."""
+    flat = {k: v for k, v in config.items() if k not in RUN_KEYS + SWEEP_KEYS}
+    cfg, hp = split_config(flat)
+    return dataclasses.replace(cfg, **SAME_RUN), hp
 
 
 def run_dirs():
@@ -45,21 +40,17 @@ def run_dirs():
             yield from sorted(sweep.glob("point_*"))
 
 
-def same(a, b) -> bool:
-    if isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool):
-        return float(a) == float(b)
-    return a == b
-
-
 def text(v) -> str:
-    return f"{float(v):g}" if isinstance(v, (int, float)) and not isinstance(v, bool) else str(v).lower()
+    return f"{v:g}" if isinstance(v, float) else str(v).lower()
 
 
-def label_of(keys: dict) -> str:
-    algo = keys["algo"]
-    base = preset_keys(algo)
-    diff = [f"{k}={text(keys[k])}" for k in keys if k in base and not same(keys[k], base[k])]
-    return {"ppo": "PPO", "gedisc": "GeDISC"}.get(algo, algo) + (" " + ", ".join(diff) if diff else " preset")
+def label_of(cfg: TrainConfig, hp: Hyperparams) -> str:
+    """The algorithm and the keys where the run differs from that algorithm's preset at the pilot's budget."""
+    base_cfg, base_hp = preset(cfg.algo, **BUDGET)
+    base_cfg = dataclasses.replace(base_cfg, **SAME_RUN)
+    diff = [f"{f.name}={text(getattr(run, f.name))}" for run, base in ((cfg, base_cfg), (hp, base_hp))
+            for f in dataclasses.fields(run) if getattr(run, f.name) != getattr(base, f.name)]
+    return {"ppo": "PPO", "gedisc": "GeDISC"}.get(cfg.algo, cfg.algo) + (" " + ", ".join(diff) if diff else " preset")
 
 
 def rows():
@@ -67,18 +58,16 @@ def rows():
     groups: dict = {}
     for d in run_dirs():
         run = load_run(d)
-        keys = resolved(run.config)
+        key = run_config(run.config)
         first = int(run.config["seed"])
-        key = tuple(sorted((k, str(float(v)) if isinstance(v, int) and not isinstance(v, bool) else str(v))
-                           for k, v in keys.items()))
-        g = groups.setdefault(key, {"keys": keys, "seeds": [], "returns": [], "steps": run.eval_steps})
+        g = groups.setdefault(key, {"seeds": [], "returns": [], "steps": run.eval_steps})
         assert np.array_equal(g["steps"], run.eval_steps), d
         g["seeds"] += [(first, i) for i in range(run.seeds)]
         g["returns"].append(run.eval_returns)
     out = []
-    for g in groups.values():
+    for key, g in groups.items():
         assert len(set(g["seeds"])) == len(g["seeds"]), g["seeds"]
-        out.append((label_of(g["keys"]), g["seeds"], np.concatenate(g["returns"]), g["steps"]))
+        out.append((label_of(*key), g["seeds"], np.concatenate(g["returns"]), g["steps"]))
     return sorted(out, key=lambda r: (not r[0].startswith("PPO preset"), r[0]))
 
 
