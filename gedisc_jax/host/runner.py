@@ -256,8 +256,9 @@ _COMPILED: dict = {}
 
 def compiled_run(cfg: TrainConfig, seeds: int, seed: int, chunks: int, points: int = 0) -> tuple[CompiledRun, bool]:
     """Compile once per process for each (config, seeds, seed, chunks, points); later runs reuse the
-    programs. Returns (programs, whether they came from this cache)."""
-    key = (cfg, seeds, seed, chunks, points)
+    programs. Returns (programs, whether they came from this cache). EVAL_CALLS_MIN is part of the key: it
+    shapes the evaluate program (eval_group_chunks), and tests change it."""
+    key = (cfg, seeds, seed, chunks, points, EVAL_CALLS_MIN)
     if key in _COMPILED:
         _COMPILED[key] = _COMPILED.pop(key)  # most recently used last
         return _COMPILED[key], True
