@@ -23,11 +23,12 @@ from gedisc_jax.reporting.campaign_report import campaign_markdown
 
 MODULES = ("compare", "sweep")
 DONE = "DONE.json"
+PID_FILE = "RUNNING.pid"  # the process group of a program in flight (a second campaign must not start it too)
 STATE = "campaign.json"
 RESERVE_S = 30.0  # kept free for packing at the end
 CUT_GRACE_S = 10.0  # SIGTERM → SIGKILL
-USAGE = ("usage: python -m experiments.campaign PLAN.yaml [budget_s=540] [results=DIR] [pack=DIR] [reserve_s=30] "
-         "[parallel=1] [dry_run=false] [report=true]")
+USAGE = ("usage: python -m experiments.campaign PLAN.yaml [status] [budget_s=540] [results=DIR] [pack=DIR] "
+         "[reserve_s=30] [parallel=1] [dry_run=false] [report=true] [commit=false]")
 
 
 @dataclasses.dataclass
@@ -138,10 +139,75 @@ def _move_aside(results: Path, name: str) -> str | None:
     return f"_unfinished/{name}_{n}"
 
 
-def estimate(program: Program, record: dict) -> float:
-    """The plan's estimate, raised to 1.25 × the longest earlier attempt that was cut (it needs more than that)."""
+def progress(program: Program, results: Path) -> tuple[float, int, int]:
+    """(fraction done, env steps reached, env steps planned) of a program's unfinished directory, from its
+    manifest and the eval.csv of its runs (steps per seed; a sweep counts finished groups only: a group has
+    no checkpoint inside it). (0, 0, 0) when nothing of it exists yet."""
+    out = results / program.name
+    sub = resumable_output(program.module, out) if out.is_dir() else None
+    if sub is None:
+        return 0.0, 0, 0
+    d = out / sub
+    try:
+        manifest = json.loads((d / ("comparison.json" if program.module == "compare" else "sweep.json")).read_text())
+    except (OSError, ValueError):
+        return 0.0, 0, 0
+    if program.module == "sweep":
+        groups = manifest.get("groups") or []
+        done = manifest.get("done") or []
+        n = len(groups) if isinstance(groups, list) else int(groups or 0)
+        return (len(done) / n if n else 0.0), 0, 0
+    n = len(manifest.get("programs", [])) or 1
+    runs = {r["dir"] for r in manifest.get("runs", [])}
+    reached = planned = 0
+    fraction = 0.0
+    for name in manifest.get("started", {}).values():
+        total, last = _run_steps(d / name)
+        planned += total
+        reached += total if name in runs else last
+        fraction += 1.0 if name in runs else (last / total if total else 0.0)
+    return fraction / n, reached, planned
+
+
+def _run_steps(run_dir: Path) -> tuple[int, int]:
+    """(total_steps, the last evaluated env step) of a run directory (per seed)."""
+    import yaml
+
+    try:
+        total = int(yaml.safe_load((run_dir / "config.yaml").read_text())["total_steps"])
+    except (OSError, ValueError, KeyError, TypeError, yaml.YAMLError):
+        return 0, 0
+    last = 0
+    try:
+        with open(run_dir / "eval.csv") as f:
+            for line in f.readlines()[1:]:
+                parts = line.split(",")
+                if len(parts) >= 2 and parts[1].strip().isdigit():
+                    last = max(last, int(parts[1]))
+    except OSError:
+        pass
+    return total, last
+
+
+def estimate(program: Program, record: dict, done: float = 0.0) -> float:
+    """Seconds the program still needs: the plan's estimate for what is left of it (``done``: the fraction
+    its checkpoints already hold; a resume costs a compile, counted as 2 % of the estimate). A program that
+    cannot resume (``done`` 0) and was cut before needs at least 1.25 × its longest cut attempt."""
+    if done > 0:
+        return program.estimate_s * (1.0 - done) + 0.02 * program.estimate_s
     cut = [a["wall_s"] for a in record.get("attempts", []) if a.get("status") == "cut"]
     return max([program.estimate_s] + [1.25 * w for w in cut])
+
+
+def running_pid(out: Path) -> int | None:
+    """The pid of a program of ``out`` still in flight (a campaign that was killed leaves its programs'
+    process groups behind: they must end before the program is started again), else None."""
+    try:
+        pid = int((out / PID_FILE).read_text().strip())
+        os.killpg(pid, 0)
+    except (OSError, ValueError):
+        return None
+    return pid
 
 
 # --- one program -----------------------------------------------------------------------------------
@@ -155,18 +221,64 @@ class Running:
     moved: str | None
     t0: float
     logf: object
+    commit: str = "unknown"
 
 
-def start_program(program: Program, results: Path) -> Running:
-    """Start ``program`` with its results in RESULTS/<name>/ (an earlier partial attempt moved aside)."""
-    moved = _move_aside(results, program.name)
+def resumable_output(module: str, out: Path) -> str | None:
+    """The unfinished comparison or sweep directory under ``out`` that ``resume=`` can continue (its
+    comparison.json or sweep.json exists), else None."""
+    pattern, manifest = ("compare_*", "comparison.json") if module == "compare" else ("sweep_*", "sweep.json")
+    found = [d for d in sorted(out.glob(pattern)) if (d / manifest).is_file()]
+    return found[-1].name if found else None
+
+
+def _same_command(program: Program, out: Path, sub: str) -> bool:
+    """Whether the directory ``out/sub`` was started with the plan's current arguments for ``program``
+    (a program whose arguments changed in the plan starts again, its old directory moved aside)."""
+    manifest = "comparison.json" if program.module == "compare" else "sweep.json"
+    try:
+        command = json.loads((out / sub / manifest).read_text())["command"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+    if program.module == "compare":
+        command = command[3:]  # comparison.json keeps "python -m experiments.compare" in front; sweep.json does not
+    return [a for a in command if not a.startswith(("out=", "progress="))] == program.args
+
+
+def start_program(program: Program, results: Path, log=print) -> Running:
+    """Start ``program`` with its results in RESULTS/<name>/: an unfinished comparison or sweep there,
+    started with the same arguments, is resumed from its checkpoints (``resume=``); anything else there
+    is moved aside and the program starts from scratch."""
     out = results / program.name
-    out.mkdir(parents=True)
-    argv = program.argv(out)
-    logf = open(out / "log.txt", "w")
+    sub = resumable_output(program.module, out) if out.is_dir() else None
+    if sub is not None and _same_command(program, out, sub):
+        argv = [sys.executable, "-m", f"experiments.{program.module}", f"resume={out / sub}"]
+        moved, mode = None, "a"
+        log(f"[campaign] {program.name}: resuming {sub}")
+    else:
+        moved = _move_aside(results, program.name)
+        out.mkdir(parents=True)
+        argv, mode = program.argv(out), "w"
+    logf = open(out / "log.txt", mode)
+    commit = source_commit()
+    logf.write(f"# {time.strftime('%Y-%m-%dT%H:%M:%S')} commit {commit}: {' '.join(argv[1:])}\n")
+    logf.flush()
     proc = subprocess.Popen(argv, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                             start_new_session=True)  # its own process group: a cut ends its children too
-    return Running(program, proc, argv, out, moved, time.monotonic(), logf)
+    (out / PID_FILE).write_text(f"{proc.pid}\n")
+    return Running(program, proc, argv, out, moved, time.monotonic(), logf, commit)
+
+
+def source_commit() -> str:
+    """The commit of the code the programs run (the working directory's checkout), '+dirty' if it has
+    uncommitted changes to tracked files; 'unknown' outside a git checkout."""
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
+                               text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return head + ("+dirty" if dirty else "")
 
 
 def finish_program(r: Running, cut: bool, log=print) -> dict:
@@ -175,10 +287,12 @@ def finish_program(r: Running, cut: bool, log=print) -> dict:
         _end_group(r.proc)
     rc = r.proc.wait()
     r.logf.close()
+    (r.out / PID_FILE).unlink(missing_ok=True)
     wall = time.monotonic() - r.t0
     program = r.program
     attempt = {"started": time.strftime("%Y-%m-%dT%H:%M:%S", time.localtime(time.time() - wall)),
-               "wall_s": round(wall, 1), "rc": rc, "command": r.argv[1:], "moved_aside": r.moved}
+               "wall_s": round(wall, 1), "rc": rc, "command": r.argv[1:], "commit": r.commit,
+               "moved_aside": r.moved}
     output = None if cut else complete_output(program.module, r.out)
     if cut:
         attempt["status"] = "cut"
@@ -216,13 +330,30 @@ def _tail(path: Path, lines: int = 3) -> str:
 
 # --- the campaign ----------------------------------------------------------------------------------
 
+class CampaignBusy(RuntimeError):
+    """A program of the plan is still in flight from an earlier campaign (one-line message)."""
+
+
+RESULTS_GITIGNORE = "checkpoints/\ncheckpoints_damaged/\n" + PID_FILE + "\n_unfinished/\n*.tgz\n*.tmp\n"
+
+
 def campaign(programs: list[Program], results: Path, budget_s: float, reserve_s: float = RESERVE_S,
-             dry_run: bool = False, parallel: int = 1, log=print, poll_s: float = 0.2) -> dict:
+             dry_run: bool = False, parallel: int = 1, log=print, poll_s: float = 0.2,
+             on_finished=None) -> dict:
     """Run the unfinished programs that fit into ``budget_s`` (from now, ``reserve_s`` kept for packing), at
-    most ``parallel`` at a time, in plan order; returns the state written to RESULTS/campaign.json."""
+    most ``parallel`` at a time, in plan order, each resumed from its checkpoints where it has them; returns
+    the state written to RESULTS/campaign.json. ``on_finished(name, paths)`` is called after each program
+    that finished, with the files to keep (e.g. to commit them)."""
     start = time.monotonic()
     deadline = start + budget_s - reserve_s
+    busy = [(p.name, pid) for p in programs if (pid := running_pid(results / p.name)) is not None]
+    if busy:
+        name, pid = busy[0]
+        raise CampaignBusy(f"program {name} is still running (process group {pid}) from an earlier campaign; "
+                           f"wait for it or stop it (kill -- -{pid}), then start the campaign again")
     results.mkdir(parents=True, exist_ok=True)
+    if not dry_run and not (results / ".gitignore").exists():  # checkpoints and partial attempts stay out of git
+        (results / ".gitignore").write_text(RESULTS_GITIGNORE)
     state = _load_state(results)
     records = state.setdefault("programs", {})
     session = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "budget_s": budget_s, "parallel": parallel,
@@ -239,14 +370,23 @@ def campaign(programs: list[Program], results: Path, budget_s: float, reserve_s:
             queue.append(p)
     running: list[Running] = []
     planned_end = [start] * parallel  # dry run: when each slot would be free again
+    retried: set[str] = set()
 
-    def record(attempt, name):
-        rec = records[name]
+    def record(attempt, program):
+        rec = records[program.name]
         rec["attempts"].append(attempt)
         rec["status"] = attempt["status"]
         if attempt["status"] == "finished":
             rec.update(dir=attempt["dir"], wall_s=attempt["wall_s"])
         _save_state(results, state)
+        (results / "campaign.md").write_text(campaign_markdown(programs, state))
+        if attempt["status"] == "finished" and on_finished is not None:
+            on_finished(program.name, [results / program.name, results / STATE, results / "campaign.md",
+                                       results / ".gitignore"])
+        elif attempt["status"] == "failed" and program.name not in retried and progress(program, results)[0] > 0:
+            retried.add(program.name)  # e.g. a host env's worker died: resume it once more from its checkpoints
+            log(f"[campaign] {program.name}: resuming it once more from its checkpoints")
+            queue.insert(0, program)
 
     while queue or running:
         now = time.monotonic()
@@ -254,7 +394,7 @@ def campaign(programs: list[Program], results: Path, budget_s: float, reserve_s:
             slot_free = (min(planned_end) if dry_run else now) if (dry_run or len(running) < parallel) else None
             if slot_free is None:
                 break
-            need, left = estimate(p, records[p.name]), deadline - slot_free
+            need, left = estimate(p, records[p.name], progress(p, results)[0]), deadline - slot_free
             queue.remove(p)
             if need > left:
                 log(f"[campaign] {p.name}: not started (estimate {need:.0f} s, {max(left, 0):.0f} s left)")
@@ -266,7 +406,7 @@ def campaign(programs: list[Program], results: Path, budget_s: float, reserve_s:
                 planned_end[planned_end.index(slot_free)] = slot_free + need
                 continue
             log(f"[campaign] {p.name}: starting (estimate {need:.0f} s, {left:.0f} s left)")
-            running.append(start_program(p, results))
+            running.append(start_program(p, results, log=log))
         if not running:
             continue
         time.sleep(poll_s)
@@ -274,7 +414,7 @@ def campaign(programs: list[Program], results: Path, budget_s: float, reserve_s:
         for r in list(running):
             if past or r.proc.poll() is not None:
                 running.remove(r)
-                record(finish_program(r, cut=past and r.proc.poll() is None, log=log), r.program.name)
+                record(finish_program(r, cut=past and r.proc.poll() is None, log=log), r.program)
     state.setdefault("sessions", []).append({**session, "wall_s": round(time.monotonic() - start, 1)})
     if not dry_run:
         _save_state(results, state)
@@ -325,12 +465,73 @@ def pack(results: Path, dest: Path) -> Path:
     return path
 
 
+def status_lines(programs: list[Program], results: Path) -> list[str]:
+    """``PLAN.yaml status``: per program done / running / in progress (steps reached) / not started, and
+    the time the rest is estimated to take: for a program in progress, from its own rate so far (wall
+    time of its attempts ÷ the fraction done), else the plan's estimate."""
+    state = _load_state(results)
+    lines, left_total = [], 0.0
+    width = max(len(p.name) for p in programs)
+    for p in programs:
+        rec = state.get("programs", {}).get(p.name, {})
+        done = finished(results, p.name)
+        if done is not None:
+            lines.append(f"{p.name:<{width}}  done          {done.get('wall_s', 0):>8.0f} s  {done.get('dir', '')}")
+            continue
+        fraction, reached, planned = progress(p, results)
+        walls = [a.get("wall_s", 0.0) for a in rec.get("attempts", [])]
+        pid = running_pid(results / p.name)
+        if fraction > 0 and sum(walls) > 0:
+            left = sum(walls) * (1.0 - fraction) / fraction
+        else:
+            left = estimate(p, rec, fraction)
+        left_total += left
+        what = "running" if pid is not None else ("in progress" if fraction > 0 else "not started")
+        steps = f"{reached:,}/{planned:,} steps per seed, " if planned else ""
+        lines.append(f"{p.name:<{width}}  {what:<12}  {steps}{100 * fraction:.0f} % done, ≈ {left / 3600:.1f} h left"
+                     + (f" (last attempt {rec['attempts'][-1]['status']})" if rec.get("attempts") else ""))
+    n_done = sum(finished(results, p.name) is not None for p in programs)
+    lines.append(f"{n_done}/{len(programs)} done; ≈ {left_total / 3600:.1f} h of programs left (one at a time), "
+                 f"results in {results}")
+    return lines
+
+
+def git_committer(message_prefix: str, log=print, tries: int = 5):
+    """An ``on_finished`` that commits a finished program's files (what RESULTS/.gitignore leaves: no
+    checkpoints) in the git repository that holds RESULTS, only those paths, retrying while another git
+    command holds the index."""
+    def commit(name: str, paths: list[Path]) -> None:
+        paths = [p for p in paths if p.exists()]
+        repo = paths[0].parent
+        rel = [str(p) for p in paths]
+        for i in range(tries):
+            add = subprocess.run(["git", "-C", str(repo), "add", "--", *rel], capture_output=True, text=True)
+            if add.returncode == 0:
+                msg = f"{message_prefix}: {name} finished"
+                c = subprocess.run(["git", "-C", str(repo), "commit", "-q", "-m", msg, "--", *rel],
+                                   capture_output=True, text=True)
+                if c.returncode == 0:
+                    log(f"[campaign] {name}: committed")
+                    return
+                err = c.stderr or c.stdout
+            else:
+                err = add.stderr
+            if "index.lock" not in err:
+                break
+            time.sleep(2.0 * (i + 1))
+        log(f"[campaign] {name}: not committed ({_tail_text(err)}); its results are in {paths[0]}")
+    return commit
+
+
 def _parse(argv: list[str]) -> tuple[str, dict]:
     if not argv or "=" in argv[0]:
         fail("give the plan file first. " + USAGE)
     opts = {"budget_s": 540.0, "results": None, "pack": None, "reserve_s": RESERVE_S, "dry_run": False, "report": True,
-            "parallel": 1}
-    for a in argv[1:]:
+            "parallel": 1, "commit": False, "status": False}
+    rest = argv[1:]
+    if rest and rest[0] == "status":
+        opts["status"], rest = True, rest[1:]
+    for a in rest:
         key, sep, value = a.partition("=")
         if not sep or key not in opts:
             fail(f"unknown argument {a!r}; valid keys: {', '.join(opts)}")
@@ -345,7 +546,7 @@ def _parse(argv: list[str]) -> tuple[str, dict]:
             if not value.isdigit() or int(value) < 1:
                 fail(f"parallel={value!r} must be a positive integer")
             opts[key] = int(value)
-        elif key in ("dry_run", "report"):
+        elif key in ("dry_run", "report", "commit"):
             if value.lower() not in ("true", "false"):
                 fail(f"{key}={value!r} must be true or false")
             opts[key] = value.lower() == "true"
@@ -364,9 +565,18 @@ def campaign_main(argv: list[str]) -> dict:
     if not results:
         fail("no results directory: give results=DIR or set results: in the plan")
     results = Path(results)
+    if opts["status"]:
+        for line in status_lines(programs, results):
+            print(line, flush=True)
+        return {"results": str(results)}
     # the budget counts from the start of this command: what parsing took is already spent
     budget = opts["budget_s"] - (time.monotonic() - t0)
-    state = campaign(programs, results, budget, opts["reserve_s"], opts["dry_run"], opts["parallel"])
+    on_finished = git_committer(f"campaign {Path(plan_path).stem}") if opts["commit"] else None
+    try:
+        state = campaign(programs, results, budget, opts["reserve_s"], opts["dry_run"], opts["parallel"],
+                         on_finished=on_finished)
+    except CampaignBusy as e:
+        fail(str(e))
     out = {"results": str(results), "state": state}
     if opts["dry_run"]:
         return out
