@@ -16,7 +16,7 @@ import pytest
 from gedisc_jax.config import Hyperparams, TrainConfig
 from gedisc_jax.core.networks import make_networks
 from gedisc_jax.core.parts import SAMPLERS, parts_of
-from gedisc_jax.core.update import (EPOCH_METRICS, STEP_METRICS, Samples, clip_by_global_norm, minibatch_loss,
+from gedisc_jax.core.update import (DIAGNOSTIC_METRICS, STEP_METRICS, Samples, clip_by_global_norm, minibatch_loss,
                                     minibatch_widths, pack_samples, run_epochs, width_index)
 from helpers import close, f32
 
@@ -71,6 +71,29 @@ def test_minibatch_widths_and_index():
         assert int(width_index(jnp.int32(n_act), widths)) == want, n_act
 
 
+def reference_diagnostics(params, networks, mb, mask, hp, cfg) -> list[float]:
+    """Fig 3's statistics of one gradient step in NumPy, at the parameters its gradient is taken at:
+    inner and outer clip fractions, approximate KL(π_k‖π_θ), max and min IS weight π_θ/μ (masked rows)."""
+    dist_params, _ = networks.policy_and_value(params, mb.obs)
+    logp, logp_per_dim = (np.asarray(x, np.float64) for x in networks.log_prob(dist_params, mb.action))
+    m = np.asarray(mask, np.float64)
+    mean = lambda x: float(np.sum(x * m) / max(np.sum(m), 1.0))  # noqa: E731
+    log_ratio = logp - np.asarray(mb.behaviour_log_prob, np.float64)
+    ratio, log_rho = np.exp(log_ratio), np.asarray(mb.log_rho, np.float64)
+    if cfg.objective == "disc":
+        ratio_d = np.exp(logp_per_dim - np.asarray(mb.behaviour_log_prob_per_dim, np.float64))
+        clipped = np.clip(ratio_d, 1 - hp.eps1, 1 + hp.eps1)
+        inner, outer = mean((clipped != ratio_d).mean(axis=-1)), 0.0
+    else:
+        centre = np.exp(log_rho)
+        inner_clip = np.clip(ratio, centre - hp.eps1, centre + hp.eps1)
+        outer_clip = np.clip(inner_clip, 1 - hp.eps2, 1 + hp.eps2)
+        inner, outer = mean(inner_clip != ratio), mean(outer_clip != inner_clip)
+    log_pi = log_ratio - log_rho  # log π_θ/π_k
+    kept = ratio[m > 0]
+    return [inner, outer, mean(np.expm1(log_pi) - log_pi), float(kept.max()), float(kept.min())]
+
+
 def reference_epochs(key, params, samples, included, networks, hp, alpha, actor_lr, critic_lr, cfg):
     """A plain loop: the sampler's full-width draws, per-leaf gathers, jax.grad of minibatch_loss on the
     parameter tree, clipping and Adam (optax's formulas) in NumPy float32, per-group learning rates."""
@@ -90,10 +113,7 @@ def reference_epochs(key, params, samples, included, networks, hp, alpha, actor_
         for s in range(cfg.minibatches):
             mb = jax.tree_util.tree_map(lambda x: jnp.asarray(np.asarray(x)[idx[s]]), samples)
             g, aux = grad(p, mb, jnp.asarray(mask[s]))
-            if s == 0:
-                _, d = minibatch_loss(p, networks, mb, jnp.asarray(mask[s]), hp, alpha, cfg.is_penalty,
-                                      parts.objective, parts.adv_norm)
-                diags.append([float(d[k]) for k in EPOCH_METRICS])
+            diags.append(reference_diagnostics(p, networks, mb, mask[s], hp, cfg))
             g = jax.tree_util.tree_map(np.asarray, g)
             clipped = ["actor"] if cfg.optimizer == "split" else list(g)
             norm = np.sqrt(sum(np.sum(leaf.astype(np.float64) ** 2) for grp in clipped
@@ -151,8 +171,10 @@ def test_run_epochs_equals_the_plain_loop(case):
     assert int(got_opt.count) == cfg.epochs * cfg.minibatches
     for k, want in zip(STEP_METRICS, want_steps):
         np.testing.assert_allclose(float(metrics[k]), want, rtol=1e-4, atol=1e-6, err_msg=k)
-    for k, want in zip(EPOCH_METRICS, want_diags):
+    # Fig 3's diagnostics: the mean over every gradient step of the step's statistic (NumPy, at its parameters)
+    for k, want in zip(DIAGNOSTIC_METRICS, want_diags):
         np.testing.assert_allclose(float(metrics[k]), want, rtol=1e-4, atol=1e-6, err_msg=k)
+    assert float(metrics["approx_kl"]) > 1e-6 and float(metrics["max_is_weight"]) > float(metrics["min_is_weight"])
     # the static width: the smallest of M, M/2, … batches that holds n_act
     n_act = int(np.sum(included))
     width = min(w for w in minibatch_widths(cfg.num_batches, cfg.minibatch_buckets) if w >= n_act)
@@ -162,6 +184,32 @@ def test_run_epochs_equals_the_plain_loop(case):
     # the parameters moved (a no-op update would pass the comparisons only by accident)
     assert max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for a, b in
                zip(jax.tree_util.tree_leaves(got_params), jax.tree_util.tree_leaves(params))) > 1e-4
+
+
+@pytest.mark.parametrize("case", ["gedisc", "disc"])
+def test_diagnostics_do_not_change_the_update(case):
+    """Fig 3's diagnostics are taken in every gradient step: the trained params, Adam's moments and the loss
+    terms must be bit-identical to an update that does not compute them."""
+    cfg_kw, hp_kw, included, sample_kw = CASES[case]
+    cfg = TrainConfig(batch_size=N, minibatches=S, epochs=2, **cfg_kw)
+    hp = Hyperparams(**{**dict(eps1=0.2, eps2=0.8, value_clip=0.2, ent_coef=0.01), **hp_kw}).as_arrays()
+    networks = make_networks(ACT, (8, 8))
+    params = networks.init(jax.random.PRNGKey(2), OBS)
+    samples = make_samples(np.random.default_rng(1), cfg.num_batches, **sample_kw)
+    opt_state = optax.scale_by_adam(eps=cfg.adam_eps).init(params)
+
+    def update(diagnostics):
+        return jax.jit(lambda p, o, smp: run_epochs(jax.random.PRNGKey(3), p, o, smp, jnp.asarray(included),
+                                                    networks, hp, jnp.float32(0.5), jnp.float32(3e-3),
+                                                    jnp.float32(3e-3), cfg, diagnostics=diagnostics))(
+            params, opt_state, samples)
+
+    with_diag, without = update(True), update(False)
+    for a, b in zip(jax.tree_util.tree_leaves(with_diag[:2]), jax.tree_util.tree_leaves(without[:2])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    for k in STEP_METRICS:
+        assert float(with_diag[2][k]) == float(without[2][k]), k
+    assert set(DIAGNOSTIC_METRICS) <= set(with_diag[2]) and not set(DIAGNOSTIC_METRICS) & set(without[2])
 
 
 def test_width_follows_the_largest_n_act_over_a_named_run_axis():

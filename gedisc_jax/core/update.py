@@ -58,7 +58,7 @@ def minibatch_loss(params, networks: Networks, mb: Samples, mask, hp, alpha, use
     advantage normalisation: 'truncated' c = min(1, ρ_k) (GeDISC, DISC), 'untruncated' ρ_k (GePPO in the
     GeDISC code), 'weighted' ρ_k·w (original GePPO).
     ``diagnostics``: also return the log-only statistics (clip fractions, approximate KL, max/min IS
-    weight); the training loop asks for them once per epoch, not in every gradient step."""
+    weight) of this step's forward pass (a few reductions; the gradient is the same without them)."""
     if mb.valid is not None:  # an engine's reset steps are not transitions: masked out of every term
         mask = mask * mb.valid
     dist_params, values = networks.policy_and_value(params, mb.obs)
@@ -87,7 +87,9 @@ def minibatch_loss(params, networks: Networks, mb: Samples, mask, hp, alpha, use
 
 
 STEP_METRICS = ("policy_loss", "value_loss", "j_is", "entropy", "grad_norm")  # mean over every gradient step
-EPOCH_METRICS = ("inner_clip_frac", "outer_clip_frac", "approx_kl", "max_is_weight", "min_is_weight")
+# log-only (Fig 3): also the mean over every gradient step, each at the parameters that step's gradient is
+# taken at (the earlier steps' updates included, so they measure how far the update moved the policy)
+DIAGNOSTIC_METRICS = ("inner_clip_frac", "outer_clip_frac", "approx_kl", "max_is_weight", "min_is_weight")
 
 
 def clip_by_global_norm(grads, max_norm):
@@ -134,12 +136,13 @@ def pack_samples(samples: Samples):
 
 
 def run_epochs(key, params, opt_state, samples: Samples, included, networks: Networks, hp, alpha,
-               actor_lr, critic_lr, cfg, run_axis: str | None = None, parts: Parts | None = None):
+               actor_lr, critic_lr, cfg, run_axis: str | None = None, parts: Parts | None = None,
+               diagnostics: bool = True):
     """Epochs × minibatches gradient steps as nested ``lax.scan``s. ``cfg`` (a TrainConfig, static) sets the
     sizes and the optimiser split; ``parts`` (default ``parts_of(cfg)``, as the trainer looked them up)
     the sampler, objective and advantage normalisation. Returns
-    (params, opt_state, metrics): the loss terms and gradient norm averaged over all steps, the
-    log-only diagnostics (EPOCH_METRICS) over the first step of each epoch, and the minibatch rows used.
+    (params, opt_state, metrics): the loss terms, the gradient norm and (``diagnostics``) the log-only
+    DIAGNOSTIC_METRICS averaged over all steps, and the minibatch rows used.
 
     Few kernels per step (the steps are sequential and latency-bound on a GPU): the samples are
     packed into one or two arrays (one gather per step), params and Adam's moments are flat vectors
@@ -166,7 +169,8 @@ def run_epochs(key, params, opt_state, samples: Samples, included, networks: Net
         return minibatch_loss(unravel(flat_params), networks, mb, mask, hp, alpha, cfg.is_penalty, parts.objective,
                               parts.adv_norm, diagnostics)
 
-    grad_fn = jax.grad(lambda p, mb, mask: loss_fn(p, mb, mask, False), has_aux=True)
+    grad_fn = jax.grad(lambda p, mb, mask: loss_fn(p, mb, mask, diagnostics), has_aux=True)
+    step_names = STEP_METRICS[:-1] + (DIAGNOSTIC_METRICS if diagnostics else ())  # summed over steps, then grad_norm
 
     def minibatch(step_idx):
         return unpack(tuple(jnp.take(x, step_idx, axis=0) for x in packs))
@@ -180,20 +184,19 @@ def run_epochs(key, params, opt_state, samples: Samples, included, networks: Net
         scale = jnp.where(grad_norm < hp.max_grad_norm, 1.0, hp.max_grad_norm / jnp.maximum(grad_norm, 1e-12))
         grads = grads * (scale if clip_mask is None else jnp.where(clip_mask > 0, scale, 1.0))
         updates, adam_state = optimizer.update(grads, adam_state)
-        step_values = jnp.stack([aux[k] for k in STEP_METRICS[:-1]] + [grad_norm])
+        step_values = jnp.stack([aux[k] for k in step_names] + [grad_norm])
         return (flat - lr_vec * updates, adam_state, sums + step_values), None
 
     def epochs(width, flat, adam_state):
         def epoch(carry, epoch_key):
             idx, mask = parts.sampler(epoch_key, included, cfg.batch_size, cfg.minibatches)
             idx, mask = idx[:, :width], mask[:, :width]
-            _, diag = loss_fn(carry[0], minibatch(idx[0]), mask[0], True)  # the epoch's first step, before it
             carry, _ = jax.lax.scan(gradient_step, carry, (idx, mask))
-            return carry, jnp.stack([diag[k] for k in EPOCH_METRICS])
+            return carry, None
 
-        init = (flat, adam_state, jnp.zeros(len(STEP_METRICS), jnp.float32))
-        (flat, adam_state, sums), diags = jax.lax.scan(epoch, init, jax.random.split(key, cfg.epochs))
-        return flat, adam_state, sums / (cfg.epochs * cfg.minibatches), diags.mean(axis=0)
+        init = (flat, adam_state, jnp.zeros(len(step_names) + 1, jnp.float32))
+        (flat, adam_state, sums), _ = jax.lax.scan(epoch, init, jax.random.split(key, cfg.epochs))
+        return flat, adam_state, sums / (cfg.epochs * cfg.minibatches)
 
     adam_state = optax.ScaleByAdamState(count=opt_state.count, mu=mu, nu=nu)
     widths = minibatch_widths(included.shape[0], cfg.minibatch_buckets)
@@ -202,10 +205,9 @@ def run_epochs(key, params, opt_state, samples: Samples, included, networks: Net
         n_act = jax.lax.pmax(n_act, run_axis)
     branches = [functools.partial(epochs, w * per_batch) for w in widths]
     choice = width_index(n_act, widths)
-    flat, adam_state, step_means, epoch_means = (branches[0](flat, adam_state) if len(branches) == 1 else
-                                                 jax.lax.switch(choice, branches, flat, adam_state))
-    metrics = {**dict(zip(STEP_METRICS, step_means)), **dict(zip(EPOCH_METRICS, epoch_means)),
-               "minibatch_rows": jnp.asarray(widths)[choice] * per_batch}
+    flat, adam_state, means = (branches[0](flat, adam_state) if len(branches) == 1 else
+                               jax.lax.switch(choice, branches, flat, adam_state))
+    metrics = {**dict(zip(step_names + ("grad_norm",), means)), "minibatch_rows": jnp.asarray(widths)[choice] * per_batch}
     new_opt_state = optax.ScaleByAdamState(count=adam_state.count, mu=unravel(adam_state.mu),
                                            nu=unravel(adam_state.nu))
     return unravel(flat), new_opt_state, metrics
