@@ -2,12 +2,12 @@
 
     python -m experiments.plot runs/compare_20250101-120000
     python -m experiments.plot runs/humanoid_gedisc_20250101-120000 runs/humanoid_ppo_20250101-130000
-    python -m experiments.plot RUN_DIR [RUN_DIR ...] --out report/
+    python -m experiments.plot RUN_DIR [RUN_DIR ...] out=report/      (or --out report/)
 
 Each RUN_DIR is a comparison directory (experiments.compare) or a run directory (experiments.run); the
 files read are config.yaml, eval.csv, metrics.csv and summary.json. curves.png, reuse.png, diagnostics.png
 (Fig 3), results.csv and results.md (the same functions as experiments.compare: gedisc_jax.reporting.report) go into the comparison
-directory when there is exactly one, else into --out, else into a new report_<timestamp>/ beside the first run directory (inside it if it is a folder of runs).
+directory when there is exactly one, else into out=, else into a new report_<timestamp>/ beside the first run directory (inside it if it is a folder of runs).
 """
 from __future__ import annotations
 
@@ -23,8 +23,22 @@ def main(argv: list[str] | None = None) -> str:
     parser = argparse.ArgumentParser(prog="python -m experiments.plot", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
-    parser.add_argument("--out", default=None, help="folder for the figures and tables")
-    args = parser.parse_args(argv)
+    parser.add_argument("--out", default=None, help="folder for the figures and tables (or out=DIR)")
+    out_arg, rest = None, []
+    for a in argv:  # out=DIR, as every other command writes it
+        key, eq, value = a.partition("=")
+        if eq and key == "out":
+            out_arg = value
+        elif eq and not a.startswith("-") and not Path(a).exists():
+            fail(f"unknown argument {a!r}: experiments.plot takes run or comparison directories and out=DIR "
+                 f"(python -m experiments.plot RUN_DIR [RUN_DIR ...] [out=DIR])")
+        else:
+            rest.append(a)
+    args = parser.parse_args(rest)
+    if out_arg is not None:
+        if args.out is not None:
+            fail("give out=DIR or --out DIR, not both")
+        args.out = out_arg
 
     from gedisc_jax.reporting.report import MANIFEST, ReportError, load_runs, write_report
     from gedisc_jax.reporting.results import CONFIG_FILE, new_run_dir

@@ -2,6 +2,7 @@
 import csv
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -112,23 +113,44 @@ def test_run_writes_every_file(tmp_path, capsys, gedisc_small_run):
         assert key in summary
     assert summary["env"] == "inverted_pendulum" and summary["algo"] == "gedisc" and summary["seeds"] == 2
     assert len(summary["per_seed"]) == 2
-    assert summary["per_seed"][0]["final_eval_return"] >= 0
     with open(run_dir / "eval.csv") as f:
         rows = list(csv.DictReader(f))
     num_evals = 16384 // 2048
     assert len(rows) == 2 * (num_evals + 1)
     assert {int(r["env_steps"]) for r in rows} == {2048 * i for i in range(num_evals + 1)}
-    # the summary's final return is the last eval of that seed
-    last = [float(r["return"]) for r in rows if r["seed"] == "1" and int(r["env_steps"]) == 16384]
-    assert last == [pytest.approx(summary["per_seed"][1]["final_eval_return"])]
+    # one final return everywhere: per seed the mean of its last 5 evaluations; the last one under its own name
+    curves = [[float(r["return"]) for r in rows if r["seed"] == str(s)] for s in range(2)]
+    final = [sum(c[-5:]) / 5 for c in curves]
+    for s in range(2):
+        assert summary["per_seed"][s]["final_return"] == pytest.approx(final[s])
+        assert summary["per_seed"][s]["last_eval_return"] == pytest.approx(curves[s][-1])
+    assert summary["final_return_mean"] == pytest.approx(sum(final) / 2)
+    assert summary["last_eval_return_mean"] == pytest.approx((curves[0][-1] + curves[1][-1]) / 2)
+    assert final != [c[-1] for c in curves]  # the two differ here, so the checks tell them apart
+    assert f"{summary['final_return_mean']:.1f} ± {summary['final_return_std']:.1f}" in stdout  # the run's table
+    from experiments.plot import main as plot_main  # experiments.plot's results.csv and results.md say the same
+
+    plot_main([str(run_dir), f"out={tmp_path / 'report'}"])
+    with open(tmp_path / "report" / "results.csv") as f:
+        (table_row,) = list(csv.DictReader(f))
+    assert float(table_row["final_mean"]) == pytest.approx(summary["final_return_mean"], rel=1e-5)
+    assert f"{summary['final_return_mean']:.1f} ± {summary['final_return_std']:.1f}" in (
+        tmp_path / "report" / "results.md").read_text()
     with open(run_dir / "metrics.csv") as f:
         metrics = list(csv.DictReader(f))
     assert len(metrics) == 2 * (16384 // 512)
     assert {"n_act", "mean_rho_prime", "alpha_is", "j_is", "inner_clip_frac", "outer_clip_frac"} <= set(metrics[0])
     assert list((run_dir / "tb").glob("seed_*/events.out.tfevents.*"))
     assert (run_dir / "curve.png").stat().st_size > 1000
-    assert "final eval return" in stdout  # the closing table
+    assert "final return" in stdout and "last eval return" in stdout  # the closing table
     assert "steps 16,384/16,384" in stdout  # progress lines (not a terminal)
+    # each evaluation is shown once, as it is written, with the return eval.csv holds
+    shown = re.findall(r"^eval return (\S+) at (\S+) steps", stdout, re.M)
+    assert [int(step.replace(",", "")) for _, step in shown] == [2048 * i for i in range(num_evals + 1)]
+    for value, step in shown:
+        at = [float(r["return"]) for r in rows if int(r["env_steps"]) == int(step.replace(",", ""))]
+        assert float(value.replace(",", "")) == pytest.approx(sum(at) / 2, abs=0.051)
+    assert not re.search(r"^steps .*eval return", stdout, re.M)  # chunk lines no longer repeat a stale eval
     assert "eps1: 0.4" in (run_dir / "config.yaml").read_text()
 
 

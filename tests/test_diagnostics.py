@@ -90,3 +90,28 @@ def test_compare_report_writes_diagnostics_only_when_metrics_exist(tmp_path):
     (tmp_path / "out").mkdir()
     write_report(tmp_path / "out", load_runs([old])[0])
     assert (tmp_path / "out" / "curves.png").is_file() and not (tmp_path / "out" / "diagnostics.png").exists()
+
+
+def test_diagnostics_title_fits_the_figure(tmp_path, monkeypatch):
+    """One env is one 4.6-inch column: the figure's title is wrapped to lie inside the figure, above the panels."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from gedisc_jax.reporting.report import load_runs, plot_diagnostics
+
+    _write_run(tmp_path / "runs" / "hopper_gedisc", "hopper", "gedisc", 2, np.random.default_rng(2))
+    saved = []
+    monkeypatch.setattr(Figure, "savefig", lambda self, *a, **k: saved.append(self))
+    plot_diagnostics(tmp_path / "d.png", load_runs([tmp_path / "runs"])[0])
+    (fig,) = saved
+    canvas = FigureCanvasAgg(fig)  # the figure was closed after saving
+    canvas.draw()
+    renderer = canvas.get_renderer()
+    title = fig._suptitle.get_window_extent(renderer)
+    assert "Fig 3" in fig._suptitle.get_text()
+    assert 0 <= title.x0 and title.x1 <= fig.bbox.width and title.y1 <= fig.bbox.height, (title, fig.bbox)
+    top = max(ax.get_tightbbox(renderer).y1 for ax in fig.axes)
+    assert title.y0 >= top, (title.y0, top)  # above every panel and its title

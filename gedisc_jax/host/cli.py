@@ -252,16 +252,14 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
     progress = None
     writer = None
 
-    latest_eval = [0, float("nan")]  # (env step, mean return over seeds) of the newest evaluation
-
     def on_chunk(done_evals, steps, evals, metrics):
         nonlocal progress
         if progress is None:
             progress = Progress(cfg.env_steps, seeds, run_opts["progress"])
         writer.write_chunk(steps, evals, metrics)
-        if len(steps):
-            latest_eval[:] = [int(steps[-1]), float(evals[:, -1].mean())]
-        progress.update(done_evals * cfg.eval_every, *latest_eval)
+        if metrics:
+            progress.trained(done_evals * cfg.eval_every)
+        progress.evaluated(steps, evals.mean(axis=0))
 
     try:
         try:

@@ -97,13 +97,17 @@ class SweepResult:
 
     @property
     def final_return(self) -> np.ndarray:
-        """[points, seeds]: mean of the last 5 evaluations (as the comparison tables)."""
-        return self.eval_returns[..., -5:].mean(-1)
+        """[points, seeds]: the final return (``reporting.stats.final_return``, as every table)."""
+        from gedisc_jax.reporting.stats import final_return
+
+        return final_return(self.eval_returns)
 
     @property
     def mean_return(self) -> np.ndarray:
         """[points, seeds]: mean over all evaluations (whole training)."""
-        return self.eval_returns.mean(-1)
+        from gedisc_jax.reporting.stats import mean_return
+
+        return mean_return(self.eval_returns)
 
 
 def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float]], seeds: int = 1, seed: int = 0,

@@ -15,7 +15,8 @@ from gedisc_jax import faults
 from gedisc_jax.config import HYPERPARAM_KEYS
 from gedisc_jax.host.cli import fail, resolve, resume_dir_arg, steps_note
 from gedisc_jax.host.startup import join_processes
-from gedisc_jax.reporting.console import print_sweep, sweep_header, sweep_progress_line, sweep_resumed_line
+from gedisc_jax.reporting.console import (print_sweep, sweep_eval_line, sweep_header, sweep_progress_line,
+                                          sweep_resumed_line)
 
 MANIFEST = "sweep.json"  # the command, the groups and which of them finished (what resume= reads)
 GROUPS_DIR = "groups"  # group_<g>.npz: a finished group's results, exact
@@ -203,14 +204,13 @@ def _sweep(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, sweep_dir, mani
     if done:
         print(sweep_resumed_line(done), flush=True)
 
-    latest_eval = {}  # group -> (env step, mean return) of its newest evaluation
-
     def on_chunk(group, done_evals, steps, evals, metrics):
-        if len(steps):
-            latest_eval[group] = (int(steps[-1]), float(evals[:, -1].mean()))
-        if run_opts["progress"] and metrics:  # one line per chunk trained
-            step, value = latest_eval.get(group, (0, float("nan")))
-            print(sweep_progress_line(group, done_evals * cfg.eval_every, cfg.env_steps, step, value), flush=True)
+        if not run_opts["progress"]:
+            return
+        if metrics:  # a chunk trained
+            print(sweep_progress_line(group, done_evals * cfg.eval_every, cfg.env_steps), flush=True)
+        for step, mean in zip(steps, evals.mean(axis=0)):  # evaluations as they are written
+            print(sweep_eval_line(group, int(step), float(mean)), flush=True)
 
     def on_plan(text):
         print(text, flush=True)

@@ -8,11 +8,13 @@ import time
 
 
 class Progress:
-    """A rich progress bar on a terminal; one plain line per chunk otherwise (logs, CI)."""
+    """A rich progress bar on a terminal; otherwise (logs, CI) one plain line per chunk trained and one per
+    evaluation as it is written (evaluations run in groups of chunks, so they arrive after the training)."""
 
     def __init__(self, total_steps: int, seeds: int, enabled: bool):
         self.total, self.seeds, self.enabled = total_steps, seeds, enabled
         self.t0 = time.perf_counter()
+        self.sps, self.latest_eval = "", ""  # the bar's info: throughput, newest evaluation
         self.bar = None
         if enabled and sys.stdout.isatty():
             from rich.progress import BarColumn, MofNCompleteColumn, Progress as RichProgress, TextColumn, \
@@ -23,18 +25,27 @@ class Progress:
             self.task = self.bar.add_task("train", total=total_steps, info="")
             self.bar.start()
 
-    def update(self, steps: int, eval_step: int, eval_mean: float) -> None:
-        """``steps`` trained so far; the latest evaluation: its env step and mean return over seeds
-        (evaluations run in groups of chunks, so it may lag the training)."""
+    def trained(self, steps: int) -> None:
+        """``steps`` env steps per seed trained so far (a chunk finished)."""
         if not self.enabled:
             return
         elapsed = time.perf_counter() - self.t0
-        sps = self.seeds * steps / max(elapsed, 1e-9)
-        info = f"SPS {sps:,.0f} (all seeds) | eval return {eval_mean:,.1f} at {eval_step:,}"
+        self.sps = f"SPS {self.seeds * steps / max(elapsed, 1e-9):,.0f} (all seeds)"
         if self.bar:
-            self.bar.update(self.task, completed=steps, info=info)
+            self.bar.update(self.task, completed=steps, info=self.sps + self.latest_eval)
         else:
-            print(f"steps {steps:,}/{self.total:,} | {info} | {elapsed:.0f}s", flush=True)
+            print(f"steps {steps:,}/{self.total:,} | {self.sps} | {elapsed:.0f}s", flush=True)
+
+    def evaluated(self, eval_steps, eval_means) -> None:
+        """Evaluations just written: their env steps and mean returns over seeds, each shown once."""
+        if not self.enabled or not len(eval_steps):
+            return
+        if self.bar:
+            self.latest_eval = f" | eval return {float(eval_means[-1]):,.1f} at {int(eval_steps[-1]):,}"
+            self.bar.update(self.task, info=self.sps + self.latest_eval)
+            return
+        for step, mean in zip(eval_steps, eval_means):
+            print(f"eval return {float(mean):,.1f} at {int(step):,} steps (mean over {self.seeds} seeds)", flush=True)
 
     def close(self) -> None:
         if self.bar:
@@ -52,27 +63,45 @@ def run_header(cfg, seeds: int, run_dir) -> str:
 
 
 def print_table(summary: dict) -> None:
-    """A finished run: final and whole-training mean eval return per seed, the Table I training-episode
-    means, wall time and throughput."""
+    """A finished run: per seed the final return (mean of the last evaluations), the last evaluation and the
+    whole-training mean eval return, the Table I training-episode means, wall time and throughput."""
     from rich.console import Console
     from rich.table import Table
 
+    from gedisc_jax.reporting.results import summary_value
+    from gedisc_jax.reporting.stats import FINAL_EVALS
+
     table = Table(title=f"{summary.get('label', summary['algo'])} on {summary['env']}: {summary['seeds']} seeds × "
-                        f"{summary['env_steps_trained']:,} steps")
-    for col in ("seed", "final eval return", "mean eval return"):
+                        f"{summary['env_steps_trained']:,} steps",
+                  caption=f"final return = mean of the last {summary.get('final_evals', FINAL_EVALS)} evaluations")
+    for col in ("seed", "final return", "last eval return", "mean eval return"):
         table.add_column(col, justify="right")
     for row in summary["per_seed"]:
-        table.add_row(str(row["seed"]), f"{row['final_eval_return']:.1f}", f"{row['mean_eval_return']:.1f}")
-    table.add_row("mean ± std", f"{summary['final_eval_return_mean']:.1f} ± {summary['final_eval_return_std']:.1f}",
+        table.add_row(str(row["seed"]), f"{row['final_return']:.1f}", f"{summary_value(row, 'last_eval_return'):.1f}",
+                      f"{row['mean_eval_return']:.1f}")
+    table.add_row("mean ± std", f"{summary['final_return_mean']:.1f} ± {summary['final_return_std']:.1f}",
+                  f"{summary_value(summary, 'last_eval_return_mean'):.1f} ± "
+                  f"{summary_value(summary, 'last_eval_return_std'):.1f}",
                   f"{summary['mean_eval_return_mean']:.1f}")
     console = Console(width=100)
     console.print(table)
     if summary.get("train_return_all_mean") is not None:
-        console.print(f"training episodes (raw return, mean over seeds): all {summary['train_return_all_mean']:.1f} | "
-                      f"last 100 {summary['train_return_last100_mean']:.1f}")
+        console.print(training_episodes_line(summary))
     console.print(f"wall {summary['wall_s']:.1f} s (compile {summary['compile_s']:.1f} s) | "
                   f"{summary['env_steps_per_s']:,.0f} env steps/s over all seeds")
     print(f"run directory: {summary['run_dir']}")
+
+
+def training_episodes_line(summary: dict) -> str:
+    """Table I's training-episode returns, and why they sit below the eval return: the training policy samples
+    its actions (the evaluation takes the most likely one unless eval_policy=sample), and "all" averages from
+    the first, untrained episodes (each env's staggered, cut-short first episode is left out)."""
+    how = ("it samples its actions, where the eval takes the most likely one"
+           if summary.get("eval_policy", "mode") == "mode" else "it samples its actions while it learns")
+    return (f"training episodes (raw return, mean over seeds): all {summary['train_return_all_mean']:.1f} | "
+            f"last 100 {summary['train_return_last100_mean']:.1f}\n"
+            f"  (the training policy's own episodes: {how}, and 'all' averages them from step 0 on; each env's "
+            f"staggered, cut-short first episode is left out)")
 
 
 def comparison_header(title: str, programs: int, seeds: int, cmp_dir) -> str:
@@ -101,10 +130,14 @@ def print_comparison(markdown: str, runs: list[dict], cmp_dir) -> None:
     print(f"comparison directory: {cmp_dir}")
 
 
-def sweep_progress_line(group: int, steps: int, total_steps: int, eval_step: int, eval_mean: float) -> str:
+def sweep_progress_line(group: int, steps: int, total_steps: int) -> str:
     """One line per trained chunk of a sweep group."""
-    return (f"group {group + 1}: steps {steps:,}/{total_steps:,} | "
-            f"eval return (mean over the group's runs) {eval_mean:.1f} at {eval_step:,}")
+    return f"group {group + 1}: steps {steps:,}/{total_steps:,}"
+
+
+def sweep_eval_line(group: int, eval_step: int, eval_mean: float) -> str:
+    """One line per evaluation of a sweep group, as it is written."""
+    return f"group {group + 1}: eval return {eval_mean:.1f} at {eval_step:,} steps (mean over the group's runs)"
 
 
 def sweep_header(grid: dict, points: int, seeds: int, cfg, sweep_dir) -> str:

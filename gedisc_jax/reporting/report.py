@@ -30,10 +30,9 @@ from gedisc_jax import faults
 
 from .results import (CONFIG_FILE, EVAL_COLUMNS, EVAL_FILE, METRICS_COLUMNS, METRICS_FILE, SUMMARY_FILE,
                       eval_axis_label, is_run_dir)
-from .stats import bootstrap_ci, final_return, mean_return, welch_t_test
+from .stats import FINAL_RETURN_TEXT, bootstrap_ci, final_return, mean_return, welch_t_test
 
 MANIFEST = "comparison.json"  # written by experiments.compare into the comparison directory
-FINAL_LAST = 5  # final return = mean of this many last evaluations per seed
 N_BOOT, CI = 10_000, 0.95
 
 RESULT_COLUMNS = [
@@ -205,7 +204,7 @@ def result_rows(runs: list[RunData], reference: str | None = "gedisc") -> list[d
         in_env = [r for r in runs if r.env == env]
         ref = next((r for r in in_env if r.label == reference), None)
         for r in in_env:
-            per_seed = {"final": final_return(r.eval_returns, FINAL_LAST), "mean": mean_return(r.eval_returns)}
+            per_seed = {"final": final_return(r.eval_returns), "mean": mean_return(r.eval_returns)}
             row = {"env": env, "label": r.label, "algo": r.algo, "seeds": r.seeds,
                    "evals": r.eval_returns.shape[1], "env_steps": int(r.eval_steps[-1])}
             for name, v in per_seed.items():
@@ -215,8 +214,7 @@ def result_rows(runs: list[RunData], reference: str | None = "gedisc") -> list[d
             if ref is not None and r is not ref:
                 row["vs"] = ref.label
                 for name, fn in (("final", final_return), ("mean", mean_return)):
-                    args = (FINAL_LAST,) if fn is final_return else ()
-                    t, dof, p = welch_t_test(fn(ref.eval_returns, *args), fn(r.eval_returns, *args))
+                    t, dof, p = welch_t_test(fn(ref.eval_returns), fn(r.eval_returns))
                     row.update({f"{name}_t": t, f"{name}_dof": dof, f"{name}_p": p})
             s = r.summary or {}
             row.update({"wall_s": s.get("wall_s"), "compile_s": s.get("compile_s"), "run_dir": str(r.dir)})
@@ -245,8 +243,7 @@ def results_markdown(rows: list[dict], reference: str | None = "gedisc", row_nam
     seeds = sorted({r["seeds"] for r in rows})
     title = title or f"Comparison on {', '.join(envs)}"
     lines = [f"# {title}", "",
-             f"Eval return over {'/'.join(map(str, seeds))} seeds: **final** = mean of the last {FINAL_LAST} "
-             f"evaluations of each seed, **mean** = mean of all evaluations of each seed (whole training); "
+             f"Eval return over {'/'.join(map(str, seeds))} seeds: **final** = {FINAL_RETURN_TEXT}, **mean** = mean of all evaluations of each seed (whole training); "
              f"mean ± std (ddof 0) over seeds, and the {CI:.0%} percentile-bootstrap CI of the mean "
              f"({N_BOOT:,} resamples of the seeds)."]
     has_t = reference is not None and any(r["vs"] for r in rows)
@@ -451,11 +448,25 @@ def plot_diagnostics(path: str | os.PathLike, runs: list[RunData]) -> dict:
                 ax.set_ylabel(DIAGNOSTICS[metric], fontsize="small")
             ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize="small")
-    fig.suptitle("IS-weight diagnostics per iteration, mean ± std over seeds (Fig 3)")
-    fig.tight_layout(rect=(0, 0, 1, 0.98))
+    fit_suptitle(fig, "IS-weight diagnostics per iteration (each the mean over its gradient steps), "
+                      "mean ± std over seeds (Fig 3)")
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return drawn
+
+
+def fit_suptitle(fig, title: str) -> None:
+    """``title`` above every panel and inside the figure: wrapped onto as many lines as the width needs, the
+    panels laid out below it."""
+    import textwrap
+
+    text = fig.suptitle(title)
+    fig.canvas.draw()
+    width = text.get_window_extent().width
+    if width > 0.95 * fig.bbox.width:
+        chars = max(20, int(len(title) * 0.95 * fig.bbox.width / width))
+        text.set_text(textwrap.fill(title, chars))
+    fig.tight_layout()  # tight_layout leaves room for a suptitle
 
 
 def write_report(out_dir: str | os.PathLike, runs: list[RunData], reference: str | None = "gedisc",

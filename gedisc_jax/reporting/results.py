@@ -16,6 +16,8 @@ import numpy as np
 
 from gedisc_jax import faults
 
+from .stats import FINAL_EVALS, final_return, last_eval_return, mean_return
+
 # --- the run directory's format: written here (and by host.cli.train_and_write), read by report.load_run ---
 CONFIG_FILE = "config.yaml"  # the flat train config and the run keys
 EVAL_FILE = "eval.csv"  # one row per seed and evaluation (env step 0 first)
@@ -145,8 +147,11 @@ def _rows(rows) -> str:
 
 
 def summarize(result, env: str, algo: str) -> dict:
-    """summary.json's content (``SUMMARY_FILE``): per seed final and whole-training mean eval return, plus run facts."""
+    """summary.json's content (``SUMMARY_FILE``): per seed the final return (``stats.final_return``: the
+    mean of the last ``FINAL_EVALS`` evaluations), the last evaluation and the whole-training mean eval
+    return, plus run facts."""
     ret = result.eval_returns
+    final, last, whole = final_return(ret), last_eval_return(ret), mean_return(ret)
     return {
         "env": env,
         "algo": algo,
@@ -154,21 +159,39 @@ def summarize(result, env: str, algo: str) -> dict:
         "seed": result.seed,
         "total_steps": result.cfg.total_steps,
         "env_steps_trained": result.cfg.env_steps,
+        "eval_policy": result.cfg.eval_policy,
         "wall_s": round(result.wall_s, 2),
         "compile_s": round(result.compile_s, 2),
         "env_steps_per_s": round(result.sps, 1),
+        "final_evals": FINAL_EVALS,  # final_return = mean of this many last evaluations
         "per_seed": [
-            {"seed": s, "final_eval_return": float(ret[s, -1]), "mean_eval_return": float(ret[s].mean()),
-             **{k: _finite(v[s]) for k, v in result.train_episodes.items()}}
+            {"seed": s, "final_return": float(final[s]), "last_eval_return": float(last[s]),
+             "mean_eval_return": float(whole[s]), **{k: _finite(v[s]) for k, v in result.train_episodes.items()}}
             for s in range(result.seeds)
         ],
-        "final_eval_return_mean": float(ret[:, -1].mean()),
-        "final_eval_return_std": float(ret[:, -1].std()),
-        "mean_eval_return_mean": float(ret.mean(axis=1).mean()),
+        "final_return_mean": float(final.mean()),
+        "final_return_std": float(final.std()),
+        "last_eval_return_mean": float(last.mean()),
+        "last_eval_return_std": float(last.std()),
+        "mean_eval_return_mean": float(whole.mean()),
         # Table I metrics (training episodes, raw returns), mean over seeds
         **{f"{k}_mean": _finite(np.nanmean(v)) if np.isfinite(v).any() else None
            for k, v in result.train_episodes.items() if k != "train_episodes"},
     }
+
+
+# summary.json written before the final return had one definition: its "final_eval_return*" keys held the
+# last evaluation (what "last_eval_return*" holds now) and it had no final_return
+_OLD_SUMMARY_KEYS = {"last_eval_return": "final_eval_return", "last_eval_return_mean": "final_eval_return_mean",
+                     "last_eval_return_std": "final_eval_return_std"}
+
+
+def summary_value(summary: dict, key: str):
+    """``summary[key]`` of a summary.json (or of one of its ``per_seed`` entries), reading an older file's
+    key under its old name; None when neither is there."""
+    if key in summary:
+        return summary[key]
+    return summary.get(_OLD_SUMMARY_KEYS.get(key, key))
 
 
 def _finite(x):

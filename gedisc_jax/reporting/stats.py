@@ -1,6 +1,7 @@
 """Statistics over seeds for comparison tables (host side, NumPy + scipy.stats.t).
 
-    final_return(eval_returns)          # [seeds]: mean of the last 5 evaluations of each seed
+    final_return(eval_returns)          # [seeds]: mean of the last FINAL_EVALS (5) evaluations of each seed
+    last_eval_return(eval_returns)      # [seeds]: the last evaluation of each seed
     mean_return(eval_returns)           # [seeds]: mean of every evaluation of each seed
     bootstrap_ci(values)                # 95% percentile-bootstrap CI of the mean over seeds
     welch_t_test(a, b)                  # (t, dof, two-sided p), unequal variances
@@ -11,24 +12,34 @@ import math
 
 import numpy as np
 
+# The final return of a seed, in every table, summary and figure: the mean of its last FINAL_EVALS evaluations.
+FINAL_EVALS = 5
+FINAL_RETURN_TEXT = f"mean of the last {FINAL_EVALS} evaluations of each seed"
+
 
 def _per_seed(eval_returns) -> np.ndarray:
+    """[..., seeds, evaluations] (a sweep's [points, seeds, n] too) as float64."""
     r = np.asarray(eval_returns, dtype=np.float64)
-    if r.ndim != 2 or r.shape[1] == 0:
+    if r.ndim < 2 or r.shape[-1] == 0:
         raise ValueError(f"eval_returns must be [seeds, evaluations] with at least one evaluation, got {r.shape}")
     return r
 
 
-def final_return(eval_returns, last: int = 5) -> np.ndarray:
+def final_return(eval_returns, last: int = FINAL_EVALS) -> np.ndarray:
     """Per seed, the mean of the last ``last`` evaluations (all of them if there are fewer)."""
     if last <= 0:
         raise ValueError(f"last={last} must be positive")
-    return _per_seed(eval_returns)[:, -last:].mean(axis=1)
+    return _per_seed(eval_returns)[..., -last:].mean(axis=-1)
+
+
+def last_eval_return(eval_returns) -> np.ndarray:
+    """Per seed, the last evaluation's return."""
+    return _per_seed(eval_returns)[..., -1]
 
 
 def mean_return(eval_returns) -> np.ndarray:
     """Per seed, the mean over the whole training of the evaluation return (step 0 included)."""
-    return _per_seed(eval_returns).mean(axis=1)
+    return _per_seed(eval_returns).mean(axis=-1)
 
 
 def bootstrap_ci(values, n_boot: int = 10000, ci: float = 0.95, seed: int = 0) -> tuple[float, float]:

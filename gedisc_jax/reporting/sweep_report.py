@@ -8,7 +8,7 @@ import csv
 from pathlib import Path
 
 from .report import load_run, plot_curves
-from .stats import bootstrap_ci
+from .stats import FINAL_RETURN_TEXT, bootstrap_ci
 
 SWEEP_CSV = "sweep.csv"  # a sweep directory with it has finished (resume=, experiments.campaign)
 SWEEP_MD = "sweep.md"
@@ -43,7 +43,7 @@ def sweep_markdown(result, rows) -> str:
     lines = [f"# Sweep of {', '.join(keys)}: {result.cfg.algo} on {result.cfg.env}", "",
              f"{len(rows)} points × {result.seeds} seeds × {result.cfg.env_steps:,} env steps, one compiled program "
              f"({result.plan.programs} call(s)); wall {result.wall_s:.0f} s, compile {result.compile_s:.0f} s. "
-             "Eval return: **final** = mean of the last 5 evaluations of each seed, **mean** = mean over all "
+             f"Eval return: **final** = {FINAL_RETURN_TEXT}, **mean** = mean over all "
              "evaluations; mean ± std over seeds and the 95 % bootstrap CI of the mean.", "",
              "| " + " | ".join(keys) + " | final return | final 95% CI | mean return | mean 95% CI |",
              "|" + "---|" * (len(keys) + 4)]
