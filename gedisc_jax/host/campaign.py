@@ -242,7 +242,7 @@ def _same_command(program: Program, out: Path, sub: str) -> bool:
         return False
     if program.module == "compare":
         command = command[3:]  # comparison.json keeps "python -m experiments.compare" in front; sweep.json does not
-    return [a for a in command if not a.startswith(("out=", "progress="))] == program.args
+    return [a for a in command if not a.startswith("out=")] == program.args
 
 
 def start_program(program: Program, results: Path, log=print) -> Running:
