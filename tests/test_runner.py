@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 
 from gedisc_jax import preset
 from gedisc_jax.host import runner
@@ -139,3 +140,38 @@ def test_chunks_do_not_change_the_run_and_each_eval_sees_exactly_its_steps(tmp_p
     np.testing.assert_array_equal(direct, at_s)
     at_0 = np.float32([float(r[2]) for r in rows if int(r[1]) == 0])
     assert (at_s != at_0).any()  # training moved the returns, so a step-0 point would not pass
+
+
+def test_a_nan_stop_keeps_the_evaluations_before_it(checkpoint_reference, monkeypatch):
+    """Evaluations wait for their group (here all 8 chunks in one call): a NaN/Inf in chunk 2 (iteration 6 of 16)
+    stops the run, but the evaluations of chunks 0 and 1 (steps 4,096 and 8,192), still waiting, are
+    evaluated and reported first, with the reference run's values; chunk 2's is not (it holds the NaN)."""
+    monkeypatch.setattr(runner, "EVAL_CALLS_MIN", 1)
+    cfg0, hp, opts = config_from_overrides(CHECKPOINT_ARGS)
+    cfg = dataclasses.replace(cfg0, eval_batch=8)
+    seeds, seed, chunks = opts["seeds"], opts["seed"], opts["chunks"]
+    program, _ = compiled_run(cfg, seeds, seed, chunks)
+    assert (program.blocks, program.num_chunks, program.eval_group) == (1, 8, 8)
+    compiled_chunk, calls = program.chunk, []
+
+    def chunk_with_a_nan(state, hp_dev):  # the program's chunk, its nonfinite flag raised at chunk 2
+        state, (m, points) = compiled_chunk(state, hp_dev)
+        calls.append(len(calls))
+        if len(calls) == 3:
+            m = dict(m)
+            flag = np.zeros(np.shape(m["nonfinite"]), np.float32)
+            flag.reshape(flag.shape[0], -1)[1, 5] = 1.0  # seed 1, the chunk's 6th iteration
+            m["nonfinite"] = flag
+        return state, (m, points)
+
+    monkeypatch.setattr(program, "chunk", chunk_with_a_nan)
+    seen = []
+    with pytest.raises(runner.NonFiniteError, match=r"at iteration 38 of seed 1"):
+        run(cfg, hp, seeds=seeds, seed=seed, chunks=chunks, on_chunk=lambda d, s, e, m: seen.append((s, e)))
+    steps = [int(s) for s, _ in seen for s in s]
+    assert steps == [0, 4096, 8192]
+    ref = {int(r[1]): [] for r in _read_csv(checkpoint_reference / "eval.csv")[1:]}
+    for r in _read_csv(checkpoint_reference / "eval.csv")[1:]:
+        ref[int(r[1])].append(float(r[2]))
+    got = np.concatenate([e for _, e in seen], axis=1)
+    np.testing.assert_allclose(got, np.float32([ref[s] for s in steps]).T, rtol=1e-6)

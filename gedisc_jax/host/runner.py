@@ -311,14 +311,23 @@ def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None
 
     trained = [0]  # eval periods trained so far (for on_chunk's progress)
 
+    clean_blocks = [None]  # after a NaN/Inf: the eval blocks wholly before it (only their evaluations are kept)
+
+    host_failure = getattr(compiled.trainer.env, "failure", None) if compiled.host_stepped else None
+
+    def check_host():  # a host env's lost worker: its steps were answered with blanks, stop before using them
+        if host_failure is not None and (error := host_failure()) is not None:
+            raise error
     def read_metrics(c, m):
         m = {k: v[:runs].reshape(runs, -1) for k, v in to_host(m).items()}  # the chunk's host round-trip
         bad = np.argwhere(m["nonfinite"] > 0)
+        check_host()
         if len(bad):
             run_i, it = bad[np.argmin(bad[:, 1])]
             where = f"seed {run_i}" if not points else f"run {run_i} (point {run_i // seeds}, seed {run_i % seeds})"
             last = checkpoints.latest() if checkpoints else None
             raise NonFiniteError(f"NaN/Inf in params, loss or gradients at iteration {c * per_chunk_iters + it + 1} "
+            clean_blocks[0] = (c * per_chunk_iters + int(it)) // cfg.iters_per_eval
                                  f"of {where}; stopped" + (f" (last good checkpoint: chunk {last})" if last is not None
                                                            else ""))
         metrics.append(m)
@@ -328,7 +337,12 @@ def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None
 
     def read_evals(first_block, n_blocks, ev):
         ev = to_host(ev)[:runs, :n_blocks]
+        if clean_blocks[0] is not None:  # stopping at a NaN: the evaluations before it only
+            n_blocks = min(n_blocks, clean_blocks[0] - first_block)
+            if n_blocks <= 0:
+                return
         evals.append(ev)
+        check_host()
         if on_chunk:
             on_chunk(trained[0], per_block * np.arange(first_block + 1, first_block + n_blocks + 1), ev, {})
 
@@ -369,24 +383,38 @@ def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None
                                               compiled.evaluate([p for _, p in waiting]))))
             waiting.clear()
 
-    for c in range(start, compiled.num_chunks):
-        state, (m, eval_points) = compiled.chunk(state, hp_dev)
-        in_flight.append((c, read_metrics, (c, m)))
-        waiting.append((c, eval_points))
-        save = checkpoints is not None and (checkpoints.due(c) or c == compiled.num_chunks - 1)
-        if len(waiting) == compiled.eval_group or c == compiled.num_chunks - 1 or save:
-            dispatch_evals(c)
-        read_until(c)
-        if save:
-            # the next chunk donates this state's buffers, so save before dispatching it
-            read_until(None)
-            checkpoints.save(c, state, evals, metrics)
-        if c < compiled.num_chunks - 1 and faults.stop_requested():  # faults: SIGINT/SIGTERM after this chunk
-            # evaluate what waits and read everything, so that the checkpoint holds the logs up to chunk c
-            dispatch_evals(c)
-            read_until(None)
-            raise faults.interrupt(c, (c + 1) * per_chunk_iters, checkpoints, state, evals, metrics)
-    read_until(None)
+    def evaluate_before_nan(c):
+        """At a NaN/Inf stop: evaluate the waiting points before it and read every evaluation in flight."""
+        waiting[:] = [(ch, p) for ch, p in waiting if ch * blocks < clean_blocks[0]]
+        dispatch_evals(c)
+        for _, reader, args in in_flight:
+            if reader is read_evals:
+                reader(*args)
+        in_flight.clear()
+
+    c = start
+    try:
+        for c in range(start, compiled.num_chunks):
+            state, (m, eval_points) = compiled.chunk(state, hp_dev)
+            in_flight.append((c, read_metrics, (c, m)))
+            waiting.append((c, eval_points))
+            save = checkpoints is not None and (checkpoints.due(c) or c == compiled.num_chunks - 1)
+            if len(waiting) == compiled.eval_group or c == compiled.num_chunks - 1 or save:
+                dispatch_evals(c)
+            read_until(c)
+            if save:
+                # the next chunk donates this state's buffers, so save before dispatching it
+                read_until(None)
+                checkpoints.save(c, state, evals, metrics)
+            if c < compiled.num_chunks - 1 and faults.stop_requested():  # faults: SIGINT/SIGTERM after this chunk
+                # evaluate what waits and read everything, so that the checkpoint holds the logs up to chunk c
+                dispatch_evals(c)
+                read_until(None)
+                raise faults.interrupt(c, (c + 1) * per_chunk_iters, checkpoints, state, evals, metrics)
+        read_until(None)
+    except NonFiniteError:
+        evaluate_before_nan(c)
+        raise
     jax.block_until_ready(state)
     t_end = time.perf_counter()
     eval_returns = np.concatenate(evals, axis=1)
