@@ -310,24 +310,17 @@ def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None
     no_evals, no_steps = np.zeros((runs, 0), np.float32), np.zeros(0, np.int64)
 
     trained = [0]  # eval periods trained so far (for on_chunk's progress)
-
     clean_blocks = [None]  # after a NaN/Inf: the eval blocks wholly before it (only their evaluations are kept)
 
-    host_failure = getattr(compiled.trainer.env, "failure", None) if compiled.host_stepped else None
-
-    def check_host():  # a host env's lost worker: its steps were answered with blanks, stop before using them
-        if host_failure is not None and (error := host_failure()) is not None:
-            raise error
     def read_metrics(c, m):
         m = {k: v[:runs].reshape(runs, -1) for k, v in to_host(m).items()}  # the chunk's host round-trip
         bad = np.argwhere(m["nonfinite"] > 0)
-        check_host()
         if len(bad):
             run_i, it = bad[np.argmin(bad[:, 1])]
             where = f"seed {run_i}" if not points else f"run {run_i} (point {run_i // seeds}, seed {run_i % seeds})"
             last = checkpoints.latest() if checkpoints else None
-            raise NonFiniteError(f"NaN/Inf in params, loss or gradients at iteration {c * per_chunk_iters + it + 1} "
             clean_blocks[0] = (c * per_chunk_iters + int(it)) // cfg.iters_per_eval
+            raise NonFiniteError(f"NaN/Inf in params, loss or gradients at iteration {c * per_chunk_iters + it + 1} "
                                  f"of {where}; stopped" + (f" (last good checkpoint: chunk {last})" if last is not None
                                                            else ""))
         metrics.append(m)
@@ -336,13 +329,12 @@ def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None
             on_chunk(trained[0], no_steps, no_evals, m)
 
     def read_evals(first_block, n_blocks, ev):
-        ev = to_host(ev)[:runs, :n_blocks]
         if clean_blocks[0] is not None:  # stopping at a NaN: the evaluations before it only
             n_blocks = min(n_blocks, clean_blocks[0] - first_block)
             if n_blocks <= 0:
                 return
+        ev = to_host(ev)[:runs, :n_blocks]
         evals.append(ev)
-        check_host()
         if on_chunk:
             on_chunk(trained[0], per_block * np.arange(first_block + 1, first_block + n_blocks + 1), ev, {})
 
