@@ -7,9 +7,10 @@
 
 Every (env, algorithm) pair, or (env, variant) of an ablation, is one program over all seeds, trained by
 experiments.run's code into a sub-directory of one new directory <out>/compare_<timestamp>/ (out=runs by
-default). Then curves.png, reuse.png, diagnostics.png (Fig 3), results.csv and results.md are written there (gedisc_jax.reporting.report;
-`python -m experiments.plot DIR` regenerates them). Any other key=value of experiments.run applies to
-every program. Every program's config is checked before anything compiles.
+default). Then curves.png, reuse.png, diagnostics.png (Fig 3), results.csv and results.md are written there
+(`python -m experiments.plot DIR` regenerates them). Any other key=value of experiments.run applies to
+every program (`python -m experiments.run --help` lists the envs, algorithms, presets and keys). Every
+program's config is checked before anything compiles.
 
 Ablation presets (Fig 6), GeDISC variants (algo=NAME picks another algorithm to vary):
   first_clip   only the inner clip: eps2=inf, eps1 in {0.2, 0.4, 0.8, inf}

@@ -5,8 +5,9 @@
     python -m experiments.run env=hopper algo=ppo total_steps=2000000 num_envs=32
     python -m experiments.run resume=runs/humanoid_gedisc_<timestamp>
 
-Overrides are Hydra-style ``key=value``; defaults live in gedisc_jax/conf (config.yaml, algo/*.yaml,
-preset/*.yaml). The work is done by gedisc_jax.host.cli (shared with experiments.sweep and .compare).
+Arguments are key=value (no dashes; a list is key=[a,b]); every key has a default in gedisc_jax/conf
+(config.yaml, algo/<algo>.yaml, preset/<preset>.yaml). Writes a new directory <out>/<env>_<algo>_<timestamp>/
+(config.yaml, eval.csv, metrics.csv, summary.json, curve.png, tb/); experiments.plot draws it again later.
 """
 from __future__ import annotations
 
@@ -21,7 +22,9 @@ USAGE = "usage: python -m experiments.run [key=value ...]   (e.g. env=humanoid s
 def main(argv: list[str] | None = None) -> dict:
     argv = sys.argv[1:] if argv is None else argv
     if any(a in ("-h", "--help") for a in argv):
-        print(__doc__ + "\n" + USAGE)
+        from gedisc_jax.host.cli import choices_text
+
+        print(__doc__ + "\n" + choices_text() + "\n\n" + USAGE)
         raise SystemExit(0)
     return run_main(argv)
 

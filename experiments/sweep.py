@@ -4,7 +4,8 @@
     python -m experiments.sweep env=hopper algo=gedisc eps_b=[0,0.2,0.4,0.45,0.5] seeds=5 memory_gb=40
 
 Every key given a list is a grid axis; it must be a traced hyperparameter (eps1, eps2, eps_b, j_target,
-lr_scale, gamma, lam, ...); every other key=value is as in experiments.run. Before compiling, the device
+lr_scale, gamma, lam, ...); every other key=value is as in experiments.run (its --help lists the envs,
+algorithms, presets and keys). Before compiling, the device
 memory the vmapped program needs is estimated (buffer size × points × seeds) and the grid split into
 equal groups if it does not fit (``memory_gb=`` overrides the device's memory). Writes
 <out>/sweep_<env>_<algo>_<timestamp>/: config.yaml, sweep.csv and sweep.md (per point: final and

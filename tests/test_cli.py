@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from gedisc_jax.reporting.results import new_run_dir
@@ -22,7 +23,11 @@ def _cli(args, cwd, timeout=900):
 
 
 BAD = [
-    (["env=walker3d"], "env='walker3d'", "humanoid"),
+    (["env=walker3d"], "env='walker3d' is not a known env", "did you mean walker2d?"),
+    (["env=humanoidd"], "env='humanoidd'", "did you mean humanoid? (python -m experiments.run --help lists the envs)"),
+    (["total_step=1000"], "'total_step' is not a known config key", "did you mean total_steps?"),
+    (["--env=hopper"], "'--env=hopper'", "write env=hopper"),
+    (["eps1=[0.2,0.4"], "'eps1=[0.2,0.4'", "a list is written key=[a,b]"),
     (["algo=trpo"], "algo='trpo'", "gedisc, ppo"),
     (["num_envs=0"], "num_envs=0", "positive integer"),
     (["num_envs=100"], "num_envs=100", "divisors of 2048"),
@@ -33,7 +38,7 @@ BAD = [
     (["eps_b=-1"], "eps_b=-1", "[0.0, inf]"),
     (["gamma=1.5"], "gamma=1.5", "(0.0, 1.0]"),
     (["truncation=maybe"], "truncation='maybe'", "bootstrap, terminal"),
-    (["learning_rate=3"], "'learning_rate'", "valid keys"),
+    (["learning_rate=3"], "'learning_rate'", "--help lists the keys"),
     (["eval_every=1000"], "eval_every=1000", "multiple of batch_size"),
     (["distributed=yes"], "distributed='yes'", "true or false"),
     (["preset=slow"], "preset='slow'", "quick"),
@@ -45,7 +50,7 @@ def test_bad_input_is_one_line_exit_2(tmp_path, args, names, choices):
     res = _cli(args + [f"out={tmp_path}"], cwd=tmp_path, timeout=120)
     assert res.returncode == 2, res.stderr
     lines = [l for l in res.stderr.splitlines() if l.strip()]
-    assert len(lines) == 1, res.stderr
+    assert len(lines) == 1 and len(lines[0]) < 200, res.stderr  # a suggestion, not every valid name
     assert names in lines[0] and choices in lines[0], lines[0]
     assert "compiling" not in res.stdout
     assert not any(tmp_path.iterdir()), "nothing may be written for bad input"
@@ -199,3 +204,43 @@ def test_gpu_autotuning_off_for_a_cnn_is_said():
     assert autotune_note(atari, "gpu", "--xla_gpu_autotune_level=02") is None  # not level 0
     assert autotune_note(resolve(["env=breakout_minatar"])[0], "gpu", off) is None  # auto → mlp
     assert autotune_note(resolve(["env=breakout_minatar", "network=minatar_cnn"])[0], "gpu", off) is not None
+
+
+def test_help_lists_envs_algorithms_presets_and_keys(tmp_path):
+    res = _cli(["--help"], cwd=tmp_path, timeout=120)
+    assert res.returncode == 0, res.stderr
+    for listed in ("humanoid", "cartpole", "gym/Hopper-v5", "Breakout", "gedisc, ppo, disc, geppo, acer",
+                   "fast, quick", "total_steps", "eps_b", "replay_start", "seeds"):
+        assert listed in res.stdout, listed
+    assert "gedisc_jax.host" not in res.stdout and "gedisc_jax.core" not in res.stdout  # no internal module
+
+
+def test_plot_takes_out_like_every_command_and_reads_old_summaries(tmp_path, capsys):
+    """experiments.plot RUN out=DIR (and --out); another key=value is one line, exit 2. A run directory written
+    before the final return had one definition (summary.json with final_eval_return only) still loads."""
+    from experiments.plot import main
+    from gedisc_jax.reporting.report import load_runs
+    from gedisc_jax.reporting.results import summary_value
+
+    run = tmp_path / "old_run"
+    run.mkdir()
+    (run / "config.yaml").write_text("env: hopper\nalgo: gedisc\n")
+    (run / "eval.csv").write_text("seed,env_steps,return\n" + "".join(
+        f"{s},{t * 1000},{10 * t + s}\n" for s in range(2) for t in range(7)))
+    old = {"label": "old", "per_seed": [{"seed": s, "final_eval_return": 60.0 + s} for s in range(2)],
+           "final_eval_return_mean": 60.5, "wall_s": 1.0, "compile_s": 0.5}
+    (run / "summary.json").write_text(json.dumps(old))
+    main([str(run), f"out={tmp_path / 'a'}"])
+    main([str(run), "--out", str(tmp_path / "b")])
+    for d in ("a", "b"):
+        with open(tmp_path / d / "results.csv") as f:
+            (row,) = list(csv.DictReader(f))
+        assert float(row["final_mean"]) == pytest.approx((np.mean([20, 30, 40, 50, 60]) * 2 + 1) / 2)
+    (r,), _ = load_runs([run])
+    assert r.label == "old" and summary_value(r.summary["per_seed"][1], "last_eval_return") == 61.0
+    assert summary_value(r.summary, "last_eval_return_mean") == 60.5
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        main([str(run), "outt=x"])
+    err = capsys.readouterr().err
+    assert e.value.code == 2 and err.count("\n") == 1 and "'outt=x'" in err and "out=DIR" in err, err

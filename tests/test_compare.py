@@ -225,7 +225,10 @@ def test_ablation_presets_resolve_to_one_program_per_variant():
 
 
 BAD = [
-    (["envs=[nope]"], "'nope'", "inverted_pendulum"),
+    (["envs=[nope]"], "'nope' in envs= is not a known env", "--help lists the envs"),
+    (["envs=[inverted_pendlum]"], "'inverted_pendlum'", "did you mean inverted_pendulum?"),
+    (["ablation=first_clp"], "ablation='first_clp'", "did you mean first_clip?"),
+    (["algos=[gedisc,ppo]", "--env=hopper"], "'--env=hopper'", "write env=hopper"),
     (["envs=[inverted_pendulum]", "algos=[gedisc,trpo]"], "'trpo'", "gedisc, ppo"),
     (["ablation=nope"], "ablation='nope'", "first_clip, second_clip, eps_b, alpha"),
     (["ablation=first_clip", "eps1=0.3"], "eps1", "ablation=first_clip"),
@@ -242,7 +245,7 @@ def test_bad_input_is_one_line_exit_2_before_compiling(tmp_path, capsys, args, n
     assert e.value.code == 2
     captured = capsys.readouterr()
     lines = [l for l in captured.err.splitlines() if l.strip()]
-    assert len(lines) == 1, captured.err
+    assert len(lines) == 1 and len(lines[0]) < 200, captured.err  # a suggestion, not every valid name
     assert names in lines[0] and choices in lines[0], lines[0]
     assert "compiling" not in captured.out
     assert not any(tmp_path.iterdir()), "nothing may be written for bad input"

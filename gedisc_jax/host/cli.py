@@ -22,12 +22,121 @@ def fail(message: str) -> NoReturn:
     raise SystemExit(2)
 
 
+HELP_HINT = "python -m experiments.run --help lists"  # the command that lists envs, algorithms, presets and keys
+
+
+def closest(value, choices) -> str | None:
+    """The valid choice nearest to ``value`` (difflib, case-insensitive), or None if none is near."""
+    import difflib
+
+    if not isinstance(value, str):
+        return None
+    by_lower = {str(c).lower(): str(c) for c in choices}
+    match = difflib.get_close_matches(value.lower(), list(by_lower), n=1, cutoff=0.6)
+    return by_lower[match[0]] if match else None
+
+
+def unknown_value(what: str, shown: str, value, choices, listed: str) -> str:
+    """The one line for a value that is not among ``choices``: ``shown`` (e.g. ``env='humanoidd'``), the
+    closest choice, and either every choice (a few) or the command that lists them (``listed``: its noun)."""
+    near = closest(value, choices)
+    line = f"{shown} is not a known {what}"
+    if near is not None:
+        line += f"; did you mean {near}?"
+    if len(choices) <= 12:
+        return line + f" (choose one of: {', '.join(map(str, choices))})"
+    return line + f" ({HELP_HINT} the {listed})"
+
+
+def known_keys() -> list[str]:
+    """Every key a ``key=value`` override may set: conf/config.yaml's, ``preset`` and any algorithm's own."""
+    from omegaconf import OmegaConf
+
+    keys = set(OmegaConf.load(config.CONF_DIR / "config.yaml").keys()) | {"preset"}
+    for path in (config.CONF_DIR / "algo").glob("*.yaml"):
+        keys |= set(OmegaConf.load(path).keys())
+    return sorted(keys - {"defaults"})
+
+
+def parse_argument(arg: str):
+    """One ``key=value`` argument parsed as Hydra does, or a one-line error (exit 2) that says what is wrong:
+    an option written ``--key=value``, an unclosed list or quote, something that is not key=value."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    if arg.startswith("-"):
+        bare = arg.lstrip("-")
+        fix = f"write {bare}" if "=" in bare else f"write {bare}=VALUE"
+        fail(f"{arg!r}: arguments are key=value without dashes; {fix}")
+    try:
+        (o,) = OverridesParser.create().parse_overrides([arg])
+        return o
+    except Exception:  # Hydra's grammar errors are multi-line parser traces
+        pass
+    for opening, closing in ("[]", "{}", "()"):
+        if arg.count(opening) != arg.count(closing):
+            fail(f"{arg!r} has {arg.count(opening)} '{opening}' but {arg.count(closing)} '{closing}'; "
+                 f"a list is written key=[a,b]")
+    for quote in "'\"":
+        if arg.count(quote) % 2:
+            fail(f"{arg!r} has an unclosed {quote}; quote a value as key='a b' (inside your shell's quotes)")
+    if "=" not in arg:
+        fail(f"{arg!r} is not key=value ({HELP_HINT} the keys)")
+    fail(f"cannot read {arg!r} as key=value (a list is key=[a,b], a string with spaces key='a b')")
+
+
+def check_overrides(overrides: list[str], own: tuple = ()) -> list:
+    """Every argument parsed (``parse_argument``), its key known (or in ``own``: a command's own keys) and an
+    env, algo or preset value one that exists; else one line naming the value and the closest valid one."""
+    from gedisc_jax.envs.registry import ENV_LISTS, ENV_NAMES
+
+    keys = known_keys()
+    parsed = []
+    for arg in overrides:
+        o = parse_argument(arg)
+        key, value = o.key_or_group, o.value()
+        if key not in keys and key not in own:
+            fail(unknown_value("config key", repr(key), key, keys + list(own), "keys"))
+        names = {"env": (ENV_NAMES, "env", "envs"), "algo": (config.ALGOS, "algorithm", "algorithms"),
+                 "preset": (config.PRESETS, "preset", "presets")}
+        if key in names and isinstance(value, str) and not o.is_sweep_override():
+            choices, what, listed = names[key]
+            if value not in choices and not (key == "env" and value in ENV_LISTS and "env" in own):
+                fail(unknown_value(what, f"{key}={value!r}", value, choices, listed))
+        parsed.append(o)
+    return parsed
+
+
 def compose(overrides: list[str]) -> dict:
-    """``config.compose`` with its ConfigError as a one-line error (exit 2)."""
+    """``config.compose`` with its ConfigError as a one-line error (exit 2); names and keys checked first
+    (``check_overrides``: the closest valid one suggested)."""
+    check_overrides(overrides)
     try:
         return config.compose(overrides)
     except ConfigError as e:
         fail(str(e))
+
+
+def choices_text() -> str:
+    """What ``run --help`` lists: the envs, algorithms, presets and every config key."""
+    import textwrap
+
+    from gedisc_jax.envs.registry import ATARI_ENVS, ENV_NAMES
+
+    def wrap(head, items, indent="  "):
+        return f"{indent}{head}:\n" + textwrap.fill(", ".join(items), 100, initial_indent=indent + "  ",
+                                                     subsequent_indent=indent + "  ")
+
+    games = [e.split("/", 1)[1] for e in ATARI_ENVS]
+    return "\n".join([
+        "envs (env=NAME):",
+        wrap("JAX physics (Brax/MJX) and gymnax", [e for e in ENV_NAMES if "/" not in e]),
+        wrap("gymnasium, stepped on the host", [e for e in ENV_NAMES if e.startswith("gym/")]),
+        wrap(f"Atari: atari/<Game>, {len(games)} games (envs=atari49 in experiments.compare)", games),
+        wrap("algorithms (algo=NAME)", config.ALGOS, ""),
+        wrap("presets (preset=NAME)", config.PRESETS, ""),
+        wrap("keys (key=value; defaults and comments in gedisc_jax/conf/config.yaml, conf/algo/<algo>.yaml)",
+             known_keys(), ""),
+    ])
 
 
 def check_run_keys(flat: dict) -> None:

@@ -15,7 +15,7 @@ from gedisc_jax import faults
 from gedisc_jax.config import ALGOS, CONF_DIR
 from gedisc_jax.core.parts import ALGORITHMS
 from gedisc_jax.envs.registry import ENV_LISTS, ENV_NAMES
-from gedisc_jax.host.cli import fail, resolve, resume_dir_arg, train_and_write
+from gedisc_jax.host.cli import check_overrides, fail, resolve, resume_dir_arg, train_and_write, unknown_value
 from gedisc_jax.host.startup import join_processes
 from gedisc_jax.reporting.console import comparison_header, print_comparison, program_kept_line, program_wall_line
 from gedisc_jax.reporting.results import SUMMARY_FILE
@@ -66,8 +66,9 @@ def _names(key: str, value, valid) -> list[str]:
         fail(f"{key}=[] is empty; choose from: {', '.join(valid)}")
     for v in values:
         if not isinstance(v, str) or v not in valid:
-            where = f"{key}={v!r}" if not isinstance(value, list) else f"{key} contains {v!r}, which"
-            fail(f"{where} is not valid; choose one of: {', '.join(valid)}")
+            shown = f"{key}={v!r}" if not isinstance(value, list) else f"{v!r} in {key}="
+            what, listed = ("env", "envs") if key in ("env", "envs") else ("algorithm", "algorithms")
+            fail(unknown_value(what, shown, v, list(valid), listed))
     return list(dict.fromkeys(values))
 
 
@@ -82,13 +83,9 @@ def _one_of(own: dict, single: str, plural: str, valid) -> list[str] | None:
 def plan(argv: list[str]) -> Plan:
     """Parse the command line and resolve every program's config (one-line error, exit 2, on the first
     bad one). Compiles nothing and writes nothing."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
     from omegaconf import OmegaConf
 
-    try:
-        parsed = OverridesParser.create().parse_overrides(argv)
-    except Exception as e:  # Hydra's grammar errors are multi-line
-        fail(f"cannot parse overrides {' '.join(argv)!r}: {str(e).splitlines()[0]}")
+    parsed = check_overrides(argv, own=OWN_KEYS)  # each argument parsed, its key and names checked
     own, rest = {}, []
     for o in parsed:
         key = o.key_or_group
@@ -111,7 +108,7 @@ def plan(argv: list[str]) -> Plan:
         title = f"{' vs '.join(algos)} on {', '.join(envs)}"
     else:
         if not isinstance(ablation, str) or ablation not in ABLATIONS:
-            fail(f"ablation={ablation!r} is not valid; choose one of: {', '.join(ABLATIONS)}")
+            fail(unknown_value("ablation", f"ablation={ablation!r}", ablation, list(ABLATIONS), "ablations"))
         if "algos" in own:
             fail(f"ablation={ablation} varies one algorithm; give algo=NAME, not algos=")
         if isinstance(own.get("algo"), list):

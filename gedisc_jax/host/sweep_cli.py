@@ -13,7 +13,8 @@ from pathlib import Path
 
 from gedisc_jax import faults
 from gedisc_jax.config import HYPERPARAM_KEYS
-from gedisc_jax.host.cli import fail, resolve, resume_dir_arg, steps_note
+from gedisc_jax.host.cli import (closest, fail, known_keys, parse_argument, resolve, resume_dir_arg, steps_note,
+                                 unknown_value)
 from gedisc_jax.host.startup import join_processes
 from gedisc_jax.reporting.console import (print_sweep, sweep_eval_line, sweep_header, sweep_progress_line,
                                           sweep_resumed_line)
@@ -25,23 +26,21 @@ OWN_KEYS = ("memory_gb",)
 
 def parse_grid(argv: list[str]) -> tuple[dict, list[str], float | None]:
     """Split the arguments into (grid {key: [values]}, overrides for experiments.run, memory_gb)."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-
     grid, rest, memory_gb = {}, [], None
     for arg in argv:
-        try:
-            (o,) = OverridesParser.create().parse_overrides([arg])
-        except Exception as e:
-            fail(f"cannot parse {arg!r}: {str(e).splitlines()[0]}")
+        o = parse_argument(arg)
         key, value = o.key_or_group, o.value()
         if key == "memory_gb":
             if isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0:
                 fail(f"memory_gb={value!r} must be a positive number")
             memory_gb = float(value)
         elif isinstance(value, list):
+            if key not in known_keys():  # a typo, not a key that cannot be swept
+                fail(unknown_value("config key", repr(key), key, known_keys(), "keys"))
             if key not in HYPERPARAM_KEYS:
-                fail(f"{key!r} cannot be swept in one program (it is not a traced hyperparameter); "
-                     f"sweepable: {', '.join(HYPERPARAM_KEYS)}")
+                near = closest(key, HYPERPARAM_KEYS)
+                fail(f"{key!r} cannot be swept in one program (it is not a traced hyperparameter"
+                     + (f"; did you mean {near}?" if near else "") + f"); sweepable: {', '.join(HYPERPARAM_KEYS)}")
             if not value or len(set(map(str, value))) != len(value):
                 fail(f"{key}={value!r} must be a non-empty list of distinct values")
             grid[key] = [_number(key, v) for v in value]
