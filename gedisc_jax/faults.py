@@ -284,7 +284,14 @@ class reporting:
 def cli(main) -> None:
     """Run a command's ``main()`` as a process: a non-zero ``SystemExit`` (or a ``Fault``) ends it
     through ``os._exit`` once stdout/stderr are flushed, so that no background thread (orbax,
-    tensorstore) prints a traceback while the interpreter shuts down."""
+    tensorstore) prints a traceback while the interpreter shuts down. Its stderr goes through
+    ``startup.filter_stderr`` (XLA's slow-compile alarm dropped)."""
+    import atexit
+
+    from gedisc_jax.host.startup import end_stderr_filter, filter_stderr
+
+    filter_stderr()
+    atexit.register(end_stderr_filter)
     try:
         main()
     except SystemExit as e:
@@ -308,4 +315,7 @@ def _exit(code: int) -> None:
             stream.flush()
         except (OSError, ValueError):
             pass
+    from gedisc_jax.host.startup import end_stderr_filter
+
+    end_stderr_filter()
     os._exit(code)

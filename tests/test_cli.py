@@ -244,3 +244,41 @@ def test_plot_takes_out_like_every_command_and_reads_old_summaries(tmp_path, cap
         main([str(run), "outt=x"])
     err = capsys.readouterr().err
     assert e.value.code == 2 and err.count("\n") == 1 and "'outt=x'" in err and "out=DIR" in err, err
+
+
+NOISY_COMMAND = '''
+import os, sys
+import experiments
+from gedisc_jax import faults
+
+ALARM = (b"\\n********************************\\n[Compiling module jit_chunk] Very slow compile? If you want to file "
+         b"a bug, run with envvar XLA_FLAGS=--xla_dump_to=/tmp/foo and attach the results.\\n"
+         b"********************************\\n")
+
+
+def main():
+    os.write(2, b"before\\n")
+    os.write(2, b"E1218 16:00:00.123456  1234 slow_operation_alarm.cc:73] " + ALARM)  # XLA's alarm, as it logs it
+    print("a python line", file=sys.stderr)
+    os.write(2, b"E1218 16:02:00.1  1234 slow_operation_alarm.cc:140] The operation took 2m3.4s\\n" + ALARM)
+    os.write(2, b"E1218 other.cc:12] a real C++ error\\n")
+    from gedisc_jax.envs.registry import make_env
+
+    make_env("inverted_pendulum")  # imports brax and mujoco.mjx (warp)
+    raise SystemExit(3)
+
+
+faults.cli(main)
+'''
+
+
+def test_known_noise_is_silenced_and_the_rest_of_stderr_kept(tmp_path):
+    """A command's stderr without mujoco's "Failed to import warp" lines, Brax's "not actively being maintained"
+    warning and XLA's slow-compile alarm; every other line kept, in order, and the exit code."""
+    script = tmp_path / "noisy.py"
+    script.write_text(NOISY_COMMAND)
+    env = dict(os.environ, PYTHONPATH=str(ROOT))
+    res = subprocess.run([sys.executable, str(script)], cwd=tmp_path, env=env, capture_output=True, text=True,
+                         timeout=300)
+    assert res.returncode == 3, res.stderr
+    assert res.stderr.splitlines() == ["before", "a python line", "E1218 other.cc:12] a real C++ error"], res.stderr
