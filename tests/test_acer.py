@@ -190,11 +190,13 @@ def test_continuous_env_is_one_line_exit_2(tmp_path):
     assert not any(tmp_path.iterdir()), "nothing may be written for bad input"
 
 
-# ACER on CartPole: 8 envs × 20 steps, replay from 25 segments (500 steps per env) instead of 500; a checkpoint
-# after each of the 3 chunks (250 iterations), the last 2 kept
-ACER_CARTPOLE = ["algo=acer", "env=cartpole", "total_steps=120000", "eval_every=8000", "replay_start=500",
-                 "eval_episodes=5", "seeds=2", "chunks=3", "checkpoint_every=250", "progress=false"]
-LEARNED = 150.0  # mean eval return over the seeds and the last two evaluations; seed 0 starts at 9
+# ACER solving CartPole: 8 envs × 20 steps, the small-task replay defaults (5,000-step buffer, replay from 1,000
+# steps per env: 50 segments) and a constant lr (lr_floor = lr_init, as baselines' Atari schedule: annealed to 0
+# over 160k steps the runs stall near 220); a checkpoint after each of the 4 chunks (250 iterations), 2 kept.
+# Seen (2 seeds, CPU): 500 from 144k steps on; with Atari's replay ACER reaches 265 in 300k steps.
+ACER_CARTPOLE = ["algo=acer", "env=cartpole", "total_steps=160000", "eval_every=8000", "lr_floor=7e-4",
+                 "eval_episodes=5", "seeds=2", "chunks=4", "checkpoint_every=250", "progress=false"]
+SOLVED = 475.0  # CartPole-v1's threshold: every seed's last two evaluations (the maximum is 500)
 
 
 @pytest.fixture(scope="module")
@@ -217,19 +219,19 @@ def test_acer_learns_cartpole_through_the_cli(cartpole_run, tmp_path):
     with open(run_dir / "eval.csv") as fh:
         rows = list(csv.DictReader(fh))
     steps = sorted({int(r["env_steps"]) for r in rows})
-    assert steps == list(range(0, 120001, 8000))
+    assert steps == list(range(0, 160001, 8000))
     returns = {(int(r["seed"]), int(r["env_steps"])): float(r["return"]) for r in rows}
     first = np.mean([returns[(s, 0)] for s in (0, 1)])
-    last = np.mean([returns[(s, t)] for s in (0, 1) for t in steps[-2:]])
     assert first < 60, first
-    assert last >= LEARNED, (last, rows)
+    for s in (0, 1):  # solved: both seeds at CartPole's threshold in their last two evaluations
+        assert min(returns[(s, t)] for t in steps[-2:]) >= SOLVED, (s, rows)
     with open(run_dir / "metrics.csv") as fh:
         metrics = list(csv.DictReader(fh))
-    assert len(metrics) == 2 * 120000 // 160
-    replays = np.asarray([float(m["replay_calls"]) for m in metrics])
-    assert replays[:2 * 24].sum() == 0 and 3.5 < replays[2 * 25:].mean() < 4.5
-    assert summary["train_return_last100_mean"] > 100
-    report = plot_main([str(run_dir), "--out", str(tmp_path / "report")])
+    assert len(metrics) == 2 * 160000 // 160
+    replays = np.asarray([float(m["replay_calls"]) for m in metrics])  # rows: iteration-major, 2 seeds each
+    assert replays[:2 * 49].sum() == 0 and 3.5 < replays[2 * 49:].mean() < 4.5  # from 50 segments (1,000 steps)
+    assert summary["train_return_last100_mean"] > 200
+    report = plot_main([str(run_dir), f"out={tmp_path / 'report'}"])
     assert (tmp_path / "report" / "curves.png").is_file(), report
 
 
@@ -243,10 +245,10 @@ def test_resumed_acer_run_is_bit_identical(cartpole_run, tmp_path):
     from experiments.run import main
 
     ref_dir, _ = cartpole_run
-    assert sorted(p.name for p in (ref_dir / "checkpoints").iterdir() if p.name.isdigit()) == ["1", "2"]
+    assert sorted(p.name for p in (ref_dir / "checkpoints").iterdir() if p.name.isdigit()) == ["2", "3"]
     cut_dir = tmp_path / "cut"
     shutil.copytree(ref_dir, cut_dir)
-    shutil.rmtree(cut_dir / "checkpoints" / "2")  # as if killed during the last chunk
+    shutil.rmtree(cut_dir / "checkpoints" / "3")  # as if killed during the last chunk
     (cut_dir / "summary.json").unlink()
     main([f"resume={cut_dir}", "progress=false"])
     for name in ("eval.csv", "metrics.csv"):
@@ -254,14 +256,14 @@ def test_resumed_acer_run_is_bit_identical(cartpole_run, tmp_path):
 
     def final(run_dir):
         with ocp.CheckpointManager(run_dir / "checkpoints") as manager:
-            restored = manager.restore(2, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
+            restored = manager.restore(3, args=ocp.args.Composite(state=ocp.args.StandardRestore(),
                                                                  logs=ocp.args.StandardRestore()))
         return jax.tree_util.tree_map(np.asarray, restored["state"])
 
     ref_state, state = final(ref_dir), final(cut_dir)
     leaves = jax.tree_util.tree_leaves_with_path(ref_state)
     # the replay buffer's observations, [seeds, replay_size // T slots, T + 1, E, 4], are in the checkpoint
-    assert any(np.shape(a) == (2, 2500, 21, 8, 4) for _, a in leaves)
+    assert any(np.shape(a) == (2, 250, 21, 8, 4) for _, a in leaves)
     for (path, a), b in zip(leaves, jax.tree_util.tree_leaves(state)):
         np.testing.assert_array_equal(a, b, err_msg=jax.tree_util.keystr(path))
 
@@ -461,10 +463,24 @@ def test_the_registry_asks_acers_trainer_for_its_checks_and_run_header():
 
     assert ALGORITHMS["acer"].trainer_class() is acer.AcerTrainer and ALGORITHMS["gedisc"].trainer_class() is Trainer
     cfg, hp = preset("acer", env="cartpole")
-    assert "(N = 8 envs × 20 steps, replay 2500 segments) → d" in run_header(cfg, 2, "d")
-    late = dataclasses.replace(cfg, replay_start=60_000)
-    with pytest.raises(ConfigError, match="^replay_start=60000 must be at most replay_size=50000$"):
+    assert "(N = 8 envs × 20 steps, replay 250 segments) → d" in run_header(cfg, 2, "d")
+    late = dataclasses.replace(cfg, replay_start=6_000)
+    with pytest.raises(ConfigError, match="^replay_start=6000 must be at most replay_size=5000$"):
         validate(late, hp)
     cfg, hp = preset("gedisc", env="cartpole")
     assert f"steps, M = {cfg.num_batches}) → d" in run_header(cfg, 2, "d")
-    validate(dataclasses.replace(cfg, replay_start=60_000), hp)  # ACER's keys: checked for ACER only
+    validate(dataclasses.replace(cfg, replay_start=6_000), hp)  # ACER's keys: checked for ACER only
+
+
+def test_small_tasks_replay_as_stable_baselines_and_atari_as_table_iii():
+    """gymnax tasks: stable-baselines' ACER replay (a 5,000-step buffer per env, replay from 1,000 steps); Atari
+    keeps Table III's 50,000 and 10,000, and those are the same two keys away on a small task."""
+    from gedisc_jax.config import preset
+
+    for env in ("cartpole", "acrobot", "breakout_minatar"):
+        cfg, _ = preset("acer", env=env)
+        assert (cfg.replay_size, cfg.replay_start, cfg.num_steps) == (5000, 1000, 20), env
+    atari, _ = preset("acer", env="atari/Breakout")
+    assert (atari.replay_size, atari.replay_start) == (50_000, 10_000)
+    big, _ = preset("acer", env="cartpole", replay_size=50_000, replay_start=10_000)
+    assert (big.replay_size // big.num_steps, big.replay_start // big.num_steps) == (2500, 500)

@@ -34,10 +34,11 @@ Every call (``AcerTrainer.train_call``) is one RMSProp step on the segment:
   started at 1 as TF1's slot is); lr 7e-4, constant on Atari (``lr_floor = lr_init``: baselines' atari
   default ``lrschedule='constant'``), annealed linearly to 0 elsewhere (``learn()``'s default ``'linear'``).
 
-Replay buffer (``AcerBuffer``): baselines' layout. ``replay_size`` = 50,000 is baselines' ``buffer_size``,
-counted in steps *per env*: it keeps replay_size // T = 2,500 segments, each holding the T steps of all E
-envs (so 2,500 × 8 × 20 = 400,000 transitions at Table III's settings), and replay starts once
-replay_start // T = 500 segments are stored. A segment stores its T + 1 observations (the last one
+Replay buffer (``AcerBuffer``): baselines' layout. ``replay_size`` is baselines' ``buffer_size``, counted in
+steps *per env*: it keeps replay_size // T segments, each holding the T steps of all E envs, and replay starts
+once replay_start // T segments are stored. Atari keeps Table III's 50,000 and 10,000 (2,500 × 8 × 20 =
+400,000 transitions, replay after 500 segments); the small tasks (gymnax) take stable-baselines' 5,000 and
+1,000 (250 segments, replay after 50; conf/algo/acer.yaml). A segment stores its T + 1 observations (the last one
 bootstraps), actions, raw rewards, termination/truncation flags and the behaviour probabilities μ [T, E, A];
 with ``truncation=bootstrap`` also the true final observations (V of the final observation at a time
 limit). Observations are normalised at use with the current statistics, as the other algorithms' buffers are.

@@ -21,8 +21,10 @@ trust_delta: 1.0       # δ
 polyak: 0.99           # α of the average policy network
 replay_ratio: 4.0      # n ~ Poisson(4) replay calls after each on-policy call
 replay_max: 12         # static cap on n (P(Poisson(4) > 12) ≈ 2.7e-4); not in baselines (fixed shapes)
-replay_size: 50000     # baselines' buffer_size, steps per env: 2,500 segments of 8 × 20
-replay_start: 10000    # steps per env before replay starts (500 segments)
+# the replay of small tasks (gymnax), as stable-baselines' ACER defaults; Atari (conf/atari/acer.yaml) keeps
+# baselines' Table III values: replay_size=50000 replay_start=10000
+replay_size: 5000      # buffer_size, steps per env: 250 segments of 8 × 20 (40,000 transitions)
+replay_start: 1000     # steps per env before replay starts (50 segments)
 replay_frames_once: false # Atari: true (each frame of the stacks stored once)
 rmsprop_decay: 0.99    # rprop_alpha
 rmsprop_eps: 1.0e-5    # rprop_epsilon

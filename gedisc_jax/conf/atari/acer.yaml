@@ -11,4 +11,6 @@ network: nature_cnn
 obs_norm: false
 reward_scale: false
 truncation: terminal  # baselines: the 108k-frame cut ends the return like a termination (and no final frames are stored)
+replay_size: 50000    # baselines' buffer_size, steps per env: 2,500 segments of 8 × 20 (algo/acer.yaml: 5,000 for small tasks)
+replay_start: 10000   # steps per env before replay starts (500 segments; small tasks: 1,000)
 replay_frames_once: true  # each frame stored once: 27 frames per env and segment instead of 21 stacks of 4 (≈ 3.8 GB per seed)
