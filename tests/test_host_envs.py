@@ -272,3 +272,49 @@ def test_resumed_host_env_run_restarts_its_envs_and_says_it_is_not_exact(tmp_pat
         assert name == "eval.csv" or lines != ref_lines  # new episodes after the resume: a different run
     rows = [line.split(",") for line in (run_dir / "eval.csv").read_text().splitlines()[1:]]
     assert sorted((int(s), int(t)) for s, t, _ in rows) == [(s, t) for s in (0, 1) for t in range(0, 16385, 2048)]
+
+
+# -- a worker that dies mid-run -----------------------------------------------------------------------
+def test_a_worker_killed_mid_run_ends_it_with_one_line_and_the_resume_command(tmp_path):
+    """kill -9 of one async worker of a gym/ run: the run ends with one line on stderr that names the env,
+    the worker and how it died, the last good checkpoint and the resume command (no tracebacks); the
+    checkpoints are intact, and that command finishes the run."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from pathlib import Path
+
+    import psutil
+
+    root = Path(__file__).resolve().parents[1]
+    env = dict(os.environ, PYTHONPATH=str(root), PYTHONUNBUFFERED="1")
+    args = HOST_SMALL[:-1] + ["total_steps=65536", "chunks=8", "algo=ppo", "seeds=2", "host_vector=async",
+                              "checkpoint_every=1", "progress=false", f"out={tmp_path}"]
+    proc = subprocess.Popen([sys.executable, "-m", "experiments.run", *args], cwd=tmp_path, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    t0 = time.monotonic()
+    while not list(tmp_path.glob("*/checkpoints/0/SHA256SUMS")):  # a checkpoint exists: mid-run
+        assert proc.poll() is None and time.monotonic() - t0 < 300, proc.communicate()
+        time.sleep(0.05)
+    # the pool's workers are the fork server's children (the fork server is the run's child)
+    workers = [c for c in psutil.Process(proc.pid).children(recursive=True) if c.ppid() != proc.pid]
+    assert workers, "no host env worker processes found"
+    os.kill(workers[0].pid, signal.SIGKILL)
+    out, err = proc.communicate(timeout=300)
+    assert proc.returncode == 1, (out[-2000:], err[-3000:])
+    import re
+
+    # XLA's own compile-time log lines (W1218 12:00:00.0 ... spmd_partitioner) are not the run's output
+    lines = [line for line in err.splitlines() if line.strip() and not re.match(r"[WIE]\d{4} \d\d:", line)]
+    assert len(lines) == 1, err[-5000:]
+    (run_dir,) = tmp_path.glob("gym-InvertedPendulum-v5_ppo_*")
+    assert lines[0].startswith("error: env=gym/InvertedPendulum-v5: its host worker process") and \
+        "was killed by SIGKILL" in lines[0], lines[0]
+    assert f"continue with: python -m experiments.run resume={run_dir}" in lines[0], lines[0]
+    assert "the last good checkpoint is" in lines[0]
+    res = subprocess.run([sys.executable, "-m", "experiments.run", f"resume={run_dir}", "progress=false"],
+                         cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert (run_dir / "summary.json").is_file()

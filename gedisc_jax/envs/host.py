@@ -157,6 +157,26 @@ class _SyncVector:
         self.vec.close()
 
 
+class HostEnvError(RuntimeError):
+    """A host env's worker process died (killed by the kernel, a crashed simulator) or raised; one-line
+    message. Never raised inside a callback (on several devices the others would wait at their next
+    collective until XLA aborts the process): the set records it and answers blanks until the runner,
+    after the chunk, raises it (``HostEnv.failure``)."""
+
+
+def _exit_text(code: int | None) -> str:
+    if code is None:
+        return "stopped answering"
+    if code < 0:
+        import signal
+
+        try:
+            return f"was killed by {signal.Signals(-code).name}"
+        except ValueError:
+            return f"was killed by signal {-code}"
+    return f"exited with code {code}"
+
+
 def _pool_worker(conn, make, n: int) -> None:
     """A worker process of ``_PoolVector``: ``n`` instances in a ``_SyncVector``, driven by (command, arg)
     messages; answers ('ok', result) or ('error', traceback)."""
@@ -169,16 +189,20 @@ def _pool_worker(conn, make, n: int) -> None:
     while True:
         try:
             cmd, arg = conn.recv()
-        except EOFError:  # the parent went away
-            break
-        if cmd == "close":
-            vec.close()
-            conn.send(("ok", None))
+        except (EOFError, OSError):  # the parent went away (exited, or was killed)
             break
         try:
-            conn.send(("ok", getattr(vec, cmd)(arg)))
-        except BaseException:  # noqa: BLE001
-            conn.send(("error", traceback.format_exc()))
+            if cmd == "close":
+                vec.close()
+                conn.send(("ok", None))
+                break
+            try:
+                reply = ("ok", getattr(vec, cmd)(arg))
+            except Exception:  # noqa: BLE001 - reported to the parent
+                reply = ("error", traceback.format_exc())
+            conn.send(reply)
+        except OSError:  # the parent went away while we answered
+            break
 
 
 class _PoolVector:
@@ -188,7 +212,8 @@ class _PoolVector:
     instance order and equal ``_SyncVector``'s. Workers start from a fork server (never a fork of this
     multi-threaded process)."""
 
-    def __init__(self, make, n: int, workers: int):
+    def __init__(self, make, n: int, workers: int, env_id: str = "host env"):
+        self.env_id = env_id
         ctx = multiprocessing.get_context("forkserver")
         ctx.set_forkserver_preload(["gedisc_jax.envs.host"])  # imported once in the server, not per worker
         workers = max(1, min(workers, n))
@@ -205,21 +230,31 @@ class _PoolVector:
         self.local = _SyncVector(make, self.bounds[1])  # slice 0, built while the workers build theirs
         self._gather()  # every worker has built its instances (or the first error is raised)
 
+    def _died(self, w: int) -> HostEnvError:
+        proc = self.procs[w - 1]
+        proc.join(timeout=2.0)
+        return HostEnvError(f"{self.env_id}: its host worker process {w} of {len(self.procs)} (pid {proc.pid}) "
+                            f"{_exit_text(proc.exitcode)}")
+
     def _gather(self) -> list:
         replies = []
-        for conn in self.conns:
+        for w, conn in enumerate(self.conns, 1):
             try:
                 replies.append(conn.recv())
-            except EOFError:
-                replies.append(("error", "the worker process died"))
-        for status, value in replies:
+            except (EOFError, OSError):
+                raise self._died(w) from None
+        for w, (status, value) in enumerate(replies, 1):
             if status != "ok":
-                raise RuntimeError(f"host env worker failed:\n{value}")
+                last = value.strip().splitlines()[-1] if value.strip() else "no traceback"
+                raise HostEnvError(f"{self.env_id}: its host worker process {w} of {len(self.procs)} raised {last}")
         return [value for _, value in replies]
 
     def _call(self, cmd: str, per_instance) -> list:
         for w, conn in enumerate(self.conns, 1):
-            conn.send((cmd, per_instance[self.bounds[w]:self.bounds[w + 1]]))
+            try:
+                conn.send((cmd, per_instance[self.bounds[w]:self.bounds[w + 1]]))
+            except OSError:  # BrokenPipeError, ConnectionResetError: the worker is gone
+                raise self._died(w) from None
         local = getattr(self.local, cmd)(per_instance[:self.bounds[1]])
         return [local] + self._gather()
 
@@ -278,6 +313,8 @@ class HostSet:
         self.ticks: np.ndarray | None = None  # None until reset
         self.resets = 0  # calls, for tests and benchmarks
         self.steps = 0
+        self.failure: HostEnvError | None = None  # set once a worker is lost; the set then answers blanks
+        self._blank_obs: np.ndarray | None = None
 
     def _vector_env(self):
         if self.vec is None:
@@ -286,7 +323,8 @@ class HostSet:
             # the spec, not the id, goes to the workers: an env registered in this process (not at import
             # of its module) is then made there too, as long as its entry point can be imported
             make = functools.partial(_make_gym, gym.spec(self.env_id), self.max_steps)
-            self.vec = _PoolVector(make, self.n, self.workers) if self.mode == "async" else _SyncVector(make, self.n)
+            self.vec = (_PoolVector(make, self.n, self.workers, f"env=gym/{self.env_id}") if self.mode == "async"
+                        else _SyncVector(make, self.n))
         return self.vec
 
     def _check(self, ticks: np.ndarray) -> None:
@@ -301,25 +339,49 @@ class HostSet:
     def reset(self, key_data: np.ndarray) -> np.ndarray:
         """Reset every instance with its own seed; returns obs [n, ...] float32."""
         with self.lock:
-            obs = self._vector_env().reset(seeds_from_keys(key_data))
+            if self.failure is None:
+                try:
+                    obs = self._vector_env().reset(seeds_from_keys(key_data))
+                    self._blank_obs = np.zeros_like(obs)
+                except HostEnvError as e:
+                    self._fail(e)
+            if self.failure is not None:
+                if self._blank_obs is None:  # lost before the first reset answered: nothing to shape blanks on
+                    raise self.failure
+                obs = self._blank_obs
             self.ticks = np.zeros(self.n, np.int64)
             self.resets += 1
             return obs
+
+    def _fail(self, error: HostEnvError) -> None:
+        self.failure = error  # the runner raises it after the chunk (HostEnv.failure)
 
     def set_time_limit_counters(self, ticks: np.ndarray, offsets: np.ndarray) -> np.ndarray:
         """Start the current episodes at step ``offsets`` [n] of their TimeLimit (staggered starts); takes
         and returns the step tokens like a step, so it runs after the reset and before the first step."""
         with self.lock:
-            self._check(ticks)
-            self.vec.set_time_limit_counters([int(o) for o in offsets])
+            if self.failure is None:
+                self._check(ticks)
+                try:
+                    self.vec.set_time_limit_counters([int(o) for o in offsets])
+                except HostEnvError as e:
+                    self._fail(e)
             return self.ticks.astype(np.int32)
 
     def step(self, ticks: np.ndarray, actions: np.ndarray):
         """One step of every instance (same-step autoreset); returns (obs, final_obs, reward,
-        terminated, truncated, new ticks)."""
+        terminated, truncated, new ticks). Once a worker is lost: blanks (zeros, every episode
+        terminated), so the compiled chunk runs to its end and the runner stops there."""
         with self.lock:
-            self._check(ticks)
-            out = self.vec.step(actions)
+            if self.failure is None:
+                self._check(ticks)
+                try:
+                    out = self.vec.step(actions)
+                except HostEnvError as e:
+                    self._fail(e)
+            if self.failure is not None:
+                zeros = np.zeros(self.n, bool)
+                out = (self._blank_obs, self._blank_obs, np.zeros(self.n, np.float32), ~zeros, zeros)
             self.ticks = self.ticks + 1
             self.steps += 1
             return (*out, self.ticks.astype(np.int32))
@@ -382,6 +444,13 @@ class HostEnv:
 
     def host_set(self, role: str, n: int) -> HostSet:
         return host_set(self.env_id, self._max_steps, role, n, self.host_vector)
+
+    def failure(self) -> HostEnvError | None:
+        """The first lost worker of this task's instance sets in this process (None: all well); what
+        the runner raises after a chunk whose steps were answered with blanks."""
+        with _SETS_LOCK:
+            sets = [s for key, s in _SETS.items() if key[0] == self.env_id]
+        return next((s.failure for s in sets if s.failure is not None), None)
 
     # -- host side (numpy; leading vmap axes, then E) ------------------------------------------
     # pure_callback hands over jax Arrays on the CPU: np.asarray views them without a copy, and keeps

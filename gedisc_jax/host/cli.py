@@ -300,6 +300,7 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
     # Heavy imports only once the input is known to be good.
     from omegaconf import OmegaConf
 
+    from gedisc_jax.envs.host import HostEnvError
     from gedisc_jax.host.checkpoint import CheckpointError, Checkpoints, NoUsableCheckpoint
     from gedisc_jax.host.runner import NonFiniteError, blocks_per_chunk, run
     from gedisc_jax.reporting.results import (RunWriter, eval_axis_label, new_run_dir, plot_curve, summarize,
@@ -401,6 +402,8 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
         raise
     except (NonFiniteError, CheckpointError) as e:
         raise faults.Fault(str(e)) from None
+    except HostEnvError as e:  # a host env's worker died: one line, how to continue
+        raise faults.Fault(f"{e}; {kept_message(run_dir, per_chunk, resume_cmd, None)}") from None
     print_table(summary)
     return summary
 
@@ -428,7 +431,7 @@ def kept_message(run_dir, per_chunk: int, resume_cmd: str, error) -> str:
                   reverse=True) if ckpt_dir.is_dir() else []
     if not good:
         return f"no checkpoint was saved, so the run cannot be resumed: its logs so far are in {run_dir}; start it again"
-    fix = "free some space" if error.errno in (errno.ENOSPC, errno.EDQUOT) else "fix the cause"
+    fix = "free some space" if getattr(error, "errno", None) in (errno.ENOSPC, errno.EDQUOT) else "fix the cause"
     return (f"the last good checkpoint is {ckpt_dir / str(good[0])} (iteration {(good[0] + 1) * per_chunk}), "
             f"left intact; {fix}, then continue with: {resume_cmd}")
 

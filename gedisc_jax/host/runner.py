@@ -312,8 +312,15 @@ def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None
     trained = [0]  # eval periods trained so far (for on_chunk's progress)
     clean_blocks = [None]  # after a NaN/Inf: the eval blocks wholly before it (only their evaluations are kept)
 
+    host_failure = getattr(compiled.trainer.env, "failure", None) if compiled.host_stepped else None
+
+    def check_host():  # a host env's lost worker: its steps were answered with blanks, stop before using them
+        if host_failure is not None and (error := host_failure()) is not None:
+            raise error
+
     def read_metrics(c, m):
         m = {k: v[:runs].reshape(runs, -1) for k, v in to_host(m).items()}  # the chunk's host round-trip
+        check_host()
         bad = np.argwhere(m["nonfinite"] > 0)
         if len(bad):
             run_i, it = bad[np.argmin(bad[:, 1])]
@@ -334,6 +341,7 @@ def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None
             if n_blocks <= 0:
                 return
         ev = to_host(ev)[:runs, :n_blocks]
+        check_host()
         evals.append(ev)
         if on_chunk:
             on_chunk(trained[0], per_block * np.arange(first_block + 1, first_block + n_blocks + 1), ev, {})
