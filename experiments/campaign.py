@@ -15,20 +15,26 @@ invocation:
         args: [env=humanoid, algo=gedisc, seeds=5]
         estimate_s: 420                # expected wall time, compile included
 
-Rules, so that one call of at most ``budget_s`` seconds (e.g. a 10-minute device command) can follow another:
+Rules (docs/CAMPAIGNS.md has them whole), so that one call can follow another after any stop, even a
+SIGKILL of every process:
 - a program with a finished result (RESULTS/<name>/DONE.json, written when it exited 0 with its complete
   output) is never run again;
-- programs run in plan order, ``parallel`` at a time (default 1; on one GPU several small programs share the
-  card well, then give each the estimate it has when run that many at a time); one whose estimate does not
-  fit the time left (minus ``reserve_s`` for packing) is not started, and later, shorter ones may still be;
-- a running program is cut (SIGTERM to its process group, SIGKILL 10 s later) only when it reaches the
-  reserve, as a last resort; it is recorded as unfinished, its partial directory kept for its curves and
-  moved aside (RESULTS/_unfinished/<name>_<n>/) when the program is next started, from scratch; the next
-  estimate of a cut program is at least 1.25 × the time it had run;
-- at the end RESULTS/campaign.json (every program's status and attempts) and campaign.md are written, the
-  finished comparisons are reported together (RESULTS/report/, ``experiments.plot``), and RESULTS is packed
-  into one tarball without checkpoints: PACK/<results dir name>.tgz (``pack=``, default $OUT if set, else
-  RESULTS' parent).
+- a program with an unfinished comparison or sweep directory started with the same arguments is resumed
+  from its checkpoints (``resume=``), never from zero; one whose arguments changed in the plan starts again,
+  its old directory moved aside (RESULTS/_unfinished/<name>_<n>/); one that failed after making progress
+  (e.g. a host env's worker died) is resumed once more in the same call;
+- programs run in plan order, ``parallel`` at a time; one whose estimate (what is left of it) does not fit
+  the time left (minus ``reserve_s``) is not started, later shorter ones may be; a running program is cut
+  (SIGTERM, which saves a checkpoint after the chunk in flight; SIGKILL 10 s later) only at the reserve;
+- a program still running from an earlier, killed campaign (RESULTS/<name>/RUNNING.pid) stops the campaign
+  with one line: two processes never write one directory;
+- each attempt records the commit of the code it ran; ``commit=true`` commits each finished program's files
+  (no checkpoints: RESULTS/.gitignore) as soon as it ends;
+- ``PLAN.yaml status`` prints per program: done / running / in progress (steps per seed) / not started, and
+  the time left estimated from each program's own rate;
+- at the end RESULTS/campaign.json and campaign.md are written, the finished comparisons are reported
+  together (RESULTS/report/, ``experiments.plot``; ``report=false`` skips it), and RESULTS is packed into one
+  tarball without checkpoints: PACK/<results dir name>.tgz (``pack=``, default $OUT if set, else RESULTS' parent).
 """
 from __future__ import annotations
 
