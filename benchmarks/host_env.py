@@ -82,7 +82,7 @@ def rollout_sps(env_name: str, num_envs: int, seeds: int, steps: int, mode: str 
     """Env steps/s of the pipeline's ``collect_rollout`` (policy, sampling, normaliser) on the host env."""
     from gedisc_jax.config import preset
     from gedisc_jax.core.rollout import collect_rollout
-    from gedisc_jax.core.train import make_train
+    from gedisc_jax.core.algorithms import make_train
 
     cfg, hp = preset("ppo", env=env_name, num_envs=num_envs, batch_size=num_envs * steps, total_steps=num_envs * steps,
                      eval_every=num_envs * steps, minibatches=1, host_vector=mode)

@@ -1,7 +1,7 @@
-"""Configuration: static structure (``TrainConfig``) and traced hyperparameters (``Hyperparams``).
-
-Anything that changes array shapes or which functions are plugged in is static; every number a
-sweep may vary is a leaf of ``Hyperparams`` so that a grid is a ``vmap``, not a recompile.
+"""Configuration above ``core``: composing a flat config from conf/*.yaml, presets and ``key=value`` overrides
+(``compose``), splitting it into the structures ``core`` runs on (``split_config``; ``TrainConfig`` and
+``Hyperparams`` are defined in ``core.config``), checking the whole config once before anything compiles
+(``validate``), and the run keys of the command line (``RUN_KEYS``).
 """
 from __future__ import annotations
 
@@ -10,11 +10,11 @@ import math
 from pathlib import Path
 from typing import Any, Mapping
 
-import jax.numpy as jnp
-from flax import struct
-
 from gedisc_jax.core import parts
+from gedisc_jax.core.algorithms import ALGORITHMS
 from gedisc_jax.core.batch_filter import BATCH_FILTERS
+from gedisc_jax.core.config import (HYPERPARAM_KEYS, ConfigError, Hyperparams, TrainConfig, check_choice,
+                                    check_number, check_positive_int)
 from gedisc_jax.core.networks import ACTIVATIONS as _ACTIVATIONS, TRUNKS, choose_network
 from gedisc_jax.core.objectives import ADV_NORMS as _ADV_NORMS, OBJECTIVES as _OBJECTIVES
 from gedisc_jax.envs.atari import ATARI_PREFIX, OBS_SHAPE as ATARI_OBS_SHAPE
@@ -22,8 +22,9 @@ from gedisc_jax.envs.gymnax import GYMNAX_ENVS
 from gedisc_jax.envs.host import HOST_VECTOR_MODES
 from gedisc_jax.envs.registry import ENV_NAMES
 
-# Valid choices: the keys of the registries the trainer looks its parts up in (core.parts).
-ALGOS = tuple(parts.ALGORITHMS)
+# Valid choices: the keys of the registries the trainer looks its algorithm and parts up in (core.algorithms,
+# core.parts).
+ALGOS = tuple(ALGORITHMS)
 CENTERS = tuple(parts.CENTERS)
 SAMPLERS = tuple(parts.SAMPLERS)
 FILTERS = tuple(BATCH_FILTERS)
@@ -43,170 +44,25 @@ FFI_ONE_PROCESS = ("atari_engine=ffi runs on one device of one process (XLA cann
                    "use atari_engine=host with distributed=true")
 
 
-class ConfigError(ValueError):
-    """A bad configuration value; the message is one line naming the value and the valid choices."""
-
-
-@struct.dataclass
-class Hyperparams:
-    """Traced hyperparameters (pytree leaves)."""
-
-    gamma: Any = 0.99
-    lam: Any = 0.95
-    eps1: Any = 0.4  # inner clip around ρ_k (PPO: its clip range)
-    eps2: Any = 0.8  # outer clip around 1 (inf = none)
-    eps_b: Any = 0.45  # batch-filter threshold
-    lr_init: Any = 3e-4
-    lr_floor: Any = 1e-4
-    j_target: Any = 1e-3
-    alpha_init: Any = 1.0
-    vf_coef: Any = 0.5
-    ent_coef: Any = 0.0
-    value_clip: Any = None  # None: follow eps1, as the GeDISC code does (vf clip = ε1)
-    max_grad_norm: Any = math.inf
-    lr_critic: Any = 3e-4  # critic learning rate when optimizer='split' (GePPO)
-    lr_scale: Any = 1.0  # multiplies every learning rate (a sweep axis that keeps the schedule's shape)
-    reward_multiplier: Any = 1.0  # rewards × this after reward_scale (Brax's reward_scaling; 1 in the paper)
-    # ACER only (core/acer.py, docs/ALGORITHMS.md §11)
-    q_coef: Any = 0.5  # weight of the Q loss
-    trunc_c: Any = 10.0  # importance-weight truncation c
-    trust_delta: Any = 1.0  # trust-region δ (max KL to the average policy, linearised)
-    polyak: Any = 0.99  # average policy network θ_avg ← α·θ_avg + (1 − α)·θ
-    replay_ratio: Any = 4.0  # replay calls per on-policy call: n ~ Poisson(replay_ratio)
-
-    def as_arrays(self) -> "Hyperparams":
-        return Hyperparams(**{f.name: jnp.asarray(getattr(self, f.name), jnp.float32)
-                              for f in dataclasses.fields(self)})
-
-
-HYPERPARAM_KEYS = tuple(f.name for f in dataclasses.fields(Hyperparams))
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    """Static structure of a run."""
-
-    env: str = "inverted_pendulum"
-    algo: str = "gedisc"
-    num_envs: int = 64  # E; N = E × T
-    batch_size: int = 2048  # N samples per batch (per iteration)
-    num_batches: int = 64  # M batches kept in the ring buffer
-    epochs: int = 10
-    minibatches: int = 32  # gradient steps per epoch
-    minibatch_buckets: int = 4  # static minibatch widths M, M/2, …: the epochs run at the smallest ≥ n_act (1: always M)
-    total_steps: int = 1_000_000
-    lr_horizon_steps: int | None = None  # the lr schedule anneals over a run of this many steps (None: total_steps)
-    eval_every: int = 4096
-    eval_episodes: int = 5
-    eval_batch: int = 64  # evaluation points (per run) evaluated side by side in one call
-    eval_policy: str = "mode"  # 'mode': deterministic (the paper's MuJoCo protocol); 'sample': stochastic (Atari)
-    episode_length: int | None = None  # None: the env's own limit (MuJoCo 1000, CartPole 500, ...)
-    stagger_starts: bool = True  # env i's first episode starts at step ⌊i·L/E⌋ (its shortened return is not logged)
-    host_vector: str = "auto"  # host envs (gym/<id>): 'async' worker processes on every core, 'sync' one core, auto
-    atari_engine: str = "host"  # atari/<Game>: 'host' (jax.pure_callback, same-step reset) or 'ffi' (ale-py's XLA FFI)
-    truncation: str = "bootstrap"  # 'bootstrap': V(true final obs) at a time limit; 'terminal': the authors' code
-    alpha_rule: str = "code"  # 'code': ×2/÷2 at 1.5·J_targ, clip [2^-10, 64]; 'paper': eq. (7)
-    center: str = "behaviour"  # inner-clip centre ρ_k = π_k/μ ('behaviour') or 1 ('one', PPO)
-    is_penalty: bool = True  # add α_IS·J_IS and adapt α_IS
-    sampler: str = "replacement"  # 'replacement' (GeDISC code) or 'shuffle' (PPO: without replacement)
-    batch_filter: str = "joint"  # 'joint' (GeDISC eq. 4), 'per_dim' (DISC), 'none'
-    filter_inclusive: bool = True  # keep a batch at mean ρ' <= 1 + ε_b (the code); False: < (the paper)
-    objective: str = "clip"  # 'clip' (double clip; PPO/GePPO special cases) or 'disc'
-    adv_norm: str = "truncated"  # advantage-normalisation weight: min(1, ρ_k), ρ_k, or ρ_k·w
-    optimizer: str = "joint"  # 'joint': one lr, global clip; 'split': actor lr + clip, critic lr_critic
-    lr_rule: str = "anneal"  # 'anneal': max(lr_floor, lr_init·frac); 'tv': GePPO's adaptive actor lr
-    sample_weights: str = "uniform"  # 'age': GePPO policy weights by batch age
-    policy_weights: tuple = (0.1, 0.2, 0.3, 0.4)  # oldest → newest, for sample_weights='age'
-    adam_eps: float = 1e-5
-    hidden: tuple = (64, 64)  # the actor's layer widths (and the critic's unless critic_hidden is set)
-    critic_hidden: tuple | None = None  # None: as hidden (the paper); preset=fast: Brax's 5 × 256
-    activation: str = "tanh"  # hidden-layer activation of the MLPs: tanh (the paper) | swish (Brax) | relu
-    network: str = "auto"  # auto (from the observation shape) | mlp | nature_cnn | minatar_cnn
-    policy_head_gain: float = 0.1  # shared-trunk policy head's orthogonal gain (√0.01, the GeDISC Atari code)
-    obs_norm: bool = True  # running observation normalisation (off for pixels: the CNN scales by 1/255)
-    reward_scale: bool = True  # divide rewards by the discounted-return std (off where the env clips rewards)
-    # ACER only (core/acer.py, docs/ALGORITHMS.md §11; checked by acer.AcerTrainer.validate_config)
-    replay_size: int = 50_000  # baselines' buffer_size, steps per env: replay_size // T segments of all E envs
-    replay_start: int = 10_000  # replay once replay_start // T segments are stored (baselines' replay_start)
-    replay_max: int = 12  # static cap on the Poisson replay count (P(Poisson(4) > 12) ≈ 2.7e-4)
-    replay_frames_once: bool = False  # store each frame of the stacked Atari observations once (acer.FrameSegment)
-    trust_region: bool = True
-    rmsprop_decay: float = 0.99  # baselines' rprop_alpha
-    rmsprop_eps: float = 1e-5  # baselines' rprop_epsilon (inside the square root, as TF1)
-
-    @property
-    def num_steps(self) -> int:  # T
-        return self.batch_size // self.num_envs
-
-    @property
-    def iters_per_eval(self) -> int:
-        return self.eval_every // self.batch_size
-
-    @property
-    def num_evals(self) -> int:
-        return self.total_steps // self.eval_every
-
-    @property
-    def num_iterations(self) -> int:  # K
-        return self.num_evals * self.iters_per_eval
-
-    @property
-    def lr_iterations(self) -> int:
-        """K_h, the iterations the lr schedule anneals over: those of a run of ``lr_horizon_steps`` env steps
-        with this config (``num_iterations`` when None), so that a run cut short follows the full run's lr."""
-        if self.lr_horizon_steps is None:
-            return self.num_iterations
-        return (self.lr_horizon_steps // self.eval_every) * self.iters_per_eval
-
-    @property
-    def env_steps(self) -> int:
-        """Env steps actually trained on (total_steps rounded down to whole eval periods)."""
-        return self.num_iterations * self.batch_size
-
-
-def _choice(name, value, choices):
-    if value not in choices:
-        raise ConfigError(f"{name}={value!r} is not valid; choose one of: {', '.join(map(str, choices))}")
-
-
-def check_positive_int(name, value):
-    """ConfigError unless ``value`` is a positive int (an algorithm's own checks use it too)."""
-    if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-        raise ConfigError(f"{name}={value!r} must be a positive integer")
-
-
-def check_number(name, value, low, high, low_open=False, high_open=False):
-    """ConfigError unless ``value`` is a number in [low, high] (``low_open``/``high_open``: that end excluded)."""
-    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and not math.isnan(value)
-    if ok:
-        ok = (value > low if low_open else value >= low) and (value < high if high_open else value <= high)
-    if not isinstance(value, (int, float)) or isinstance(value, bool):
-        raise ConfigError(f"{name}={value!r} must be a number")
-    if not ok:
-        lo = "(" if low_open else "["
-        hi = ")" if high_open else "]"
-        raise ConfigError(f"{name}={value!r} is out of range; valid: {lo}{low}, {high}{hi}")
-
-
 def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
     """Raise ConfigError (one line) on the first bad value. Runs before anything compiles."""
-    _choice("env", cfg.env, ENV_NAMES)
-    _choice("algo", cfg.algo, ALGOS)
+    check_choice("env", cfg.env, ENV_NAMES)
+    check_choice("algo", cfg.algo, ALGOS)
     for name in ("num_envs", "batch_size", "num_batches", "epochs", "minibatches", "total_steps",
                  "eval_every", "eval_episodes", "minibatch_buckets", "eval_batch"):
         check_positive_int(name, getattr(cfg, name))
     if cfg.episode_length is not None:
         check_positive_int("episode_length", cfg.episode_length)
-    if parts.ALGORITHMS[cfg.algo].factorised_policy and cfg.env in GYMNAX_ENVS:
-        others = [a for a in ALGOS if not parts.ALGORITHMS[a].factorised_policy]
+    if ALGORITHMS[cfg.algo].factorised_policy and cfg.env in GYMNAX_ENVS:
+        others = [a for a in ALGOS if not ALGORITHMS[a].factorised_policy]
         raise ConfigError(f"algo={cfg.algo} needs a factorised (per-dimension) policy and cannot run on the discrete "
                           f"env={cfg.env!r}; choose {', '.join(others[:-1])} or {others[-1]}, or a continuous env")
-    if parts.ALGORITHMS[cfg.algo].discrete_only and not (cfg.env in GYMNAX_ENVS or cfg.env.startswith("atari/")):
-        others = [a for a in ALGOS if not parts.ALGORITHMS[a].discrete_only]
+    if ALGORITHMS[cfg.algo].discrete_only and not (cfg.env in GYMNAX_ENVS or cfg.env.startswith("atari/")):
+        others = [a for a in ALGOS if not ALGORITHMS[a].discrete_only]
         raise ConfigError(f"algo={cfg.algo} needs discrete actions and cannot run on the continuous env={cfg.env!r}; "
                           f"choose a discrete env: {', '.join(sorted(GYMNAX_ENVS))} or atari/<Game>, "
                           f"or algo {', '.join(others)}")
-    parts.ALGORITHMS[cfg.algo].trainer_class().validate_config(cfg, hp)  # the algorithm's own checks (ACER's)
+    ALGORITHMS[cfg.algo].trainer.validate_config(cfg, hp)  # the algorithm's own checks (ACER's)
     if cfg.batch_size % cfg.num_envs:
         raise ConfigError(f"batch_size={cfg.batch_size} is not divisible by num_envs={cfg.num_envs}; "
                           f"choose num_envs among the divisors of {cfg.batch_size}")
@@ -221,22 +77,22 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
         if cfg.lr_horizon_steps < cfg.eval_every:  # a horizon stands for a run's total_steps: one eval period at least
             raise ConfigError(f"lr_horizon_steps={cfg.lr_horizon_steps} must be null (= total_steps) or at least "
                               f"eval_every={cfg.eval_every} (it is the total_steps of the run whose lr schedule to follow)")
-    _choice("eval_policy", cfg.eval_policy, EVAL_POLICIES)
-    _choice("truncation", cfg.truncation, TRUNCATION_MODES)
-    _choice("alpha_rule", cfg.alpha_rule, ALPHA_RULES)
-    _choice("center", cfg.center, CENTERS)
-    _choice("sampler", cfg.sampler, SAMPLERS)
-    _choice("batch_filter", cfg.batch_filter, FILTERS)
-    _choice("objective", cfg.objective, OBJECTIVES)
-    _choice("adv_norm", cfg.adv_norm, ADV_NORMS)
-    _choice("optimizer", cfg.optimizer, OPTIMIZERS)
-    _choice("lr_rule", cfg.lr_rule, LR_RULES)
-    _choice("sample_weights", cfg.sample_weights, SAMPLE_WEIGHTS)
+    check_choice("eval_policy", cfg.eval_policy, EVAL_POLICIES)
+    check_choice("truncation", cfg.truncation, TRUNCATION_MODES)
+    check_choice("alpha_rule", cfg.alpha_rule, ALPHA_RULES)
+    check_choice("center", cfg.center, CENTERS)
+    check_choice("sampler", cfg.sampler, SAMPLERS)
+    check_choice("batch_filter", cfg.batch_filter, FILTERS)
+    check_choice("objective", cfg.objective, OBJECTIVES)
+    check_choice("adv_norm", cfg.adv_norm, ADV_NORMS)
+    check_choice("optimizer", cfg.optimizer, OPTIMIZERS)
+    check_choice("lr_rule", cfg.lr_rule, LR_RULES)
+    check_choice("sample_weights", cfg.sample_weights, SAMPLE_WEIGHTS)
     if cfg.sample_weights == "age" and (len(cfg.policy_weights) != cfg.num_batches
                                         or any(not isinstance(w, (int, float)) or w <= 0 for w in cfg.policy_weights)):
         raise ConfigError(f"policy_weights={list(cfg.policy_weights)!r} must be {cfg.num_batches} positive numbers "
                           f"(one per stored batch, num_batches={cfg.num_batches})")
-    _choice("network", cfg.network, NETWORKS)
+    check_choice("network", cfg.network, NETWORKS)
     if cfg.network not in ("auto", "mlp"):
         if cfg.env not in GYMNAX_ENVS and not cfg.env.startswith("atari/"):
             raise ConfigError(f"network={cfg.network!r} has a categorical head and needs a discrete env, not "
@@ -245,8 +101,8 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
             raise ConfigError(f"network={cfg.network!r} shares its trunk between policy and value, so "
                               f"optimizer='split' (separate actor/critic Adam) is not defined; use optimizer=joint")
     check_number("policy_head_gain", cfg.policy_head_gain, 0.0, math.inf, low_open=True, high_open=True)
-    _choice("host_vector", cfg.host_vector, HOST_VECTORS)
-    _choice("atari_engine", cfg.atari_engine, ATARI_ENGINES)
+    check_choice("host_vector", cfg.host_vector, HOST_VECTORS)
+    check_choice("atari_engine", cfg.atari_engine, ATARI_ENGINES)
     for flag in ("obs_norm", "reward_scale", "stagger_starts"):
         if not isinstance(getattr(cfg, flag), bool):
             raise ConfigError(f"{flag}={getattr(cfg, flag)!r} must be true or false")
@@ -262,9 +118,9 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
         if not widths or any(not isinstance(h, int) or isinstance(h, bool) or h <= 0 for h in widths):
             raise ConfigError(f"{name}={list(widths)!r} must be a non-empty list of positive integers"
                               + (" or null (as hidden)" if name == "critic_hidden" else ""))
-    _choice("activation", cfg.activation, ACTIVATIONS)
+    check_choice("activation", cfg.activation, ACTIVATIONS)
     _check_mlp_keys_unused_by_conv_trunk(cfg)
-    if parts.ALGORITHMS[cfg.algo].one_network and (cfg.critic_hidden is not None or cfg.activation != "tanh"):
+    if ALGORITHMS[cfg.algo].one_network and (cfg.critic_hidden is not None or cfg.activation != "tanh"):
         raise ConfigError(f"algo={cfg.algo} has one network with policy and Q heads (a tanh MLP of hidden); "
                           f"critic_hidden={cfg.critic_hidden!r} and activation={cfg.activation!r} are not defined "
                           f"for it: use critic_hidden=null activation=tanh")
@@ -423,7 +279,7 @@ def compose(overrides: list[str]) -> dict[str, Any]:
 def load_defaults(algo: str = "gedisc", env: str | None = None) -> dict[str, Any]:
     """The flat default config for ``algo`` (``compose``: config.yaml, algo/<algo>.yaml and, for an env of
     a suite such as Atari, that suite's preset), run keys dropped."""
-    _choice("algo", algo, ALGOS)
+    check_choice("algo", algo, ALGOS)
     flat = compose([f"algo={algo}"] + ([f"env={env}"] if env is not None else []))
     return {k: v for k, v in flat.items() if k not in RUN_KEYS}
 

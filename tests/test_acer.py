@@ -133,7 +133,7 @@ def test_replay_calls_are_poisson_capped_and_wait_for_replay_start():
 
 def _tiny_trainer(**overrides):
     from gedisc_jax.config import preset
-    from gedisc_jax.core.train import make_train
+    from gedisc_jax.core.algorithms import make_train
 
     cfg, hp = preset("acer", **{**dict(env="cartpole", total_steps=1600, eval_every=160, replay_size=100,
                                        replay_start=60), **overrides})
@@ -446,22 +446,22 @@ def test_sweep_memory_estimate_is_the_replay_buffer(overrides):
     estimate = acer.estimate_run_bytes(cfg, env.obs_shape, env.action_size, 1 if cfg.network == "nature_cnn" else 4)
     assert buffer_bytes <= estimate <= 1.15 * buffer_bytes, (estimate, buffer_bytes)
     # what host.sweep plans with: the registry's trainer class answers for its algorithm
-    from gedisc_jax.core.parts import ALGORITHMS
+    from gedisc_jax.core.algorithms import ALGORITHMS
 
-    assert ALGORITHMS["acer"].trainer_class().run_bytes(cfg, env, 1 if cfg.network == "nature_cnn" else 4) == estimate
+    assert ALGORITHMS["acer"].trainer.run_bytes(cfg, env, 1 if cfg.network == "nature_cnn" else 4) == estimate
 
 
 def test_the_registry_asks_acers_trainer_for_its_checks_and_run_header():
     """No module outside core/acer.py tests for algo=acer: config.validate and the run header ask the trainer
-    class parts.ALGORITHMS names (train.Trainer's answers for the other algorithms)."""
+    class algorithms.ALGORITHMS names (train.Trainer's answers for the other algorithms)."""
     import dataclasses
 
     from gedisc_jax.config import ConfigError, preset, validate
-    from gedisc_jax.core.parts import ALGORITHMS
+    from gedisc_jax.core.algorithms import ALGORITHMS
     from gedisc_jax.core.train import Trainer
     from gedisc_jax.reporting.console import run_header
 
-    assert ALGORITHMS["acer"].trainer_class() is acer.AcerTrainer and ALGORITHMS["gedisc"].trainer_class() is Trainer
+    assert ALGORITHMS["acer"].trainer is acer.AcerTrainer and ALGORITHMS["gedisc"].trainer is Trainer
     cfg, hp = preset("acer", env="cartpole")
     assert "(N = 8 envs × 20 steps, replay 250 segments) → d" in run_header(cfg, 2, "d")
     late = dataclasses.replace(cfg, replay_start=6_000)

@@ -4,11 +4,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from gedisc_jax.core.batch_filter import per_dim_batch_filter
+from gedisc_jax.core.batch_filter import BATCH_FILTERS
 from gedisc_jax.config import preset
 from gedisc_jax.core.networks import make_networks
 from gedisc_jax.core.objectives import clipped_policy_loss, disc_policy_loss
-from gedisc_jax.core.parts import adapt_actor_lr, age_weights, parts_of, total_variation
+from gedisc_jax.core.adaptation import total_variation
+from gedisc_jax.core.parts import parts_of
 from gedisc_jax.core.update import Samples, minibatch_loss
 
 rng = np.random.default_rng(0)
@@ -57,29 +58,13 @@ def test_per_dim_filter_matches_loop():
     log_rho = rng.normal(0, 0.08, (M, T, E, D)).astype(np.float32)
     log_rho[1] *= 4  # a stale batch
     valid = np.array([False, True, True, True, True])
-    inc, m = per_dim_batch_filter(jnp.asarray(log_rho), jnp.asarray(valid), eps_b)
+    inc, m = BATCH_FILTERS["per_dim"].select(jnp.asarray(log_rho), jnp.asarray(valid), eps_b)
     for b in range(M):
         mb = np.mean(np.abs(np.exp(log_rho[b]) - 1) + 1)
         np.testing.assert_allclose(m[b], mb, rtol=1e-5)
         expect = True if b == M - 1 else bool(valid[b] and mb <= 1 + eps_b)
         assert bool(inc[b]) == expect, b
     assert not inc[1] and not inc[0]
-
-
-@pytest.mark.parametrize("valid", [[False, False, False, True], [False, False, True, True], [True] * 4])
-def test_geppo_age_weights(valid):
-    pol = [0.1, 0.2, 0.3, 0.4]
-    w = np.asarray(age_weights(jnp.asarray(valid), pol))
-    n = sum(valid)
-    raw = np.array([p if v else 0.0 for p, v in zip(pol, valid)])
-    np.testing.assert_allclose(w, raw / raw.sum() * n, rtol=1e-6)
-    np.testing.assert_allclose(w.sum(), n, rtol=1e-6)  # average weight 1 over the stored batches
-
-
-@pytest.mark.parametrize("tv,expected", [(0.06, 1 / 1.03), (0.05, 1.0), (0.03, 1.0), (0.025, 1.0), (0.01, 1.03)])
-def test_tv_learning_rate_rule(tv, expected):
-    # ε = 0.1: decrease above ε/2 = 0.05, increase below ε/4 = 0.025
-    np.testing.assert_allclose(adapt_actor_lr(jnp.float32(3e-4), jnp.float32(tv), 0.1), 3e-4 * expected, rtol=1e-6)
 
 
 def test_weighted_generalized_clip_matches_loop():
@@ -227,12 +212,10 @@ def test_presets_follow_table_ii():
 
 def test_filter_comparison_flag_at_the_boundary():
     """mean ρ' exactly 1 + ε_b: kept with the code's <=, dropped with the paper's <."""
-    from gedisc_jax.core.batch_filter import joint_batch_filter
-
     log_rho = jnp.zeros((3, 4))  # ρ = 1 everywhere: mean ρ' = 1 = 1 + ε_b for ε_b = 0
     valid = jnp.array([True, True, True])
-    inc_le, _ = joint_batch_filter(log_rho, valid, 0.0)
-    inc_lt, _ = joint_batch_filter(log_rho, valid, 0.0, inclusive=False)
+    inc_le, _ = BATCH_FILTERS["joint"].select(log_rho, valid, 0.0)
+    inc_lt, _ = BATCH_FILTERS["joint"].select(log_rho, valid, 0.0, inclusive=False)
     np.testing.assert_array_equal(inc_le, [True, True, True])
     np.testing.assert_array_equal(inc_lt, [False, False, True])  # the newest is always kept
     cfg, _ = preset("gedisc", filter_inclusive=False)

@@ -6,7 +6,7 @@ import math
 import jax.numpy as jnp
 import numpy as np
 
-from gedisc_jax.core.batch_filter import joint_batch_filter, no_batch_filter
+from gedisc_jax.core.batch_filter import BATCH_FILTERS, no_batch_filter
 from helpers import close, f32
 
 
@@ -30,7 +30,7 @@ def test_joint_batch_filter_matches_loop():
     log_rho = f32(np.stack([rng.normal(scale=s, size=(4, 3)) for s in scales]))
     slot_valid = np.array([False, True, True, True, True, True])  # slot 0 would pass but is invalid
     eps_b = 0.45
-    inc, m = joint_batch_filter(jnp.asarray(log_rho), jnp.asarray(slot_valid), eps_b)
+    inc, m = BATCH_FILTERS["joint"].select(jnp.asarray(log_rho), jnp.asarray(slot_valid), eps_b)
     ref_inc, ref_m = _filter_reference(log_rho, slot_valid, eps_b)
     close(m, ref_m)
     np.testing.assert_array_equal(np.asarray(inc), ref_inc)
@@ -44,16 +44,16 @@ def test_joint_batch_filter_boundary_is_inclusive():
     log_rho = np.zeros((3, 5, 2), np.float32)
     log_rho[1, 0, 0] = 1e-3  # just above the boundary
     valid = jnp.array([True, True, True])
-    inc, m = joint_batch_filter(jnp.asarray(log_rho), valid, 0.0)
+    inc, m = BATCH_FILTERS["joint"].select(jnp.asarray(log_rho), valid, 0.0)
     np.testing.assert_array_equal(np.asarray(inc), [True, False, True])
     close(m[0], 1.0, rtol=0, atol=0)
-    inc, _ = joint_batch_filter(jnp.asarray(log_rho), valid, jnp.float32(0.0))
+    inc, _ = BATCH_FILTERS["joint"].select(jnp.asarray(log_rho), valid, jnp.float32(0.0))
     np.testing.assert_array_equal(np.asarray(inc), [True, False, True])
 
 
 def test_joint_batch_filter_newest_forced_even_if_invalid_or_failing():
     log_rho = f32(np.full((3, 4), 2.0))  # ρ' = e² ≫ 1.45 everywhere
-    inc, _ = joint_batch_filter(jnp.asarray(log_rho), jnp.array([True, True, False]), 0.45)
+    inc, _ = BATCH_FILTERS["joint"].select(jnp.asarray(log_rho), jnp.array([True, True, False]), 0.45)
     np.testing.assert_array_equal(np.asarray(inc), [False, False, True])
 
 

@@ -1,7 +1,9 @@
 """The package's layers import one way (README, "Package layout"): ``core/`` and ``envs/`` (what runs in the
-compiled program) never import ``host/`` or ``reporting/``, ``envs/`` never imports ``core/``, ``reporting/``
-never imports ``host/``; no module imports, at its top, one that imports it back; no module imports another
-module's private names. Read from the source with ``ast`` (nothing is imported)."""
+compiled program) never import ``host/``, ``reporting/`` or the configuration above them (``gedisc_jax.config``),
+``envs/`` never imports ``core/``, ``reporting/`` never imports ``host/``, ``core/config.py`` imports nothing else
+of the project; no module imports one that imports it back, at its top or inside a function; no module imports
+another module's private names. Read from the source with ``ast`` (nothing is imported): every ``import``,
+``from … import`` and ``importlib.import_module("…")`` with a literal name, wherever it stands."""
 from __future__ import annotations
 
 import ast
@@ -17,34 +19,42 @@ def module_name(path: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def imports(path: Path, top_level_only: bool = False):
-    """(imported module, imported names) of every ``import``/``from … import`` in ``path``, relative ones
-    resolved; with ``top_level_only`` those executed at import time (not inside functions)."""
+def imports(path: Path):
+    """(imported module, imported names) of every ``import``/``from … import`` in ``path`` (at its top and inside
+    functions), relative ones resolved, and of every ``importlib.import_module``/``__import__`` of a literal."""
     tree = ast.parse(path.read_text())
-    package = module_name(path) if path.name == "__init__.py" else module_name(path).rpartition(".")[0]
-    nodes = tree.body if top_level_only else ast.walk(tree)
-    for node in nodes:
-        if isinstance(node, ast.Import):
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Call) and node.args and isinstance(node.args[0], ast.Constant) \
+                and isinstance(node.args[0].value, str) and _is_dynamic_import(node.func):
+            yield node.args[0].value, []
+        elif isinstance(node, ast.Import):
             for alias in node.names:
                 yield alias.name, []
         elif isinstance(node, ast.ImportFrom):
             if node.level:
+                package = module_name(path) if path.name == "__init__.py" else module_name(path).rpartition(".")[0]
                 base = package.split(".")[:len(package.split(".")) - node.level + 1]
                 module = ".".join(base + ([node.module] if node.module else []))
             else:
                 module = node.module
             names = [a.name for a in node.names]
-            if module == "gedisc_jax" or (node.level and not node.module):  # from gedisc_jax import faults
-                for name in names:
-                    yield f"{module}.{name}", []
-            else:
-                yield module, names
+            submodules = [n for n in names if f"{module}.{n}" in MODULES]  # from gedisc_jax.host import runner
+            for name in submodules:
+                yield f"{module}.{name}", []
+            if len(submodules) < len(names):
+                yield module, [n for n in names if n not in submodules]
+
+
+def _is_dynamic_import(func) -> bool:
+    """``importlib.import_module``, ``import_module`` or ``__import__``."""
+    name = func.attr if isinstance(func, ast.Attribute) else func.id if isinstance(func, ast.Name) else ""
+    return name in ("import_module", "__import__")
 
 
 MODULES = {module_name(p): p for p in sorted(PACKAGE.rglob("*.py"))}
 FORBIDDEN = {  # layer -> layers it must not import
-    "gedisc_jax.envs": ("gedisc_jax.core", "gedisc_jax.host", "gedisc_jax.reporting"),
-    "gedisc_jax.core": ("gedisc_jax.host", "gedisc_jax.reporting"),
+    "gedisc_jax.envs": ("gedisc_jax.core", "gedisc_jax.config", "gedisc_jax.host", "gedisc_jax.reporting"),
+    "gedisc_jax.core": ("gedisc_jax.config", "gedisc_jax.host", "gedisc_jax.reporting"),
     "gedisc_jax.reporting": ("gedisc_jax.host",),
 }
 
@@ -56,8 +66,19 @@ def test_layers_import_one_way(layer):
     assert not bad, f"{layer} imports a layer above it: {bad}"
 
 
+def test_the_structures_core_runs_on_import_nothing_of_the_project():
+    assert [m for m, _ in imports(MODULES["gedisc_jax.core.config"]) if m.startswith("gedisc_jax")] == []
+
+
+def test_the_reader_sees_function_level_and_dynamic_imports(tmp_path):
+    source = tmp_path / "probe.py"
+    source.write_text("import importlib\n\ndef f():\n    from gedisc_jax.host import runner\n"
+                      "    return importlib.import_module('gedisc_jax.core.acer')\n")
+    assert {m for m, _ in imports(source)} == {"importlib", "gedisc_jax.host.runner", "gedisc_jax.core.acer"}
+
+
 def test_no_import_cycle():
-    graph = {name: {m for m, _ in imports(path, top_level_only=True) if m in MODULES and m != name}
+    graph = {name: {m for m, _ in imports(path) if m in MODULES and m != name}
              for name, path in MODULES.items() if not path.name == "__init__.py"}
     done, stack = set(), []
 

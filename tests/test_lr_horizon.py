@@ -10,7 +10,7 @@ import pytest
 
 from gedisc_jax import ConfigError, preset
 from gedisc_jax.config import Hyperparams
-from gedisc_jax.core.parts import learning_rate
+from gedisc_jax.core.adaptation import learning_rate
 from helpers import CHECKPOINT_ARGS, config_from_overrides
 
 

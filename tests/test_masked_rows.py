@@ -15,14 +15,16 @@ import numpy as np
 import pytest
 
 from gedisc_jax.config import Hyperparams, TrainConfig
-from gedisc_jax.core.batch_filter import joint_batch_filter, mean_rho_prime, no_batch_filter, per_dim_batch_filter
+from gedisc_jax.core.adaptation import TotalVariationLR
+from gedisc_jax.core.batch_filter import BATCH_FILTERS, mean_rho_prime, no_batch_filter
 from gedisc_jax.core.buffer import add_batch, init_buffer
 from gedisc_jax.core.networks import make_networks
 from gedisc_jax.core.normalization import Normalizer, RunningMeanStd
-from gedisc_jax.core.parts import TotalVariationLR, parts_of
+from gedisc_jax.core.parts import parts_of
+from gedisc_jax.core.pre_update import PreUpdate, Samples
 from gedisc_jax.core.rollout import Transition
-from gedisc_jax.core.train import PreUpdate, Trainer
-from gedisc_jax.core.update import Samples, minibatch_loss
+from gedisc_jax.core.train import Trainer
+from gedisc_jax.core.update import minibatch_loss
 from helpers import close, f32
 
 
@@ -162,14 +164,14 @@ def test_batch_filter_decisions_follow_the_valid_rows():
     want[-1] = True
     assert list(want) == [True, False, True, True]
     assert [m <= 1 + eps_b for m in m_all[:3]] == [False, True, True]  # the invalid rows would flip slots 0, 1
-    inc, m = joint_batch_filter(jnp.asarray(log_rho), slot_valid, eps_b, True, jnp.asarray(row_valid))
+    inc, m = BATCH_FILTERS["joint"].select(jnp.asarray(log_rho), slot_valid, eps_b, True, jnp.asarray(row_valid))
     close(m, m_valid, rtol=1e-6)
     np.testing.assert_array_equal(np.asarray(inc), want)
     # DISC's per-dimension filter: the same ratios on both dimensions, one dimension of slot 1's valid rows
     # moved so that its mean over rows and dims stays above the threshold
     log_rho_dim = np.repeat(log_rho[..., None], D, axis=-1)
     log_rho_dim[1][row_valid[1], 1] = np.log(1.4)
-    inc, m = per_dim_batch_filter(jnp.asarray(log_rho_dim), slot_valid, eps_b, True, jnp.asarray(row_valid))
+    inc, m = BATCH_FILTERS["per_dim"].select(jnp.asarray(log_rho_dim), slot_valid, eps_b, True, jnp.asarray(row_valid))
     m_dim = _np_mean_rho_prime(log_rho_dim, row_valid)
     close(m, m_dim, rtol=1e-6)
     np.testing.assert_array_equal(np.asarray(inc), [m_dim[0] <= 1 + eps_b, m_dim[1] <= 1 + eps_b, True, True])

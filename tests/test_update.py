@@ -15,7 +15,8 @@ import pytest
 
 from gedisc_jax.config import Hyperparams, TrainConfig
 from gedisc_jax.core.networks import make_networks
-from gedisc_jax.core.parts import SAMPLERS, parts_of
+from gedisc_jax.core.parts import parts_of
+from gedisc_jax.core.sampling import SAMPLERS
 from gedisc_jax.core.update import (DIAGNOSTIC_METRICS, STEP_METRICS, Samples, clip_by_global_norm, minibatch_loss,
                                     minibatch_widths, pack_samples, run_epochs, width_index)
 from helpers import close, f32
@@ -257,3 +258,35 @@ def test_clip_by_global_norm():
     out, n = clip_by_global_norm(zeros, jnp.float32(0.5))
     close(n, 0.0)
     assert all(np.isfinite(np.asarray(x)).all() and not np.asarray(x).any() for x in jax.tree_util.tree_leaves(out))
+
+
+def test_clip_by_global_norm_of_the_counted_entries_only():
+    """optimizer='split' (GePPO): only the actor's entries are measured and scaled; the rest pass unchanged."""
+    rng = np.random.default_rng(18)
+    grads, counted = f32(rng.normal(size=12)), f32(np.arange(12) < 5)
+    norm = math.sqrt(sum(float(grads[i]) ** 2 for i in range(12) if counted[i]))
+    for max_norm in (norm / 3, norm * 2):
+        out, n = clip_by_global_norm(jnp.asarray(grads), jnp.float32(max_norm), jnp.asarray(counted))
+        close(n, norm)
+        scale = 1.0 if norm < max_norm else max_norm / norm
+        close(out, [grads[i] * (scale if counted[i] else 1.0) for i in range(12)])
+
+
+def test_clip_by_global_norm_is_bitwise_the_inline_rule_it_replaced():
+    """The gradient step's clip before it became ``clip_by_global_norm`` (a flat vector, the split mask):
+    bit for bit the same under jit, so the training maths did not move."""
+    rng = np.random.default_rng(19)
+    grads, counted = jnp.asarray(f32(rng.normal(size=4099))), jnp.asarray(f32(rng.uniform(size=4099) < 0.6))
+
+    def inline(g, mask, max_norm):
+        sq = g * g
+        norm = jnp.sqrt(jnp.sum(sq if mask is None else sq * mask))
+        scale = jnp.where(norm < max_norm, 1.0, max_norm / jnp.maximum(norm, 1e-12))
+        return g * (scale if mask is None else jnp.where(mask > 0, scale, 1.0)), norm
+
+    for mask in (None, counted):
+        for max_norm in (0.5, 1e9):
+            got = jax.jit(lambda g: clip_by_global_norm(g, jnp.float32(max_norm), mask))(grads)
+            want = jax.jit(lambda g: inline(g, mask, jnp.float32(max_norm)))(grads)
+            for a, b in zip(got, want):
+                np.testing.assert_array_equal(np.asarray(a), np.asarray(b))

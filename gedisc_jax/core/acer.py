@@ -65,15 +65,13 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from gedisc_jax.config import ConfigError, Hyperparams, TrainConfig, check_number, check_positive_int
-from gedisc_jax.envs.base import stagger_starts
-from gedisc_jax.envs.registry import make_env
-
+from .adaptation import learning_rate
+from .config import ConfigError, Hyperparams, TrainConfig, check_number, check_positive_int
 from .networks import TRUNKS, dense, choose_network
 from .normalization import Normalizer, normalize_obs, scale_reward
+from .pre_update import explained_variance
 from .rollout import EpisodeLog, collect_rollout
-from .parts import learning_rate
-from .train import Trainer, explained_variance
+from .train import Trainer, all_finite, latest_train_return
 from .update import clip_by_global_norm
 
 EPS = 1e-6  # baselines' ε in ρ = f/(μ + ε), log(f + ε), relu(1 − c/(ρ + ε)) and the trust-region denominator
@@ -347,16 +345,18 @@ class AcerTrainer(Trainer):
     ``evaluate_points``): the same seeds ``vmap``, sharding, chunks, evaluation, logs and checkpoints."""
 
     def __init__(self, cfg: TrainConfig, env=None, run_axis: str | None = None):
-        self.cfg = cfg
-        self.run_axis = run_axis  # unused: ACER has no per-run choice that must agree across the vmap
-        self.env = env or make_env(cfg.env, cfg.episode_length, cfg.host_vector, cfg.atari_engine)
+        super().__init__(cfg, env, run_axis)  # run_axis unused: ACER has no per-run choice the vmap must agree on
+        self.slots = cfg.replay_size // cfg.num_steps  # baselines: size // nsteps segments of all envs
+        self.start_slots = cfg.replay_start // cfg.num_steps  # baselines ``has_atleast(replay_start)``
+
+    def build_networks(self) -> AcerNetworks:
+        """Policy logits and Q(s, ·) on one trunk (``AcerNet``)."""
+        cfg = self.cfg
         if not self.env.discrete:
             raise ValueError(f"algo=acer needs a discrete env, not env={cfg.env!r}")
         trunk = choose_network(self.env.obs_shape, cfg.network)
-        self.networks = AcerNetworks(AcerNet(trunk, self.env.action_size, tuple(cfg.hidden), cfg.policy_head_gain,
-                                             len(self.env.obs_shape)))
-        self.slots = cfg.replay_size // cfg.num_steps  # baselines: size // nsteps segments of all envs
-        self.start_slots = cfg.replay_start // cfg.num_steps  # baselines ``has_atleast(replay_start)``
+        return AcerNetworks(AcerNet(trunk, self.env.action_size, tuple(cfg.hidden), cfg.policy_head_gain,
+                                    len(self.env.obs_shape)))
 
     # -- what the host asks of ACER before anything is built (train.Trainer's defaults are GeDISC's) ----
     @classmethod
@@ -404,15 +404,8 @@ class AcerTrainer(Trainer):
 
     def init(self, key: jax.Array, hp: Hyperparams) -> AcerState:
         cfg = self.cfg
-        k_net, k_env, k_warm, key = jax.random.split(key, 4)
-        params = self.networks.init(k_net, self.env.obs_shape)
-        env_state = self.env.reset(k_env, cfg.num_envs)
-        if cfg.stagger_starts:
-            env_state = stagger_starts(self.env, env_state)
-        normalizer = Normalizer.create(self.env.obs_shape, cfg.num_envs, cfg.obs_norm, cfg.reward_scale)
-        if cfg.obs_norm or cfg.reward_scale:  # as the other algorithms: a discarded rollout for the statistics
-            env_state, normalizer, _, _ = collect_rollout(self.env, self.networks, params, env_state, normalizer,
-                                                          k_warm, cfg.num_steps, hp.gamma, refresh_pool=False)
+        # as the other algorithms, but the warm-up rollout only where there are statistics to initialise
+        params, env_state, normalizer, _, key = self.start(key, hp, warm_up=cfg.obs_norm or cfg.reward_scale)
         T, E, A = cfg.num_steps, cfg.num_envs, self.env.action_size
         obs = lambda t: jnp.zeros((t, E) + tuple(self.env.obs_shape), env_state.obs.dtype)
         flags = jnp.zeros((T, E), bool)
@@ -516,7 +509,7 @@ class AcerTrainer(Trainer):
             params, avg_params, opt_state, first, replay_q_loss, finite, updates = carry
             seg = buffer.sample(jax.random.fold_in(k_replay, i), newest=i == 0)
             params, avg_params, opt_state, m = self.train_call(params, avg_params, opt_state, seg, normalizer, hp, lr)
-            finite &= jnp.isfinite(m["policy_loss"]) & jnp.isfinite(m["q_loss"]) & jnp.isfinite(m["grad_norm"])
+            finite &= all_finite([m[k] for k in ("policy_loss", "q_loss", "grad_norm")])
             first = jax.tree_util.tree_map(lambda a, b: jnp.where(i == 0, b, a), first, m)
             replay_q_loss += jnp.where(i > 0, m["q_loss"], 0.0)
             return params, avg_params, opt_state, first, replay_q_loss, finite, updates + 1
@@ -527,10 +520,8 @@ class AcerTrainer(Trainer):
         params, avg_params, opt_state, metrics, replay_q_loss, finite, updates = masked_repeat(
             call, (state.params, state.avg_params, state.opt_state, zeros, jnp.zeros(()), jnp.ones((), bool),
                    jnp.zeros((), jnp.int32)), n + 1, cfg.replay_max + 1)
-        train_return = jnp.where(stats.finished_episodes > 0,
-                                 stats.finished_return_sum / jnp.maximum(stats.finished_episodes, 1),
-                                 state.train_return)
-        finite &= jnp.all(jnp.asarray([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(params)]))
+        train_return = latest_train_return(stats, state.train_return)
+        finite &= all_finite(params)
         metrics = dict(metrics, nonfinite=(~finite).astype(jnp.float32), replay_calls=n.astype(jnp.float32),
                        updates=updates.astype(jnp.float32),  # RMSProp steps taken: 1 + n (counted in the loop)
                        replay_q_loss=replay_q_loss / jnp.maximum(n, 1),  # mean over the replay calls (0: none)

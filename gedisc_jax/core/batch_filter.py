@@ -1,4 +1,4 @@
-"""Stage 6 — batch filter, eq. (4): which stored batches the update reuses.
+"""The batch filter, eq. (4) (docs/ALGORITHMS.md §4): which stored batches the update reuses.
 
 Computed once per iteration with ρ = π_k/μ, before the epochs. Inputs are per slot in time order
 (oldest → newest); the newest batch is always kept.
@@ -31,19 +31,13 @@ def _passes(m, eps_b, inclusive: bool):
     return m <= 1.0 + eps_b if inclusive else m < 1.0 + eps_b
 
 
-def joint_batch_filter(log_rho: jax.Array, slot_valid: jax.Array, eps_b, inclusive: bool = True, row_valid=None):
-    """GeDISC: keep slot b if mean_t(|ρ_t − 1| + 1) ≤ 1 + ε_b (``inclusive``, the code's ``<=``;
-    ``inclusive=False`` is the paper's ``<``).
-
-    ``log_rho``: [M, ...] joint log-ratios. Returns (included [M] bool, mean ρ' [M])."""
+def threshold_batch_filter(log_rho: jax.Array, slot_valid: jax.Array, eps_b, inclusive: bool = True,
+                           row_valid=None):
+    """Keep slot b if the mean of ρ' = |ρ − 1| + 1 over its samples is ≤ 1 + ε_b (``inclusive``, the code's
+    ``<=``; ``inclusive=False`` is the paper's ``<``). GeDISC (eq. 4) reads the joint log-ratios
+    ``log_rho`` [M, ...]; DISC reads the per-dimension ones [M, ..., D], ρ_{t,d} = π_k,d/μ_d, and averages
+    over the action dimensions too. Returns (included [M] bool, mean ρ' [M])."""
     m = mean_rho_prime(log_rho, row_valid)
-    return _keep_newest(slot_valid & _passes(m, eps_b, inclusive)), m
-
-
-def per_dim_batch_filter(log_rho_per_dim: jax.Array, slot_valid: jax.Array, eps_b, inclusive: bool = True, row_valid=None):
-    """DISC: keep slot b if the mean over samples *and action dimensions* of |ρ_{t,d} − 1| + 1 is
-    ≤ 1 + ε_b, with per-dimension ratios ρ_{t,d} = π_k,d/μ_d. ``log_rho_per_dim``: [M, ..., D]."""
-    m = mean_rho_prime(log_rho_per_dim, row_valid)
     return _keep_newest(slot_valid & _passes(m, eps_b, inclusive)), m
 
 
@@ -59,6 +53,6 @@ class BatchFilter(NamedTuple):
     per_dim: bool
 
 
-BATCH_FILTERS = {"joint": BatchFilter(joint_batch_filter, per_dim=False),
-                 "per_dim": BatchFilter(per_dim_batch_filter, per_dim=True),
+BATCH_FILTERS = {"joint": BatchFilter(threshold_batch_filter, per_dim=False),  # GeDISC
+                 "per_dim": BatchFilter(threshold_batch_filter, per_dim=True),  # DISC
                  "none": BatchFilter(no_batch_filter, per_dim=False)}

@@ -1,4 +1,4 @@
-"""Stage 8a — loss terms of one minibatch step: double clip (5), objective (6), J_IS, value loss.
+"""Loss terms of one minibatch step (docs/ALGORITHMS.md §6): double clip (eq. 5), objective (eq. 6), J_IS, value loss.
 
 Every function takes a ``mask`` (1 for samples in the minibatch, 0 for padding) so that
 minibatches keep one fixed shape while the number of reused batches changes.
@@ -38,8 +38,8 @@ def clipped_policy_loss(ratio, center, norm_adv, eps1, eps2, mask, weight=1.0):
     PPO's clip. ``weight`` w: per-sample policy weights (GePPO), 1 otherwise.
 
     Returns (loss, inner clip fraction, outer clip fraction)."""
-    inner = jnp.clip(ratio, center - eps1, center + eps1)
-    clipped = jnp.clip(inner, 1.0 - eps2, 1.0 + eps2)
+    inner = jnp.clip(ratio, center - eps1, center + eps1)  # only to count the inner clip's samples
+    clipped = double_clip(ratio, center, eps1, eps2)
     loss = -masked_mean(weight * jnp.minimum(ratio * norm_adv, clipped * norm_adv), mask)
     inner_frac = masked_mean((inner != ratio).astype(ratio.dtype), mask)
     outer_frac = masked_mean((clipped != inner).astype(ratio.dtype), mask)

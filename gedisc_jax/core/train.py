@@ -1,4 +1,4 @@
-"""The pipeline, composed: ``make_train(cfg)`` → pure functions of (key, hyperparams).
+"""The pipeline, composed: ``Trainer(cfg)`` (``algorithms.make_train``) → pure functions of (key, hyperparams).
 
 One iteration (docs/ALGORITHMS.md §1): rollout → ring buffer → re-normalise → pre-update pass (values, current
 log-probs, IS weights) → V-trace GAE → batch filter → epochs of minibatch updates → α_IS.
@@ -13,18 +13,18 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from gedisc_jax.config import Hyperparams, TrainConfig
 from gedisc_jax.envs.base import Env, EnvState, stagger_starts
 from gedisc_jax.envs.registry import make_env
 
-from .advantage import vtrace_gae
-from .buffer import ReplayBuffer, add_batch, init_buffer, time_ordered
+from .buffer import ReplayBuffer, add_batch, init_buffer
+from .config import Hyperparams, TrainConfig
 from .evaluation import evaluate, evaluate_points
 from .networks import Networks, choose_network, make_networks
-from .normalization import Normalizer, normalize_obs, scale_reward
-from .parts import ALGORITHMS, Parts, age_weights, parts_of
+from .normalization import Normalizer
+from .parts import Parts, parts_of
+from .pre_update import PreUpdate, pre_update
 from .rollout import EpisodeLog, collect_rollout
-from .update import Samples, make_optimizer, run_epochs
+from .update import make_optimizer, run_epochs
 
 
 class TrainState(struct.PyTreeNode):
@@ -49,22 +49,6 @@ class EvalPoint(NamedTuple):
     key: jax.Array
 
 
-class PreUpdate(NamedTuple):
-    samples: Samples
-    included: jax.Array  # [M] bool, time order
-    rho_prime: jax.Array  # [M] mean ρ' per slot
-    slot_valid: jax.Array
-    explained_variance: jax.Array
-
-
-def explained_variance(pred, target, mask):
-    def mvar(x):
-        m = jnp.sum(x * mask) / jnp.sum(mask)
-        return jnp.sum((x - m) ** 2 * mask) / jnp.sum(mask)
-
-    return 1.0 - mvar(target - pred) / jnp.maximum(mvar(target), 1e-12)
-
-
 def estimate_run_bytes(cfg: TrainConfig, obs_size: int, action_size: int, obs_itemsize: int = 4) -> int:
     """Device memory one run (one seed of one point) needs, dominated by the M × N buffer: stored obs and
     next obs, actions, behaviour log-probs and distribution parameters, and the pre-update pass's
@@ -73,6 +57,19 @@ def estimate_run_bytes(cfg: TrainConfig, obs_size: int, action_size: int, obs_it
     stored = 2 * obs_size * obs_itemsize + 4 * (4 * action_size + 8)
     temporaries = 3 * 4 * obs_size + 4 * 8
     return int(1.1 * rows * (stored + temporaries))
+
+
+def latest_train_return(stats, previous):
+    """Mean raw return of the training episodes that finished in this rollout (``rollout.RolloutStats``);
+    ``previous`` when none did (metrics.csv's ``train_return``)."""
+    return jnp.where(stats.finished_episodes > 0, stats.finished_return_sum / jnp.maximum(stats.finished_episodes, 1),
+                     previous)
+
+
+def all_finite(*trees):
+    """Whether every leaf of ``trees`` is finite: the check behind metrics.csv's ``nonfinite`` flag (new params,
+    losses and gradient norms), which the host turns into a NonFiniteError."""
+    return jnp.all(jnp.asarray([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(trees)]))
 
 
 FRESH_ENVS_SALT = 0x7E5E7  # Trainer.fresh_envs: folded into the state's key for the new resets
@@ -88,12 +85,17 @@ class Trainer:
         self.run_axis = run_axis
         self.parts: Parts = parts_of(cfg)  # the algorithm's pluggable parts, looked up once
         self.env = env or make_env(cfg.env, cfg.episode_length, cfg.host_vector, cfg.atari_engine)
-        self.networks: Networks = make_networks(self.env.action_size, cfg.hidden, self.env.discrete,
-                                                len(self.env.obs_shape), choose_network(self.env.obs_shape, cfg.network),
-                                                cfg.policy_head_gain, cfg.critic_hidden, cfg.activation)
+        self.networks = self.build_networks()
+
+    def build_networks(self) -> Networks:
+        """The actor and critic (``networks.make_networks``); an algorithm with other heads overrides this."""
+        cfg = self.cfg
+        return make_networks(self.env.action_size, cfg.hidden, self.env.discrete, len(self.env.obs_shape),
+                             choose_network(self.env.obs_shape, cfg.network), cfg.policy_head_gain,
+                             cfg.critic_hidden, cfg.activation)
 
     # -- what the host asks of the algorithm before anything is built (an algorithm with its own trainer,
-    #    such as acer.AcerTrainer, overrides these; parts.Algorithm.trainer_class finds the class) ---------
+    #    such as acer.AcerTrainer, overrides these; algorithms.ALGORITHMS names the class) ---------
     @classmethod
     def validate_config(cls, cfg: TrainConfig, hp: Hyperparams) -> None:
         """The algorithm's own checks, raising ConfigError (one line); ``config.validate`` calls them after
@@ -110,25 +112,38 @@ class Trainer:
         return f"M = {cfg.num_batches}"
 
     # -- initialisation ------------------------------------------------------------------------
-    def init(self, key: jax.Array, hp: Hyperparams) -> TrainState:
-        """Networks, optimiser, envs, and the warm-up rollout (docs/ALGORITHMS.md §1): one batch collected only
-        to initialise the normalisation statistics, then discarded and not counted."""
+    def reset_envs(self, key: jax.Array):
+        """The E training envs reset from ``key``, env i's first episode starting at step ⌊i·L/E⌋ with
+        ``stagger_starts`` (``envs.stagger_starts``)."""
+        env_state = self.env.reset(key, self.cfg.num_envs)
+        return stagger_starts(self.env, env_state) if self.cfg.stagger_starts else env_state
+
+    def start(self, key: jax.Array, hp: Hyperparams, warm_up: bool = True):
+        """What every algorithm's state starts from (docs/ALGORITHMS.md §1): the network params, the envs
+        reset, the normalisation statistics and, with ``warm_up``, one batch collected only to initialise
+        those statistics, then discarded and not counted. Returns (params, env_state, normalizer, the
+        warm-up batch or None, the key left for the state)."""
         cfg = self.cfg
         k_net, k_env, k_warm, key = jax.random.split(key, 4)
         params = self.networks.init(k_net, self.env.obs_shape)
-        env_state = self.env.reset(k_env, cfg.num_envs)
-        if cfg.stagger_starts:  # env i's first episode begins at step ⌊i·L/E⌋ (envs.stagger_starts)
-            env_state = stagger_starts(self.env, env_state)
+        env_state = self.reset_envs(k_env)
         normalizer = Normalizer.create(self.env.obs_shape, cfg.num_envs, cfg.obs_norm, cfg.reward_scale)
-        env_state, normalizer, warm_batch, _ = collect_rollout(
-            self.env, self.networks, params, env_state, normalizer, k_warm, cfg.num_steps, hp.gamma,
-            refresh_pool=False)
+        warm_batch = None
+        if warm_up:
+            env_state, normalizer, warm_batch, _ = collect_rollout(
+                self.env, self.networks, params, env_state, normalizer, k_warm, cfg.num_steps, hp.gamma,
+                refresh_pool=False)
+        return params, env_state, normalizer, warm_batch, key
+
+    def init(self, key: jax.Array, hp: Hyperparams) -> TrainState:
+        """``start`` with the warm-up rollout (its batch gives the buffer its shapes), Adam, α_IS and the lr."""
+        params, env_state, normalizer, warm_batch, key = self.start(key, hp)
         return TrainState(
             params=params,
-            opt_state=make_optimizer(cfg.adam_eps).init(params),
+            opt_state=make_optimizer(self.cfg.adam_eps).init(params),
             normalizer=normalizer,
             env_state=env_state,
-            buffer=init_buffer(warm_batch, cfg.num_batches),
+            buffer=init_buffer(warm_batch, self.cfg.num_batches),
             alpha=jnp.asarray(hp.alpha_init, jnp.float32),
             actor_lr=jnp.asarray(hp.lr_init, jnp.float32),
             iteration=jnp.zeros((), jnp.int32),
@@ -146,79 +161,14 @@ class Trainer:
         buffer; they never finish, so they are not counted as episodes), the per-env running returns of the
         reward scaling restart with the new episodes, and everything else (params, optimiser, statistics,
         buffer, keys, counters, episode log) is kept."""
-        env_state = self.env.reset(jax.random.fold_in(state.key, FRESH_ENVS_SALT), self.cfg.num_envs)
-        if self.cfg.stagger_starts:
-            env_state = stagger_starts(self.env, env_state)
+        env_state = self.reset_envs(jax.random.fold_in(state.key, FRESH_ENVS_SALT))
         normalizer = state.normalizer.replace(running_return=jnp.zeros_like(state.normalizer.running_return))
         return state.replace(env_state=env_state, normalizer=normalizer)
 
     # -- one iteration -------------------------------------------------------------------------
     def pre_update(self, params, normalizer: Normalizer, buffer: ReplayBuffer, hp: Hyperparams) -> PreUpdate:
-        """The pre-update pass over the whole buffer (docs/ALGORITHMS.md §2–§4), no gradients: re-normalise
-        every row with the current statistics, evaluate V and log π_k on it, take log ρ_k against the
-        behaviour policy (the centre), V-trace advantages and targets, and the batch filter."""
-        data, slot_valid = time_ordered(buffer)  # [M·T, E, ...], oldest slot first
-        row_valid = jnp.repeat(slot_valid, self.cfg.num_steps)[:, None]  # [M·T, 1]
-        if data.valid is not None:  # an engine's reset steps (Transition.valid) count as never written
-            row_valid = row_valid & data.valid
-        obs, next_obs, rewards = self._renormalise(normalizer, data, hp)
-        values, next_values, logp_k, logp_k_per_dim = self._evaluate_buffer(params, obs, next_obs, data.action)
-        log_rho, log_rho_per_dim = self.parts.centre(row_valid, logp_k, logp_k_per_dim, data)
-        # a reset step always follows an episode end, where the trace is cut, so it feeds no valid row
-        advantages, targets = self._advantages(data, rewards, values, next_values, log_rho, hp)
-        included, rho_prime = self._filter_batches(log_rho, log_rho_per_dim, slot_valid, data.valid, hp)
-        samples = self._samples(data, obs, log_rho, advantages, targets, values, slot_valid)
-        ev = explained_variance(values, targets, jnp.broadcast_to(row_valid, values.shape).astype(jnp.float32))
-        return PreUpdate(samples, included, rho_prime, slot_valid, ev)
-
-    @staticmethod
-    def _renormalise(normalizer: Normalizer, data, hp: Hyperparams):
-        """Observations and rewards of every stored row under the current statistics; the rewards then times
-        ``reward_multiplier`` (1 in the paper's presets; Brax's ``reward_scaling`` 0.1 in preset=fast)."""
-        return (normalize_obs(normalizer.obs_rms, data.obs), normalize_obs(normalizer.obs_rms, data.next_obs),
-                hp.reward_multiplier * scale_reward(normalizer.ret_rms, data.reward))
-
-    def _evaluate_buffer(self, params, obs, next_obs, action):
-        """V(s_t), V(s_{t+1}) and log π_k(a_t|s_t) (joint and per action dimension) on every row."""
-        dist_k, values = self.networks.policy_and_value(params, obs)
-        next_values = self.networks.value(params, next_obs)
-        logp_k, logp_k_per_dim = self.networks.log_prob(dist_k, action)
-        return values, next_values, logp_k, logp_k_per_dim
-
-    def _advantages(self, data, rewards, values, next_values, log_rho, hp: Hyperparams):
-        """V-trace GAE over the time-ordered rows (docs/ALGORITHMS.md §3). ``truncation='bootstrap'``: a time
-        limit bootstraps from V(true final obs); 'terminal': it ends the return like a termination (the
-        authors' code). Traces are cut at every episode end either way."""
-        if self.cfg.truncation == "bootstrap":
-            terminations = data.termination
-        else:
-            terminations = data.termination | data.truncation
-        dones = data.termination | data.truncation
-        return vtrace_gae(rewards, values, next_values, terminations, dones, log_rho, hp.gamma, hp.lam)
-
-    def _filter_batches(self, log_rho, log_rho_per_dim, slot_valid, transition_valid, hp: Hyperparams):
-        """Which stored batches the update reuses (eq. 4; DISC per dimension): (included [M], mean ρ' [M]).
-        ``transition_valid`` ([M·T, E] or None): the mean ρ' of a slot is over its valid rows only."""
-        cfg = self.cfg
-        per_slot = lambda x: x.reshape((cfg.num_batches, -1) + x.shape[2:])
-        batch_filter = self.parts.batch_filter
-        filter_input = log_rho_per_dim if batch_filter.per_dim else log_rho
-        rows = None if transition_valid is None else per_slot(transition_valid)
-        return batch_filter.select(per_slot(filter_input), slot_valid, hp.eps_b, cfg.filter_inclusive, rows)
-
-    def _samples(self, data, obs, log_rho, advantages, targets, values, slot_valid) -> Samples:
-        """The rows flattened to the samples of the update [M·N, ...], the newest batch marked on-policy."""
-        cfg = self.cfg
-        flat = lambda x: x.reshape((cfg.num_batches * cfg.num_steps * cfg.num_envs,) + x.shape[2:])
-        on_policy = jnp.zeros((cfg.num_batches, cfg.num_steps * cfg.num_envs)).at[-1].set(1.0)
-        return Samples(
-            obs=flat(obs), action=flat(data.action), behaviour_log_prob=flat(data.behaviour_log_prob),
-            log_rho=flat(log_rho), advantage=flat(advantages), target=flat(targets),
-            old_value=flat(values), on_policy=on_policy.reshape(-1),
-            behaviour_log_prob_per_dim=flat(data.behaviour_log_prob_per_dim) if self.parts.objective.per_dim else None,
-            valid=None if data.valid is None else flat(data.valid).astype(jnp.float32),
-            weight=(jnp.repeat(age_weights(slot_valid, cfg.policy_weights), cfg.num_steps * cfg.num_envs)
-                    if cfg.sample_weights == "age" else None))
+        """The pre-update pass over the whole buffer (``pre_update.pre_update``, docs/ALGORITHMS.md §2–§4)."""
+        return pre_update(self.cfg, self.parts, self.networks, params, normalizer, buffer, hp)
 
     def iteration(self, state: TrainState, hp: Hyperparams):
         """One iteration (docs/ALGORITHMS.md §1): rollout → ring buffer → pre-update pass → epochs → α_IS and
@@ -238,9 +188,7 @@ class Trainer:
         actor_lr, lr_metrics = self.parts.lr_rule.after_update(state.actor_lr, params, self.networks, pre, hp,
                                                                 self.cfg)
         step_metrics = dict(step_metrics, **lr_metrics)
-        train_return = jnp.where(stats.finished_episodes > 0,
-                                 stats.finished_return_sum / jnp.maximum(stats.finished_episodes, 1),
-                                 state.train_return)
+        train_return = latest_train_return(stats, state.train_return)
         metrics = self._metrics(step_metrics, params, pre, state.alpha, lr, train_return)
         new_state = state.replace(params=params, opt_state=opt_state, normalizer=normalizer, env_state=env_state,
                                   buffer=buffer, alpha=alpha, actor_lr=actor_lr, iteration=k, key=key,
@@ -263,9 +211,7 @@ class Trainer:
         """The iteration's row of metrics.csv, with a NaN/Inf flag (checked on the host) for the new params
         and this iteration's losses and gradients."""
         n_act = pre.included.sum()
-        finite = jnp.all(jnp.asarray([jnp.all(jnp.isfinite(x)) for x in jax.tree_util.tree_leaves(params)]))
-        finite &= jnp.isfinite(step_metrics["policy_loss"]) & jnp.isfinite(step_metrics["value_loss"])
-        finite &= jnp.isfinite(step_metrics["grad_norm"])
+        finite = all_finite(params, [step_metrics[k] for k in ("policy_loss", "value_loss", "grad_norm")])
         return dict(
             step_metrics,
             nonfinite=(~finite).astype(jnp.float32),
@@ -319,10 +265,3 @@ class Trainer:
         eval0 = self.evaluate(state)
         state, (metrics, points) = self.run_chunk(state, hp, self.cfg.num_evals)
         return state, metrics, jnp.concatenate([eval0[None], self.evaluate_points(points)])
-
-
-def make_train(cfg: TrainConfig, run_axis: str | None = None) -> Trainer:
-    """The trainer of ``cfg.algo`` (``parts.ALGORITHMS``: "module:Class", ``Trainer`` unless an algorithm
-    names its own). Unlike PureJaxRL's ``make_train``, it returns the trainer, whose ``train`` is the
-    whole run as one pure function."""
-    return ALGORITHMS[cfg.algo].trainer_class()(cfg, run_axis=run_axis)

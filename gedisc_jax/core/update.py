@@ -1,37 +1,22 @@
-"""Stage 8 — the update: the loss of one gradient step and the epochs of minibatch steps as a ``lax.scan``
-(the minibatch samplers, learning-rate and α_IS rules it is handed are in ``parts``)."""
+"""The update (docs/ALGORITHMS.md §5–§6): the loss of one gradient step and the epochs of minibatch steps as a
+``lax.scan``, on the ``Samples`` of the pre-update pass (the minibatch sampler it is handed is in ``sampling``)."""
 from __future__ import annotations
 
 import dataclasses
 import functools
+import operator
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import optax
-from flax import struct
 from jax.flatten_util import ravel_pytree
 
 from .networks import Networks
 from .objectives import (ADV_NORMS, OBJECTIVES, Objective, clipped_value_loss, is_penalty, masked_mean,
                          normalize_advantages)
 from .parts import Parts, parts_of
-
-
-class Samples(struct.PyTreeNode):
-    """Everything one gradient step needs, flattened over the buffer: leaves [M·N, ...]."""
-
-    obs: jax.Array  # normalised with the current statistics
-    action: jax.Array
-    behaviour_log_prob: jax.Array
-    log_rho: jax.Array  # log π_k/μ (0 where the centre is 1)
-    advantage: jax.Array
-    target: jax.Array
-    old_value: jax.Array
-    on_policy: jax.Array  # 1.0 for the newest batch
-    behaviour_log_prob_per_dim: jax.Array | None = None  # [.., D], for DISC
-    weight: jax.Array | None = None  # per-sample policy weight (GePPO's ν by batch age); None = 1
-    valid: jax.Array | None = None  # 1.0 for transitions, 0.0 for an engine's reset steps (masked); None = all 1
+from .pre_update import Samples
 
 
 def minibatch_widths(num_batches: int, buckets: int) -> tuple[int, ...]:
@@ -92,11 +77,20 @@ STEP_METRICS = ("policy_loss", "value_loss", "j_is", "entropy", "grad_norm")  # 
 DIAGNOSTIC_METRICS = ("inner_clip_frac", "outer_clip_frac", "approx_kl", "max_is_weight", "min_is_weight")
 
 
-def clip_by_global_norm(grads, max_norm):
-    """optax's rule with a traced ``max_norm`` (inf = no clipping)."""
-    norm = optax.global_norm(grads)
+def clip_by_global_norm(grads, max_norm, counted=None):
+    """Gradient clipping to global norm ``max_norm`` (traced; inf = no clipping), as optax.clip_by_global_norm:
+    every entry × max_norm/‖g‖ when ‖g‖ ≥ max_norm. ``counted``: a 0/1 pytree like ``grads`` (None: all 1);
+    only its entries are measured and scaled (optimizer='split': GePPO clips the actor alone). The one
+    clipping rule of every gradient step (``run_epochs``, ACER's). Returns (clipped grads, ‖g‖)."""
+    if counted is None:
+        norm = optax.tree.norm(grads)
+    else:  # √Σ g²·c over the counted entries
+        leaves = zip(jax.tree_util.tree_leaves(grads), jax.tree_util.tree_leaves(counted))
+        norm = jnp.sqrt(functools.reduce(operator.add, [jnp.sum(g * g * c) for g, c in leaves]))
     scale = jnp.where(norm < max_norm, 1.0, max_norm / jnp.maximum(norm, 1e-12))
-    return jax.tree_util.tree_map(lambda g: g * scale, grads), norm
+    if counted is None:
+        return jax.tree_util.tree_map(lambda g: g * scale, grads), norm
+    return jax.tree_util.tree_map(lambda g, c: g * jnp.where(c > 0, scale, 1.0), grads, counted), norm
 
 
 def make_optimizer(eps: float = 1e-5):
@@ -179,10 +173,7 @@ def run_epochs(key, params, opt_state, samples: Samples, included, networks: Net
         flat, adam_state, sums = carry
         idx, mask = step_in
         grads, aux = grad_fn(flat, minibatch(idx), mask)
-        sq = grads * grads
-        grad_norm = jnp.sqrt(jnp.sum(sq if clip_mask is None else sq * clip_mask))
-        scale = jnp.where(grad_norm < hp.max_grad_norm, 1.0, hp.max_grad_norm / jnp.maximum(grad_norm, 1e-12))
-        grads = grads * (scale if clip_mask is None else jnp.where(clip_mask > 0, scale, 1.0))
+        grads, grad_norm = clip_by_global_norm(grads, hp.max_grad_norm, clip_mask)
         updates, adam_state = optimizer.update(grads, adam_state)
         step_values = jnp.stack([aux[k] for k in step_names] + [grad_norm])
         return (flat - lr_vec * updates, adam_state, sums + step_values), None

@@ -10,7 +10,7 @@ import sys
 from typing import NoReturn
 
 from gedisc_jax import config, faults
-from gedisc_jax.config import RUN_KEYS, ConfigError, split_config, validate, validate_run_options
+from gedisc_jax.config import RUN_KEYS, ConfigError, check_positive_int, split_config, validate, validate_run_options
 from gedisc_jax.host.startup import join_processes, share_path
 from gedisc_jax.reporting.console import Progress, print_table, run_header
 from gedisc_jax.reporting.results import CONFIG_FILE, CURVE_FILE, SUMMARY_FILE
@@ -139,11 +139,17 @@ def choices_text() -> str:
     ])
 
 
+def positive_int(name: str, value) -> None:
+    """``config.check_positive_int`` as a one-line error (exit 2)."""
+    try:
+        check_positive_int(name, value)
+    except ConfigError as e:
+        fail(str(e))
+
+
 def check_run_keys(flat: dict) -> None:
-    for k in ("seeds", "chunks"):
-        v = flat[k]
-        if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-            fail(f"{k}={v!r} must be a positive integer")
+    positive_int("seeds", flat["seeds"])
+    positive_int("chunks", flat["chunks"])
     if flat["compile_cache"] is not None and not isinstance(flat["compile_cache"], str):
         fail(f"compile_cache={flat['compile_cache']!r} must be a directory or null (no persistent compilation cache)")
     if isinstance(flat["seed"], bool) or not isinstance(flat["seed"], int) or flat["seed"] < 0:
@@ -154,9 +160,7 @@ def check_run_keys(flat: dict) -> None:
     v = flat["checkpoint_every"]
     if isinstance(v, bool) or not isinstance(v, int) or v < 0:
         fail(f"checkpoint_every={v!r} must be a non-negative integer (iterations; 0 = no checkpoints)")
-    v = flat["keep_checkpoints"]
-    if isinstance(v, bool) or not isinstance(v, int) or v <= 0:
-        fail(f"keep_checkpoints={v!r} must be a positive integer")
+    positive_int("keep_checkpoints", flat["keep_checkpoints"])
     try:
         validate_run_options(flat)
     except ConfigError as e:

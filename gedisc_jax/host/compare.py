@@ -13,7 +13,7 @@ from pathlib import Path
 
 from gedisc_jax import faults
 from gedisc_jax.config import ALGOS, CONF_DIR
-from gedisc_jax.core.parts import ALGORITHMS
+from gedisc_jax.core.algorithms import ALGORITHMS
 from gedisc_jax.envs.registry import ENV_LISTS, ENV_NAMES
 from gedisc_jax.host.cli import check_overrides, fail, resolve, resume_dir_arg, train_and_write, unknown_value
 from gedisc_jax.host.startup import join_processes

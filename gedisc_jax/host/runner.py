@@ -16,7 +16,8 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from gedisc_jax import faults
 from gedisc_jax.config import FFI_ONE_PROCESS, HYPERPARAM_KEYS, ConfigError, Hyperparams, TrainConfig, validate
-from gedisc_jax.core.train import Trainer, make_train
+from gedisc_jax.core.algorithms import make_train
+from gedisc_jax.core.train import Trainer
 
 
 def seed_keys(seed: int, seeds: int) -> jax.Array:

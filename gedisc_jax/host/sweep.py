@@ -127,7 +127,7 @@ def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float
     group finishes (to keep it); ``on_start(plan)`` before the first. A SIGINT/SIGTERM (``faults``) stops after the chunk in flight."""
     import time
 
-    from gedisc_jax.core.parts import ALGORITHMS
+    from gedisc_jax.core.algorithms import ALGORITHMS
     from gedisc_jax.envs.registry import make_env
     from .runner import run_sweep, usable_devices
 
@@ -139,7 +139,7 @@ def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float
         validate(cfg, hp)
     env = make_env(cfg.env, cfg.episode_length, cfg.host_vector, cfg.atari_engine)
     # the algorithm's trainer says what one run holds (train.estimate_run_bytes: M batches; ACER: its replay)
-    trainer = ALGORITHMS[cfg.algo].trainer_class()
+    trainer = ALGORITHMS[cfg.algo].trainer
     run_bytes = trainer.run_bytes(cfg, env, 1 if cfg.network == "nature_cnn" else 4)
     budget = int(MEMORY_FRACTION * (memory_bytes or device_memory_bytes()))
     # atari_engine=ffi keeps every run on one device

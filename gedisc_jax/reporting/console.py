@@ -55,9 +55,9 @@ class Progress:
 def run_header(cfg, seeds: int, run_dir) -> str:
     """The line a run starts with: what trains, on what batch shape, what it keeps (the algorithm's trainer
     says: M = <batches>, or ACER's replay segments), into which directory."""
-    from gedisc_jax.core.parts import ALGORITHMS
+    from gedisc_jax.core.algorithms import ALGORITHMS
 
-    memory = ALGORITHMS[cfg.algo].trainer_class().memory_text(cfg)
+    memory = ALGORITHMS[cfg.algo].trainer.memory_text(cfg)
     return (f"{cfg.algo} on {cfg.env}: {seeds} seeds × {cfg.env_steps:,} env steps "
             f"(N = {cfg.num_envs} envs × {cfg.num_steps} steps, {memory}) → {run_dir}")
 
