@@ -1,4 +1,4 @@
-"""Evaluation (stage 10): the compiled while_loop against a plain Python loop over the same env,
+"""Evaluation: the compiled while_loop against a plain Python loop over the same env,
 for both evaluation policies."""
 from __future__ import annotations
 

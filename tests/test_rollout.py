@@ -1,4 +1,4 @@
-"""The rollout's stored transition (stage 2) on a scripted env written here: next_obs is the true final
+"""The rollout's stored transition on a scripted env written here: next_obs is the true final
 observation at an episode end (not the reset one the agent sees next), the stored action is the unclipped
 sample the log-probs refer to, and the policy sees each observation normalised with that moment's
 statistics (replayed in NumPy)."""

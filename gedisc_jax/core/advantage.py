@@ -1,4 +1,4 @@
-"""Stage 5 — V-trace GAE over the whole time-ordered buffer, cut only at episode ends (docs/ALGORITHMS.md §3, eq. 8)."""
+"""V-trace GAE over the whole time-ordered buffer, cut only at episode ends (docs/ALGORITHMS.md §3, eq. 8)."""
 from __future__ import annotations
 
 import jax

@@ -1,4 +1,4 @@
-"""Stage 3 — ring buffer of the last M batches, and its time-ordered view for the V-trace scan."""
+"""Ring buffer of the last M batches, and its time-ordered view for the V-trace scan."""
 from __future__ import annotations
 
 import jax

@@ -1,4 +1,4 @@
-"""Stage 10 — evaluation inside the compiled program: deterministic (mean) policy, frozen
+"""Evaluation inside the compiled program: deterministic (mean) policy, frozen
 normalisation, raw returns, on separate env instances."""
 from __future__ import annotations
 

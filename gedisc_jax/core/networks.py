@@ -1,4 +1,4 @@
-"""Stage 1a — networks: separate actor and critic MLPs (64, 64, tanh), orthogonal init (docs/ALGORITHMS.md §9) for
+"""Networks: separate actor and critic MLPs (64, 64, tanh), orthogonal init (docs/ALGORITHMS.md §9) for
 vector observations; a shared CNN trunk with policy and value heads for pixels (Nature CNN, docs/ALGORITHMS.md §9)
 and small image grids (MinAtar)."""
 from __future__ import annotations

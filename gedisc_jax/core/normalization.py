@@ -1,4 +1,4 @@
-"""Stage 1b — running observation normalisation and discounted-return reward scaling (docs/ALGORITHMS.md §2)."""
+"""Running observation normalisation and discounted-return reward scaling (docs/ALGORITHMS.md §2)."""
 from __future__ import annotations
 
 import jax

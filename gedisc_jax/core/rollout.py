@@ -1,4 +1,4 @@
-"""Stage 2 — acting: collect one batch of E envs × T steps with the current policy (``lax.scan``)."""
+"""Acting: collect one batch of E envs × T steps with the current policy (``lax.scan``)."""
 from __future__ import annotations
 
 import jax

@@ -1,4 +1,4 @@
-"""Stage 0 — what every environment adapter shares: the batched state, the step result, the ``Env``
+"""What every environment adapter shares: the batched state, the step result, the ``Env``
 protocol, and one episode bookkeeping (step count, running return, finished returns, staggered starts).
 
 GeDISC's V-trace needs the true final observation s_{t+1} and separate termination/truncation flags
