@@ -287,3 +287,26 @@ def test_curve_axis_names_each_envs_eval_protocol(tmp_path):
     mixed = [run("hopper", {"eval_episodes": 5, "eval_policy": "mode"}),
              run("hopper", {"eval_episodes": 5, "eval_policy": "sample"})]
     assert _eval_label(mixed) == "eval return (protocols differ: see configs)"
+
+
+def test_runs_of_one_label_are_told_apart_by_the_config_keys_they_differ_in(tmp_path):
+    """Two one-algorithm comparisons of gedisc on one env, the second with j_target=0.003 (how a campaign
+    runs a variant beside the preset): plot's rows are 'gedisc (j_target=0.001)' and
+    'gedisc (j_target=0.003)'; runs whose configs are the same fall back to their directory names."""
+    from pathlib import Path
+
+    from gedisc_jax.reporting.report import RunData, disambiguate_labels
+
+    def run(name, **config):
+        base = {"env": "hopper", "algo": "gedisc", "j_target": 0.001, "seeds": 5, "out": str(tmp_path)}
+        return RunData(dir=Path(tmp_path / name), env="hopper", algo="gedisc", label="gedisc",
+                       config={**base, **config}, eval_steps=np.zeros(1), eval_returns=np.zeros((1, 1)),
+                       metric_steps=None, n_act=None, summary=None)
+
+    runs = [run("a"), run("b", j_target=0.003, out="/elsewhere"), run("c", algo="ppo")]
+    runs[2].label = "ppo"
+    disambiguate_labels(runs)
+    assert [r.label for r in runs] == ["gedisc (j_target=0.001)", "gedisc (j_target=0.003)", "ppo"]
+    same = [run("x"), run("y")]
+    disambiguate_labels(same)
+    assert [r.label for r in same] == ["gedisc (x)", "gedisc (y)"]

@@ -172,14 +172,7 @@ def load_runs(paths) -> tuple[list[RunData], dict]:
                 raise ReportError(f"{p} is neither a run directory nor a directory of runs "
                                   f"(no {CONFIG_FILE} + {EVAL_FILE} in it or in its sub-directories)")
             runs.extend(load_run(s) for s in subs)
-    # Two runs of one env with the same label (e.g. two gedisc run directories): tell them apart.
-    seen: dict = {}
-    for r in runs:
-        seen.setdefault((r.env, r.label), []).append(r)
-    for group in seen.values():
-        if len(group) > 1:
-            for r in group:
-                r.label = f"{r.label} ({r.dir.name})"
+    disambiguate_labels(runs)
     labels = {r.label for r in runs}
     if len(paths) == 1 and len(manifests) == 1:  # one comparison directory: its own reference and names
         m = manifests[0]
@@ -188,6 +181,25 @@ def load_runs(paths) -> tuple[list[RunData], dict]:
     else:
         info = {"reference": "gedisc" if "gedisc" in labels else None, "row_name": "algorithm", "title": None}
     return runs, info
+
+
+def disambiguate_labels(runs: list[RunData]) -> None:
+    """Two runs of one env with the same label (e.g. the preset and a variant with j_target=0.003, each
+    an ``experiments.compare`` of one algorithm): each label gets the config keys its runs differ in
+    (``gedisc (j_target=0.003)``), or its directory's name where the configs are the same."""
+    from gedisc_jax.config import RUN_KEYS
+
+    seen: dict = {}
+    for r in runs:
+        seen.setdefault((r.env, r.label), []).append(r)
+    for group in seen.values():
+        if len(group) < 2:
+            continue
+        keys = sorted({k for r in group for k in r.config} - set(RUN_KEYS))
+        differ = [k for k in keys if len({repr(r.config.get(k)) for r in group}) > 1]
+        for r in group:
+            tags = ", ".join(f"{k}={r.config.get(k)}" for k in differ)
+            r.label = f"{r.label} ({tags or r.dir.name})"
 
 
 # --- tables --------------------------------------------------------------------------------------
