@@ -1,0 +1,76 @@
+"""The campaign's bookkeeping without training: ``commit=true`` commits exactly a finished program's files (no
+checkpoints, nothing else of the tree, even while another git command holds the index for a moment), and
+``status`` reads a results directory as it stands (done, in progress with its steps, not started)."""
+from __future__ import annotations
+
+import json
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+from gedisc_jax.host import campaign as C
+
+
+def _git(repo: Path, *args: str) -> str:
+    return subprocess.run(["git", "-C", str(repo), *args], capture_output=True, text=True, check=True).stdout
+
+
+def test_commit_keeps_exactly_the_finished_programs_files(tmp_path):
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    _git(repo, "init", "-q")
+    _git(repo, "config", "user.email", "t@t")
+    _git(repo, "config", "user.name", "t")
+    (repo / "other.py").write_text("x = 1\n")
+    _git(repo, "add", "other.py")
+    _git(repo, "commit", "-qm", "start")
+    (repo / "other.py").write_text("x = 2  # someone's uncommitted work\n")
+    results = repo / "docs" / "results" / "cpu"
+    run = results / "hopper_ppo" / "compare_1" / "run"
+    (run / "checkpoints" / "7").mkdir(parents=True)
+    (run / "checkpoints" / "7" / "state").write_text("big")
+    (run / "eval.csv").write_text("seed,env_steps,return\n0,0,1.0\n")
+    (results / "hopper_ppo" / "DONE.json").write_text("{}")
+    (results / "hopper_ppo" / C.PID_FILE).write_text("123\n")
+    (results / "campaign.json").write_text("{}")
+    (results / "campaign.md").write_text("# campaign\n")
+    (results / ".gitignore").write_text(C.RESULTS_GITIGNORE)
+    (results / "later_program").mkdir()
+    (results / "later_program" / "log.txt").write_text("running")
+    lines = []
+    lock = repo / ".git" / "index.lock"
+    lock.write_text("")  # another git command holds the index for a moment
+    threading.Timer(1.0, lock.unlink).start()
+    C.git_committer("campaign paper-cpu", log=lines.append)(
+        "hopper_ppo", [results / "hopper_ppo", results / C.STATE, results / "campaign.md", results / ".gitignore"])
+    assert lines == ["[campaign] hopper_ppo: committed"]
+    assert _git(repo, "log", "-1", "--format=%s").strip() == "campaign paper-cpu: hopper_ppo finished"
+    committed = sorted(_git(repo, "show", "--name-only", "--format=", "HEAD").split())
+    prefix = "docs/results/cpu/"
+    assert committed == [prefix + p for p in (".gitignore", "campaign.json", "campaign.md", "hopper_ppo/DONE.json",
+                                              "hopper_ppo/compare_1/run/eval.csv")]
+    assert _git(repo, "status", "--short", "other.py").strip() == "M other.py"  # left as it was
+
+
+def test_status_reads_done_in_progress_and_not_started(tmp_path):
+    results = tmp_path / "results"
+    programs = [C.Program("a", "compare", ["algo=ppo"], 100.0), C.Program("b", "compare", ["algo=gedisc"], 1000.0),
+                C.Program("c", "compare", ["algo=disc"], 500.0)]
+    (results / "a").mkdir(parents=True)
+    (results / "a" / C.DONE).write_text(json.dumps({"wall_s": 90.0, "dir": "a/compare_1"}))
+    run = results / "b" / "compare_1" / "run_b"
+    run.mkdir(parents=True)
+    (results / "b" / "compare_1" / "comparison.json").write_text(json.dumps(
+        {"command": ["python", "-m", "experiments.compare", "algo=gedisc"], "programs": [{}], "runs": [],
+         "started": {"1": "run_b"}}))
+    (run / "config.yaml").write_text("total_steps: 4000\n")
+    (run / "eval.csv").write_text("seed,env_steps,return\n0,0,1\n0,1000,2\n1,1000,2\n")
+    (results / C.STATE).write_text(json.dumps({"programs": {"b": {"attempts": [{"status": "cut", "wall_s": 300.0}]}}}))
+    lines = C.status_lines(programs, results)
+    assert lines[0].split()[:2] == ["a", "done"]
+    assert "in progress" in lines[1] and "1,000/4,000 steps per seed" in lines[1] and "25 % done" in lines[1]
+    assert "≈ 0.2 h left" in lines[1]  # its own rate: 300 s for a quarter, 900 s to go
+    assert "not started" in lines[2] and "≈ 0.1 h left" in lines[2]  # the plan's 500 s
+    assert lines[3].startswith("1/3 done; ≈ 0.4 h of programs left")
+    assert C.progress(programs[1], results) == (0.25, 1000, 4000)
