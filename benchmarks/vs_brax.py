@@ -70,7 +70,7 @@ def brax_row(env_name: str, steps: int, num_evals: int, out: Path, target: float
 def ours_row(env_name: str, algo: str, overrides: list[str], out: Path, target: float | None, label: str) -> None:
     sys.path.insert(0, str(ROOT))
     import experiments  # noqa: F401  (XLA flags before jax)
-    from gedisc_jax.host.cli import resolve
+    from gedisc_jax.cli.arguments import resolve
     from gedisc_jax.host.runner import compiled_run, run
 
     cfg, hp, run_opts, _ = resolve(["preset=fast", f"algo={algo}", f"env={env_name}", *overrides])
@@ -146,7 +146,7 @@ def main(argv=None) -> int:
         if algo == "brax":
             sys.path.insert(0, str(ROOT))
             import experiments  # noqa: F401
-            from gedisc_jax.host.cli import resolve
+            from gedisc_jax.cli.arguments import resolve
 
             cfg = resolve(["preset=fast", "algo=ppo", f"env={args.env}"])[0]
             brax_row(args.env, args.steps, cfg.num_evals + 1, out, target, args.row)

@@ -40,15 +40,11 @@ from __future__ import annotations
 
 import sys
 
-from gedisc_jax.host.campaign import USAGE, campaign_main
+from gedisc_jax.cli.campaign import campaign_main
 
 
 def main(argv: list[str] | None = None) -> dict:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if any(a in ("-h", "--help") for a in argv):
-        print(__doc__ + "\n" + USAGE)
-        raise SystemExit(0)
-    return campaign_main(argv)
+    return campaign_main(sys.argv[1:] if argv is None else list(argv), __doc__)
 
 
 if __name__ == "__main__":

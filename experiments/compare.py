@@ -22,20 +22,16 @@ from __future__ import annotations
 
 import sys
 
-from gedisc_jax import faults
-from gedisc_jax.host.compare import compare_main
+from gedisc_jax.cli.compare import compare_main
+from gedisc_jax.cli.process import run_command
 
 USAGE = ("usage: python -m experiments.compare [envs=[a,b]] [algos=[gedisc,ppo] | ablation=NAME] "
          "[key=value ...]")
 
 
 def main(argv: list[str] | None = None) -> dict:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if any(a in ("-h", "--help") for a in argv):
-        print(__doc__ + "\n" + USAGE)
-        raise SystemExit(0)
-    return compare_main(argv)
+    return compare_main(sys.argv[1:] if argv is None else list(argv), __doc__, USAGE)
 
 
 if __name__ == "__main__":
-    faults.cli(main)
+    run_command(main)

@@ -11,62 +11,13 @@ directory when there is exactly one, else into out=, else into a new report_<tim
 """
 from __future__ import annotations
 
-import argparse
 import sys
-from pathlib import Path
 
-from gedisc_jax.host.cli import fail
+from gedisc_jax.cli.plot import plot_main
 
 
 def main(argv: list[str] | None = None) -> str:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    parser = argparse.ArgumentParser(prog="python -m experiments.plot", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("run_dirs", nargs="+", metavar="RUN_DIR")
-    parser.add_argument("--out", default=None, help="folder for the figures and tables (or out=DIR)")
-    out_arg, rest = None, []
-    for a in argv:  # out=DIR, as every other command writes it
-        key, eq, value = a.partition("=")
-        if eq and key == "out":
-            out_arg = value
-        elif eq and not a.startswith("-") and not Path(a).exists():
-            fail(f"unknown argument {a!r}: experiments.plot takes run or comparison directories and out=DIR "
-                 f"(python -m experiments.plot RUN_DIR [RUN_DIR ...] [out=DIR])")
-        else:
-            rest.append(a)
-    args = parser.parse_args(rest)
-    if out_arg is not None:
-        if args.out is not None:
-            fail("give out=DIR or --out DIR, not both")
-        args.out = out_arg
-
-    from gedisc_jax.reporting.report import MANIFEST, ReportError, load_runs, write_report
-    from gedisc_jax.reporting.results import CONFIG_FILE, new_run_dir
-
-    try:
-        runs, info = load_runs(args.run_dirs)
-    except (ReportError, OSError, ValueError) as e:
-        fail(str(e).splitlines()[0] if str(e) else repr(e))
-    first = Path(args.run_dirs[0])
-    try:
-        if args.out is not None:
-            out = Path(args.out)
-            out.mkdir(parents=True, exist_ok=True)
-        elif len(args.run_dirs) == 1 and (first / MANIFEST).is_file():
-            out = first
-        else:  # next to the run directories given, or inside the one folder of runs given
-            base = first if len(args.run_dirs) == 1 and not (first / CONFIG_FILE).is_file() else first.parent
-            out = new_run_dir(base.resolve(), "report")
-    except OSError as e:
-        fail(f"cannot write the report: {e.strerror or e}")
-    try:
-        markdown = write_report(out, runs, **info)
-    except OSError as e:  # faults.WriteFailed: the file and the OS error (a full disk); nothing half-written
-        print(f"error: {e}; the runs are untouched: free some space and run this again", file=sys.stderr)
-        raise SystemExit(1)
-    print(markdown)
-    print(f"report directory: {out}")
-    return markdown
+    return plot_main(sys.argv[1:] if argv is None else list(argv), __doc__)
 
 
 if __name__ == "__main__":

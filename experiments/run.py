@@ -13,21 +13,15 @@ from __future__ import annotations
 
 import sys
 
-from gedisc_jax import faults
-from gedisc_jax.host.cli import run_main
+from gedisc_jax.cli.run import run_main
+from gedisc_jax.cli.process import run_command
 
 USAGE = "usage: python -m experiments.run [key=value ...]   (e.g. env=humanoid seeds=5 algo=ppo)"
 
 
 def main(argv: list[str] | None = None) -> dict:
-    argv = sys.argv[1:] if argv is None else argv
-    if any(a in ("-h", "--help") for a in argv):
-        from gedisc_jax.host.cli import choices_text
-
-        print(__doc__ + "\n" + choices_text() + "\n\n" + USAGE)
-        raise SystemExit(0)
-    return run_main(argv)
+    return run_main(sys.argv[1:] if argv is None else list(argv), __doc__, USAGE)
 
 
 if __name__ == "__main__":
-    faults.cli(main)
+    run_command(main)

@@ -17,19 +17,15 @@ from __future__ import annotations
 
 import sys
 
-from gedisc_jax import faults
-from gedisc_jax.host.sweep_cli import sweep_main
+from gedisc_jax.cli.sweep import sweep_main
+from gedisc_jax.cli.process import run_command
 
 USAGE = "usage: python -m experiments.sweep KEY=[v1,v2,...] [KEY=[...]] [key=value ...]   (e.g. eps1=[0.2,0.4] seeds=5)"
 
 
 def main(argv: list[str] | None = None) -> list[dict]:
-    argv = sys.argv[1:] if argv is None else argv
-    if any(a in ("-h", "--help") for a in argv):
-        print(__doc__ + "\n" + USAGE)
-        raise SystemExit(0)
-    return sweep_main(argv)
+    return sweep_main(sys.argv[1:] if argv is None else list(argv), __doc__, USAGE)
 
 
 if __name__ == "__main__":
-    faults.cli(main)
+    run_command(main)

@@ -2,9 +2,9 @@
 SIGTERM: finish the chunk in flight, save a checkpoint, stop), a write that fails (a full disk: the path
 and the OS error, nothing half-written) and, in ``checkpoint.py``, a damaged checkpoint (skipped).
 
-The entry points (``experiments.run``, ``.sweep``, ``.compare``) run their ``main`` under ``cli``, and the
-host functions they call (``host.cli.run_main``, ``host.sweep_cli.sweep_main``, ``host.compare.compare_main``)
-under ``StopSignals``; the runner asks ``stop_requested()`` after each chunk and raises ``interrupt(...)``.
+Nothing here exits the process: a fault is an exception (``Fault``; a bad input ``BadInput``), which the command
+line (``gedisc_jax.cli``) prints as its one line and turns into the exit code. The commands train under
+``StopSignals``; the runner asks ``stop_requested()`` after each chunk and raises ``interrupt(...)``.
 """
 from __future__ import annotations
 
@@ -26,6 +26,12 @@ class Fault(Exception):
 
     exit_code = 1
     prefix = "error: "
+
+
+class BadInput(Fault):
+    """A bad command-line value: one line naming it and the valid choices (or the closest one), exit code 2."""
+
+    exit_code = 2
 
 
 class WriteFailed(Fault, OSError):
@@ -265,57 +271,3 @@ def interrupt(chunk: int, iteration: int, checkpoints, state, evals, metrics) ->
             checkpoints.save(chunk, state, evals, metrics)
         saved = checkpoints.step_dir(chunk)
     return Interrupted(signum, iteration, saved)
-
-
-class reporting:
-    """``with reporting(): ...`` in a command's ``main``: a ``Fault`` is printed as its one line on stderr
-    and becomes ``SystemExit(exit_code)``."""
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, kind, error, tb):
-        if isinstance(error, Fault):
-            print(f"{error.prefix}{error}", file=sys.stderr, flush=True)
-            raise SystemExit(error.exit_code) from None
-        return False
-
-
-def cli(main) -> None:
-    """Run a command's ``main()`` as a process: a non-zero ``SystemExit`` (or a ``Fault``) ends it
-    through ``os._exit`` once stdout/stderr are flushed, so that no background thread (orbax,
-    tensorstore) prints a traceback while the interpreter shuts down. Its stderr goes through
-    ``startup.filter_stderr`` (XLA's slow-compile alarm dropped)."""
-    import atexit
-
-    from gedisc_jax.host.startup import end_stderr_filter, filter_stderr
-
-    filter_stderr()
-    atexit.register(end_stderr_filter)
-    try:
-        main()
-    except SystemExit as e:
-        code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
-        if code == 0:
-            raise
-        if not isinstance(e.code, int):
-            print(e.code, file=sys.stderr)
-        _exit(code)
-    except Fault as e:
-        print(f"{e.prefix}{e}", file=sys.stderr)
-        _exit(e.exit_code)
-    except KeyboardInterrupt:  # before the run's handlers were installed: nothing was trained yet
-        print("interrupted (SIGINT) before training started; nothing to continue", file=sys.stderr)
-        _exit(128 + signal.SIGINT)
-
-
-def _exit(code: int) -> None:
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):
-            pass
-    from gedisc_jax.host.startup import end_stderr_filter
-
-    end_stderr_filter()
-    os._exit(code)

@@ -415,7 +415,7 @@ def test_gradients_leave_masked_rows_out(trust_region, delta):
 
 def test_compare_plans_acer_by_name_with_its_presets(capsys):
     from experiments.compare import main
-    from gedisc_jax.host.compare import plan
+    from gedisc_jax.cli.compare import plan
 
     p = plan(["envs=[cartpole,atari/Breakout]", "algos=[ppo,acer]", "seeds=2"])
     acer_programs = {q.env: q for q in p.programs if q.algo == "acer"}

@@ -61,7 +61,7 @@ def test_compiled_rollout_matches_a_plain_ale_loop():
 
 
 def test_atari_names_and_presets():
-    from gedisc_jax.host.cli import resolve
+    from gedisc_jax.cli.arguments import resolve
 
     assert len(ATARI_ENVS) == 49 and "atari/SpaceInvaders" in ATARI_ENVS
     cfg, hp, _, _ = resolve(["env=atari/Pong", "algo=gedisc"])
@@ -88,7 +88,7 @@ def test_nature_cnn_policy_acts_on_frames_in_a_rollout():
 
 
 def test_compare_expands_atari49_with_table_iii_presets():
-    from gedisc_jax.host.compare import plan
+    from gedisc_jax.cli.compare import plan
 
     p = plan(["envs=atari49", "algos=[gedisc,ppo]", "seeds=3"])
     assert len(p.programs) == 98 and [q.env for q in p.programs[:2]] == ["atari/Alien", "atari/Alien"]

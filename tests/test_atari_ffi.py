@@ -120,7 +120,8 @@ def test_rollout_stores_reset_steps_as_masked_rows_and_books_the_games(low_cap):
 
 
 def test_ffi_runs_train_on_one_device_with_ppo_and_acer(low_cap, capsys):
-    from gedisc_jax.host.cli import resolve
+    from gedisc_jax.cli.arguments import resolve
+    from gedisc_jax.faults import BadInput
     from gedisc_jax.host.runner import run, seed_sharding
 
     assert len(seed_sharding(2).mesh.devices.flat) == 2 and len(seed_sharding(2, one_device=True).mesh.devices.flat) == 1
@@ -144,9 +145,9 @@ def test_ffi_runs_train_on_one_device_with_ppo_and_acer(low_cap, capsys):
                             (["atari_engine=ffi", "distributed=true"], "error: atari_engine=ffi runs on one device of "
                              "one process (XLA cannot split its custom calls); use atari_engine=host with "
                              "distributed=true")):
-        with pytest.raises(SystemExit) as stop:  # one line, exit 2, before anything is built
+        with pytest.raises(BadInput) as stop:  # one line, exit 2 (cli.process), before anything is built
             resolve(["env=atari/Breakout"] + overrides)
-        assert stop.value.code == 2 and capsys.readouterr().err.strip() == line
+        assert stop.value.exit_code == 2 and f"{stop.value.prefix}{stop.value}" == line
 
 
 def test_ffi_programs_bypass_the_persistent_compilation_cache():

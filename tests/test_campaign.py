@@ -146,7 +146,7 @@ def test_the_paper_plan_resolves():
     """experiments/plans/paper-1M.yaml: 6 MJX tasks × 4 algorithms × 5 seeds × 1M, each a valid compare program."""
     from pathlib import Path
 
-    from gedisc_jax.host.compare import plan as compare_plan
+    from gedisc_jax.cli.compare import plan as compare_plan
 
     programs, results = C.load_plan(Path(experiments.__file__).parent / "plans" / "paper-1M.yaml")
     assert results.startswith("docs/results/") and len(programs) == 24

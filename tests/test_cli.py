@@ -182,7 +182,8 @@ def test_unwritable_out_is_a_clean_error(tmp_path):
 
 def test_rounding_total_steps_down_is_said():
     """total_steps trains whole eval periods; a remainder is announced with the steps actually trained."""
-    from gedisc_jax.host.cli import resolve, steps_note
+    from gedisc_jax.cli.arguments import resolve
+    from gedisc_jax.host.training import steps_note
 
     cfg = resolve(["env=atari/Breakout", "total_steps=200000"])[0]  # Atari evaluates every 102,400 steps
     assert cfg.env_steps == 102400
@@ -194,7 +195,8 @@ def test_rounding_total_steps_down_is_said():
 
 def test_gpu_autotuning_off_for_a_cnn_is_said():
     """--xla_gpu_autotune_level=0 with convolutions on the GPU gets a note; MLPs, the CPU and other levels do not."""
-    from gedisc_jax.host.cli import autotune_note, resolve
+    from gedisc_jax.cli.arguments import resolve
+    from gedisc_jax.host.training import autotune_note
 
     atari = resolve(["env=atari/Breakout"])[0]
     off = "--xla_force_host_platform_device_count=2 --xla_gpu_autotune_level=0"
@@ -249,7 +251,7 @@ def test_plot_takes_out_like_every_command_and_reads_old_summaries(tmp_path, cap
 NOISY_COMMAND = '''
 import os, sys
 import experiments
-from gedisc_jax import faults
+from gedisc_jax.cli.process import run_command
 
 ALARM = (b"\\n********************************\\n[Compiling module jit_chunk] Very slow compile? If you want to file "
          b"a bug, run with envvar XLA_FLAGS=--xla_dump_to=/tmp/foo and attach the results.\\n"
@@ -268,7 +270,7 @@ def main():
     raise SystemExit(3)
 
 
-faults.cli(main)
+run_command(main)
 '''
 
 

@@ -204,7 +204,8 @@ def test_plot_rejects_a_directory_without_runs(tmp_path, capsys):
 
 
 def test_ablation_presets_resolve_to_one_program_per_variant():
-    from gedisc_jax.host.compare import ABLATIONS, plan
+    from gedisc_jax.cli.compare import plan
+    from gedisc_jax.host.compare import ABLATIONS
 
     base = ["env=inverted_pendulum", "seeds=2"]
     p = plan(["ablation=first_clip"] + base)

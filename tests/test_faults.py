@@ -291,7 +291,7 @@ def test_sigterm_without_checkpoints_saves_one_for_preemption_exits_143_and_resu
 
 SLOW_RUN = ("import sys, time; from gedisc_jax.reporting.results import RunWriter; w = RunWriter.write_chunk; "
             "RunWriter.write_chunk = lambda self, *a: (w(self, *a), time.sleep(0.5))[0]; "
-            "from experiments.run import main; from gedisc_jax import faults; faults.cli(main)")
+            "from experiments.run import main; from gedisc_jax.cli.process import run_command; run_command(main)")
 
 
 def test_a_second_ctrl_c_stops_at_once_and_the_saved_checkpoints_stay(tmp_path):

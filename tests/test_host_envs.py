@@ -217,15 +217,15 @@ def test_same_seed_twice_is_identical(ppo_run):
 
 
 def test_cli_accepts_gym_names_and_rejects_unknown_ones(capsys):
-    from gedisc_jax.host.cli import resolve
+    from gedisc_jax.cli.arguments import resolve
+    from gedisc_jax.faults import BadInput
 
     cfg, _, _, _ = resolve(["env=gym/Hopper-v5", "algo=ppo"])
     assert cfg.env == "gym/Hopper-v5"
-    with pytest.raises(SystemExit) as e:
+    with pytest.raises(BadInput) as e:  # one line, exit code 2 (cli.process)
         resolve(["env=gym/Nope-v0"])
-    assert e.value.code == 2
-    err = [l for l in capsys.readouterr().err.splitlines() if l.strip()]
-    assert len(err) == 1 and "env='gym/Nope-v0'" in err[0] and "gym/Hopper-v5" in err[0]
+    err = str(e.value).splitlines()
+    assert e.value.exit_code == 2 and len(err) == 1 and "env='gym/Nope-v0'" in err[0] and "gym/Hopper-v5" in err[0]
 
 
 
@@ -244,7 +244,8 @@ def test_resumed_host_env_run_restarts_its_envs_and_says_it_is_not_exact(tmp_pat
 
     from experiments.run import main
     from gedisc_jax.envs.registry import host_stepped
-    from gedisc_jax.host.cli import resolve, resume_note
+    from gedisc_jax.cli.arguments import resolve
+    from gedisc_jax.host.training import resume_note
 
     assert host_stepped("gym/Hopper-v5") and host_stepped("atari/Pong") and not host_stepped("cartpole")
     assert resume_note(resolve(["env=cartpole"])[0]) is None  # JAX-native envs resume exactly, without the note

@@ -1,7 +1,8 @@
-"""The package's layers import one way (README, "Package layout"): ``core/`` and ``envs/`` (what runs in the
+"""The package's layers import one way (docs/ARCHITECTURE.md, "Layers"): ``core/`` and ``envs/`` (what runs in the
 compiled program) never import ``host/``, ``reporting/`` or the configuration above them (``gedisc_jax.config``),
-``envs/`` never imports ``core/``, ``reporting/`` never imports ``host/``, ``core/config.py`` imports nothing else
-of the project; no module imports one that imports it back, at its top or inside a function; no module imports
+``envs/`` never imports ``core/``, ``reporting/`` never imports ``host/``, nothing imports the command line
+(``cli/``) but the entry points, ``core/config.py`` imports nothing else of the project; only ``cli/`` ends the
+process (``SystemExit``, ``sys.exit``, ``os._exit``); no module imports one that imports it back, at its top or inside a function; no module imports
 another module's private names. Read from the source with ``ast`` (nothing is imported): every ``import``,
 ``from … import`` and ``importlib.import_module("…")`` with a literal name, wherever it stands."""
 from __future__ import annotations
@@ -53,10 +54,16 @@ def _is_dynamic_import(func) -> bool:
 
 MODULES = {module_name(p): p for p in sorted(PACKAGE.rglob("*.py"))}
 FORBIDDEN = {  # layer -> layers it must not import
-    "gedisc_jax.envs": ("gedisc_jax.core", "gedisc_jax.config", "gedisc_jax.host", "gedisc_jax.reporting"),
-    "gedisc_jax.core": ("gedisc_jax.config", "gedisc_jax.host", "gedisc_jax.reporting"),
-    "gedisc_jax.reporting": ("gedisc_jax.host",),
+    "gedisc_jax.envs": ("gedisc_jax.core", "gedisc_jax.config", "gedisc_jax.host", "gedisc_jax.reporting",
+                        "gedisc_jax.cli"),
+    "gedisc_jax.core": ("gedisc_jax.config", "gedisc_jax.host", "gedisc_jax.reporting", "gedisc_jax.cli"),
+    "gedisc_jax.config": ("gedisc_jax.host", "gedisc_jax.reporting", "gedisc_jax.cli"),
+    "gedisc_jax.faults": ("gedisc_jax.host", "gedisc_jax.cli"),
+    "gedisc_jax.reporting": ("gedisc_jax.host", "gedisc_jax.cli"),
+    "gedisc_jax.host": ("gedisc_jax.cli",),
 }
+COMMAND_LINE = "gedisc_jax.cli"  # the one package that ends the process
+ENTRY_POINTS = sorted((PACKAGE.parent / "experiments").glob("*.py"))
 
 
 @pytest.mark.parametrize("layer", sorted(FORBIDDEN))
@@ -101,3 +108,35 @@ def test_no_private_names_across_modules():
     bad = [(name, module, n) for name, path in MODULES.items() for module, names in imports(path)
            if module in MODULES and module != name for n in names if n.startswith("_")]
     assert not bad, f"private names imported from another module: {bad}"
+
+
+def process_exits(path: Path) -> list[str]:
+    """Where ``path`` ends the process: ``raise SystemExit``, ``SystemExit(…)``, ``sys.exit``, ``os._exit``, ``exit``,
+    ``quit`` (read from the source with ``ast``)."""
+    found = []
+    for node in sorted(ast.walk(ast.parse(path.read_text())), key=lambda n: getattr(n, "lineno", 0)):
+        if isinstance(node, ast.Name) and node.id == "SystemExit":
+            found.append(f"{path.name}:{node.lineno} SystemExit")
+        elif isinstance(node, ast.Call):
+            f = node.func
+            name = (f"{f.value.id}.{f.attr}" if isinstance(f, ast.Attribute) and isinstance(f.value, ast.Name)
+                    else f.id if isinstance(f, ast.Name) else "")
+            if name in ("sys.exit", "os._exit", "exit", "quit"):
+                found.append(f"{path.name}:{node.lineno} {name}()")
+    return found
+
+
+def test_only_the_command_line_package_exits_the_process():
+    outside = [(name, where) for name, path in MODULES.items()
+               if not (name == COMMAND_LINE or name.startswith(COMMAND_LINE + ".")) for where in process_exits(path)]
+    outside += [(f"experiments.{p.stem}", where) for p in ENTRY_POINTS for where in process_exits(p)]
+    assert not outside, f"modules outside {COMMAND_LINE} that end the process: {outside}"
+    assert process_exits(MODULES["gedisc_jax.cli.process"])  # the reader sees them where they are
+
+
+def test_the_exit_reader_sees_every_form(tmp_path):
+    source = tmp_path / "probe.py"
+    source.write_text("import os, sys\n\ndef f(e):\n    if e:\n        raise SystemExit(2)\n    sys.exit(1)\n"
+                      "    os._exit(3)\n    except_ = SystemExit\n")
+    assert process_exits(source) == ["probe.py:5 SystemExit", "probe.py:6 sys.exit()", "probe.py:7 os._exit()",
+                                     "probe.py:8 SystemExit"]

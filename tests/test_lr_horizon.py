@@ -111,7 +111,7 @@ def test_cli_bad_horizon_is_one_line_exit_2(capsys):
 
 
 def test_compare_passes_the_horizon_to_every_program():
-    from gedisc_jax.host.compare import plan
+    from gedisc_jax.cli.compare import plan
 
     p = plan(["envs=[hopper,ant]", "algos=[gedisc,ppo]", "total_steps=102400", "lr_horizon_steps=1000000"])
     assert [(q.env, q.cfg.num_iterations, q.cfg.lr_iterations) for q in p.programs] == [

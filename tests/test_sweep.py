@@ -110,7 +110,7 @@ def test_sweep_cli_writes_one_directory_and_rejects_bad_grids(tmp_path, small_sw
     import dataclasses
 
     from experiments.sweep import main
-    from gedisc_jax.host.sweep_cli import write_sweep
+    from gedisc_jax.host.sweep_directory import write_sweep
 
     for argv, message in ((["num_envs=[8,16]"], "cannot be swept"), (["eps1=[0.2,-1]"], "eps1=-1.0 is out of range"),
                           (["epss1=[0.2,0.4]"], "'epss1' is not a known config key; did you mean eps1?"),

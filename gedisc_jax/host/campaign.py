@@ -18,7 +18,7 @@ import tarfile
 import time
 from pathlib import Path
 
-from gedisc_jax.host.cli import fail
+from gedisc_jax.faults import BadInput
 from gedisc_jax.reporting.campaign_report import campaign_markdown
 
 MODULES = ("compare", "sweep")
@@ -27,9 +27,6 @@ PID_FILE = "RUNNING.pid"  # the process group of a program in flight (a second c
 STATE = "campaign.json"
 RESERVE_S = 30.0  # kept free for packing at the end
 CUT_GRACE_S = 10.0  # SIGTERM → SIGKILL
-USAGE = ("usage: python -m experiments.campaign PLAN.yaml [status] [budget_s=540] [results=DIR] [pack=DIR] "
-         "[reserve_s=30] [parallel=1] [dry_run=false] [report=true] [commit=false]")
-
 
 @dataclasses.dataclass
 class Program:
@@ -50,42 +47,42 @@ def load_plan(path: str | os.PathLike) -> tuple[list[Program], str | None]:
     try:
         data = yaml.safe_load(Path(path).read_text())
     except OSError as e:
-        fail(f"cannot read the plan {str(path)!r}: {e.strerror or e}")
+        raise BadInput(f"cannot read the plan {str(path)!r}: {e.strerror or e}")
     except yaml.YAMLError as e:
-        fail(f"the plan {str(path)!r} is not valid YAML: {str(e).splitlines()[0]}")
+        raise BadInput(f"the plan {str(path)!r} is not valid YAML: {str(e).splitlines()[0]}")
     results = None
     if isinstance(data, dict):
         results = data.get("results")
         data = data.get("programs")
     if not isinstance(data, list) or not data:
-        fail(f"the plan {str(path)!r} must be a non-empty list of programs (or a mapping with programs:)")
+        raise BadInput(f"the plan {str(path)!r} must be a non-empty list of programs (or a mapping with programs:)")
     programs, seen = [], set()
     for i, entry in enumerate(data):
         where = f"plan entry {i + 1}"
         if not isinstance(entry, dict):
-            fail(f"{where} must be a mapping with name, args and estimate_s")
+            raise BadInput(f"{where} must be a mapping with name, args and estimate_s")
         unknown = set(entry) - {"name", "module", "args", "estimate_s"}
         if unknown:
-            fail(f"{where} has unknown key(s) {', '.join(sorted(unknown))}; valid: name, module, args, estimate_s")
+            raise BadInput(f"{where} has unknown key(s) {', '.join(sorted(unknown))}; valid: name, module, args, estimate_s")
         name = entry.get("name")
         if not isinstance(name, str) or not re.fullmatch(r"[A-Za-z0-9._-]+", name) or name.startswith("_"):
-            fail(f"{where}: name={name!r} must be letters, digits, '.', '_' or '-' (not starting with '_')")
+            raise BadInput(f"{where}: name={name!r} must be letters, digits, '.', '_' or '-' (not starting with '_')")
         if name in seen:
-            fail(f"{where}: name={name!r} is used twice")
+            raise BadInput(f"{where}: name={name!r} is used twice")
         seen.add(name)
         module = entry.get("module", "compare")
         if module not in MODULES:
-            fail(f"{where} ({name}): module={module!r} is not valid; choose one of: {', '.join(MODULES)}")
+            raise BadInput(f"{where} ({name}): module={module!r} is not valid; choose one of: {', '.join(MODULES)}")
         args = entry.get("args", [])
         if isinstance(args, str):
             args = args.split()
         if not isinstance(args, list) or not all(isinstance(a, str) and "=" in a for a in args):
-            fail(f"{where} ({name}): args must be a list of key=value strings")
+            raise BadInput(f"{where} ({name}): args must be a list of key=value strings")
         if any(a.startswith("out=") for a in args):
-            fail(f"{where} ({name}): args must not set out= (the campaign puts each program under its results dir)")
+            raise BadInput(f"{where} ({name}): args must not set out= (the campaign puts each program under its results dir)")
         est = entry.get("estimate_s")
         if isinstance(est, bool) or not isinstance(est, (int, float)) or not est > 0:
-            fail(f"{where} ({name}): estimate_s={est!r} must be a positive number of seconds")
+            raise BadInput(f"{where} ({name}): estimate_s={est!r} must be a positive number of seconds")
         programs.append(Program(name, module, list(args), float(est)))
     return programs, results
 
@@ -521,72 +518,3 @@ def git_committer(message_prefix: str, log=print, tries: int = 5):
             time.sleep(2.0 * (i + 1))
         log(f"[campaign] {name}: not committed ({_tail_text(err)}); its results are in {paths[0]}")
     return commit
-
-
-def _parse(argv: list[str]) -> tuple[str, dict]:
-    if not argv or "=" in argv[0]:
-        fail("give the plan file first. " + USAGE)
-    opts = {"budget_s": 540.0, "results": None, "pack": None, "reserve_s": RESERVE_S, "dry_run": False, "report": True,
-            "parallel": 1, "commit": False, "status": False}
-    rest = argv[1:]
-    if rest and rest[0] == "status":
-        opts["status"], rest = True, rest[1:]
-    for a in rest:
-        key, sep, value = a.partition("=")
-        if not sep or key not in opts:
-            fail(f"unknown argument {a!r}; valid keys: {', '.join(opts)}")
-        if key in ("budget_s", "reserve_s"):
-            try:
-                opts[key] = float(value)
-            except ValueError:
-                fail(f"{key}={value!r} must be a number of seconds")
-            if opts[key] < 0 or (key == "budget_s" and opts[key] == 0):
-                fail(f"{key}={value!r} must be positive")
-        elif key == "parallel":
-            if not value.isdigit() or int(value) < 1:
-                fail(f"parallel={value!r} must be a positive integer")
-            opts[key] = int(value)
-        elif key in ("dry_run", "report", "commit"):
-            if value.lower() not in ("true", "false"):
-                fail(f"{key}={value!r} must be true or false")
-            opts[key] = value.lower() == "true"
-        else:
-            opts[key] = value
-    return argv[0], opts
-
-
-def campaign_main(argv: list[str]) -> dict:
-    """``python -m experiments.campaign PLAN.yaml [key=value ...]``: run what fits of the plan, then report
-    the finished comparisons and pack the results directory (not on a dry run)."""
-    t0 = time.monotonic()
-    plan_path, opts = _parse(argv)
-    programs, default_results = load_plan(plan_path)
-    results = opts["results"] or default_results
-    if not results:
-        fail("no results directory: give results=DIR or set results: in the plan")
-    results = Path(results)
-    if opts["status"]:
-        for line in status_lines(programs, results):
-            print(line, flush=True)
-        return {"results": str(results)}
-    # the budget counts from the start of this command: what parsing took is already spent
-    budget = opts["budget_s"] - (time.monotonic() - t0)
-    on_finished = git_committer(f"campaign {Path(plan_path).stem}") if opts["commit"] else None
-    try:
-        state = campaign(programs, results, budget, opts["reserve_s"], opts["dry_run"], opts["parallel"],
-                         on_finished=on_finished)
-    except CampaignBusy as e:
-        fail(str(e))
-    out = {"results": str(results), "state": state}
-    if opts["dry_run"]:
-        return out
-    if opts["report"]:  # within the reserve, leaving 10 s of it for the tarball
-        left = opts["budget_s"] - (time.monotonic() - t0) - 10.0
-        out["report"] = str(report(results, programs, left) or "")
-    dest = Path(opts["pack"] or os.environ.get("OUT") or results.parent)
-    out["tarball"] = str(pack(results, dest))
-    recs = state["programs"]
-    done = [p.name for p in programs if recs[p.name].get("status") == "finished"]
-    print(f"[campaign] {len(done)}/{len(programs)} finished; results {results}; tarball {out['tarball']}; "
-          f"{time.monotonic() - t0:.0f} s of {opts['budget_s']:.0f}", flush=True)
-    return out

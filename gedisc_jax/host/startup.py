@@ -85,7 +85,7 @@ while True:
 def filter_stderr() -> None:
     """Route this process's fd 2 (C++ logs included) through ``_STDERR_FILTER``, which drops XLA's
     "Very slow compile? If you want to file a bug…" alarm (a compile of more than 2 minutes, normal on a
-    2-core CPU) and passes everything else on. For a command's process only (``faults.cli``)."""
+    2-core CPU) and passes everything else on. For a command's process only (``cli.process.run_command``)."""
     if getattr(filter_stderr, "child", None) is not None:
         return
     read_end, write_end = os.pipe()

@@ -18,7 +18,7 @@ from gedisc_jax import faults
 
 from .stats import FINAL_EVALS, final_return, last_eval_return, mean_return
 
-# --- the run directory's format: written here (and by host.cli.train_and_write), read by report.load_run ---
+# --- the run directory's format: written here (and by host.training.train_and_write), read by report.load_run ---
 CONFIG_FILE = "config.yaml"  # the flat train config and the run keys
 EVAL_FILE = "eval.csv"  # one row per seed and evaluation (env step 0 first)
 EVAL_COLUMNS = ("seed", "env_steps", "return")

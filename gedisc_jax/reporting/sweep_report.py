@@ -1,7 +1,7 @@
 """A sweep directory's own tables and figure: sweep.csv and sweep.md (per point: final and whole-training
 eval return, mean ± std and 95 % bootstrap CI over seeds), curves.png (one line per point, from the points'
 run directories) and returns.png (a heatmap for two grid axes, a line plot for one). The points' run
-directories are ``results``'; ``host.sweep_cli.write_sweep`` writes both."""
+directories are ``results``'; ``host.sweep_directory.write_sweep`` writes both."""
 from __future__ import annotations
 
 import csv

@@ -1,238 +1,15 @@
-"""The command line's glue, shared by every entry point (experiments.run, .sweep, .compare, .campaign, .plot)
-and the tests: composing and checking a config from ``key=value`` overrides (one-line errors, exit 2),
-loading a run to resume, and training one config into a run directory with its faults reported.
-
-Nothing heavy is imported until the input is known to be good."""
+"""Training one validated config into a run directory (``train_and_write``): the directory, its checkpoints,
+progress and the closing table, and every fault of the run as one line that says how to continue; the notes a
+run prints before it compiles. Shared by every command that trains (run, compare, sweep's notes)."""
 from __future__ import annotations
 
 import os
-import sys
-from typing import NoReturn
 
-from gedisc_jax import config, faults
-from gedisc_jax.config import RUN_KEYS, ConfigError, check_positive_int, split_config, validate, validate_run_options
+from gedisc_jax import faults
+from gedisc_jax.faults import BadInput
 from gedisc_jax.host.startup import join_processes, share_path
 from gedisc_jax.reporting.console import Progress, print_table, run_header
 from gedisc_jax.reporting.results import CONFIG_FILE, CURVE_FILE, SUMMARY_FILE
-
-
-def fail(message: str) -> NoReturn:
-    """A bad input: one line on stderr, exit code 2."""
-    print(f"error: {message}", file=sys.stderr)
-    raise SystemExit(2)
-
-
-HELP_HINT = "python -m experiments.run --help lists"  # the command that lists envs, algorithms, presets and keys
-
-
-def closest(value, choices) -> str | None:
-    """The valid choice nearest to ``value`` (difflib, case-insensitive), or None if none is near."""
-    import difflib
-
-    if not isinstance(value, str):
-        return None
-    by_lower = {str(c).lower(): str(c) for c in choices}
-    match = difflib.get_close_matches(value.lower(), list(by_lower), n=1, cutoff=0.6)
-    return by_lower[match[0]] if match else None
-
-
-def unknown_value(what: str, shown: str, value, choices, listed: str) -> str:
-    """The one line for a value that is not among ``choices``: ``shown`` (e.g. ``env='humanoidd'``), the
-    closest choice, and either every choice (a few) or the command that lists them (``listed``: its noun)."""
-    near = closest(value, choices)
-    line = f"{shown} is not a known {what}"
-    if near is not None:
-        line += f"; did you mean {near}?"
-    if len(choices) <= 12:
-        return line + f" (choose one of: {', '.join(map(str, choices))})"
-    return line + f" ({HELP_HINT} the {listed})"
-
-
-def known_keys() -> list[str]:
-    """Every key a ``key=value`` override may set: conf/config.yaml's, ``preset`` and any algorithm's own."""
-    from omegaconf import OmegaConf
-
-    keys = set(OmegaConf.load(config.CONF_DIR / "config.yaml").keys()) | {"preset"}
-    for path in (config.CONF_DIR / "algo").glob("*.yaml"):
-        keys |= set(OmegaConf.load(path).keys())
-    return sorted(keys - {"defaults"})
-
-
-def parse_argument(arg: str):
-    """One ``key=value`` argument parsed as Hydra does, or a one-line error (exit 2) that says what is wrong:
-    an option written ``--key=value``, an unclosed list or quote, something that is not key=value."""
-    from hydra.core.override_parser.overrides_parser import OverridesParser
-
-    if arg.startswith("-"):
-        bare = arg.lstrip("-")
-        fix = f"write {bare}" if "=" in bare else f"write {bare}=VALUE"
-        fail(f"{arg!r}: arguments are key=value without dashes; {fix}")
-    try:
-        (o,) = OverridesParser.create().parse_overrides([arg])
-        return o
-    except Exception:  # Hydra's grammar errors are multi-line parser traces
-        pass
-    for opening, closing in ("[]", "{}", "()"):
-        if arg.count(opening) != arg.count(closing):
-            fail(f"{arg!r} has {arg.count(opening)} '{opening}' but {arg.count(closing)} '{closing}'; "
-                 f"a list is written key=[a,b]")
-    for quote in "'\"":
-        if arg.count(quote) % 2:
-            fail(f"{arg!r} has an unclosed {quote}; quote a value as key='a b' (inside your shell's quotes)")
-    if "=" not in arg:
-        fail(f"{arg!r} is not key=value ({HELP_HINT} the keys)")
-    fail(f"cannot read {arg!r} as key=value (a list is key=[a,b], a string with spaces key='a b')")
-
-
-def check_overrides(overrides: list[str], own: tuple = ()) -> list:
-    """Every argument parsed (``parse_argument``), its key known (or in ``own``: a command's own keys) and an
-    env, algo or preset value one that exists; else one line naming the value and the closest valid one."""
-    from gedisc_jax.envs.registry import ENV_LISTS, ENV_NAMES
-
-    keys = known_keys()
-    parsed = []
-    for arg in overrides:
-        o = parse_argument(arg)
-        key, value = o.key_or_group, o.value()
-        if key not in keys and key not in own:
-            fail(unknown_value("config key", repr(key), key, keys + list(own), "keys"))
-        names = {"env": (ENV_NAMES, "env", "envs"), "algo": (config.ALGOS, "algorithm", "algorithms"),
-                 "preset": (config.PRESETS, "preset", "presets")}
-        if key in names and isinstance(value, str) and not o.is_sweep_override():
-            choices, what, listed = names[key]
-            if value not in choices and not (key == "env" and value in ENV_LISTS and "env" in own):
-                fail(unknown_value(what, f"{key}={value!r}", value, choices, listed))
-        parsed.append(o)
-    return parsed
-
-
-def compose(overrides: list[str]) -> dict:
-    """``config.compose`` with its ConfigError as a one-line error (exit 2); names and keys checked first
-    (``check_overrides``: the closest valid one suggested)."""
-    check_overrides(overrides)
-    try:
-        return config.compose(overrides)
-    except ConfigError as e:
-        fail(str(e))
-
-
-def choices_text() -> str:
-    """What ``run --help`` lists: the envs, algorithms, presets and every config key."""
-    import textwrap
-
-    from gedisc_jax.envs.registry import ATARI_ENVS, ENV_NAMES
-
-    def wrap(head, items, indent="  "):
-        return f"{indent}{head}:\n" + textwrap.fill(", ".join(items), 100, initial_indent=indent + "  ",
-                                                     subsequent_indent=indent + "  ")
-
-    games = [e.split("/", 1)[1] for e in ATARI_ENVS]
-    return "\n".join([
-        "envs (env=NAME):",
-        wrap("JAX physics (Brax/MJX) and gymnax", [e for e in ENV_NAMES if "/" not in e]),
-        wrap("gymnasium, stepped on the host", [e for e in ENV_NAMES if e.startswith("gym/")]),
-        wrap(f"Atari: atari/<Game>, {len(games)} games (envs=atari49 in experiments.compare)", games),
-        wrap("algorithms (algo=NAME)", config.ALGOS, ""),
-        wrap("presets (preset=NAME)", config.PRESETS, ""),
-        wrap("keys (key=value; defaults and comments in gedisc_jax/conf/config.yaml, conf/algo/<algo>.yaml)",
-             known_keys(), ""),
-    ])
-
-
-def positive_int(name: str, value) -> None:
-    """``config.check_positive_int`` as a one-line error (exit 2)."""
-    try:
-        check_positive_int(name, value)
-    except ConfigError as e:
-        fail(str(e))
-
-
-def check_run_keys(flat: dict) -> None:
-    positive_int("seeds", flat["seeds"])
-    positive_int("chunks", flat["chunks"])
-    if flat["compile_cache"] is not None and not isinstance(flat["compile_cache"], str):
-        fail(f"compile_cache={flat['compile_cache']!r} must be a directory or null (no persistent compilation cache)")
-    if isinstance(flat["seed"], bool) or not isinstance(flat["seed"], int) or flat["seed"] < 0:
-        fail(f"seed={flat['seed']!r} must be a non-negative integer")
-    for k in ("progress", "distributed"):
-        if not isinstance(flat[k], bool):
-            fail(f"{k}={flat[k]!r} must be true or false")
-    v = flat["checkpoint_every"]
-    if isinstance(v, bool) or not isinstance(v, int) or v < 0:
-        fail(f"checkpoint_every={v!r} must be a non-negative integer (iterations; 0 = no checkpoints)")
-    positive_int("keep_checkpoints", flat["keep_checkpoints"])
-    try:
-        validate_run_options(flat)
-    except ConfigError as e:
-        fail(str(e))
-
-
-def resume_dir_arg(argv: list[str], what: str, keeps: str) -> tuple:
-    """``resume=DIR`` (alone, or with progress=) of a run, comparison or sweep: (DIR or None, the
-    progress= arguments). Any other argument is a one-line error, exit 2: a resumed ``what`` keeps its
-    own arguments (``keeps``, a file inside DIR)."""
-    from pathlib import Path
-
-    directory, progress = None, []
-    for a in argv:
-        key, _, value = a.partition("=")
-        if key == "resume":
-            directory = Path(value)
-        elif key == "progress":
-            progress = [a]
-        else:
-            fail(f"{a!r} cannot be combined with resume=: a resumed {what} keeps its own arguments "
-                 f"({directory or what.upper() + '_DIR'}/{keeps})")
-    return directory, progress
-
-
-def load_for_resume(argv: list[str]) -> tuple:
-    """``resume=RUN_DIR`` (alone, or with progress=): the run's own saved config, validated."""
-    from pathlib import Path
-
-    from omegaconf import OmegaConf
-
-    run_dir = None
-    for a in argv:
-        key, _, value = a.partition("=")
-        if key == "resume":
-            run_dir = Path(value)
-        elif key != "progress":
-            fail(f"{a!r} cannot be combined with resume=: a resumed run keeps its own config ({run_dir or 'RUN_DIR'}"
-                 f"/{CONFIG_FILE})")
-    if run_dir is None or not (run_dir / CONFIG_FILE).is_file():
-        fail(f"resume={str(run_dir)!r} is not a run directory (no {CONFIG_FILE})")
-    if (run_dir / SUMMARY_FILE).exists():
-        fail(f"resume={str(run_dir)!r}: this run already finished ({SUMMARY_FILE} exists); nothing to resume")
-    if not (run_dir / "checkpoints").is_dir():
-        fail(f"resume={str(run_dir)!r} has no checkpoints/ (was it started with checkpoint_every > 0?)")
-    flat = OmegaConf.to_container(OmegaConf.load(run_dir / CONFIG_FILE), resolve=True)
-    defaults = OmegaConf.to_container(OmegaConf.load(config.CONF_DIR / "config.yaml"))
-    for k in RUN_KEYS:  # a run key added after that run was started: its default
-        flat.setdefault(k, defaults[k])
-    for a in argv:
-        if a.startswith("progress="):
-            flat["progress"] = a.partition("=")[2].lower() == "true"
-    return (*split_run(flat), run_dir)
-
-
-def split_run(flat: dict) -> tuple:
-    """(cfg, hp, run_opts, train config) of a flat config, validated; a one-line error otherwise."""
-    run_opts = {k: flat.pop(k) for k in RUN_KEYS}
-    try:
-        cfg, hp = split_config(flat)
-        validate(cfg, hp)
-    except ConfigError as e:
-        fail(str(e))
-    return cfg, hp, run_opts, flat
-
-
-def resolve(overrides: list[str]) -> tuple:
-    """Compose and validate one run's config: (cfg, hp, run_opts, flat_config), or a one-line error
-    and exit code 2. Nothing heavy is imported and nothing is written."""
-    flat = compose(overrides)
-    check_run_keys(flat)
-    return split_run(flat)
 
 
 def steps_note(cfg) -> str | None:
@@ -327,7 +104,7 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
                     run_dir = None
         run_dir = share_path(run_dir)  # the other processes need it for the (collective) checkpoints
         if run_dir is None:
-            fail(error or "process 0 could not create the run directory (see its output)")
+            raise BadInput(error or "process 0 could not create the run directory (see its output)")
     else:
         run_dir = resume_dir
         if lead:
@@ -343,7 +120,7 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
             quiet = {} if lead else {"warn": lambda message: None}  # process 0 tells
             checkpoints = Checkpoints(run_dir, run_opts["checkpoint_every"], per_chunk, keep, **quiet)
         except CheckpointError as e:
-            fail(str(e))
+            raise BadInput(str(e)) from None
         if resume_dir is not None and not checkpoints.usable_steps():  # checksums, before anything compiles
             checkpoints.close()
             raise checkpoints._none_usable()
@@ -438,17 +215,3 @@ def kept_message(run_dir, per_chunk: int, resume_cmd: str, error) -> str:
     fix = "free some space" if getattr(error, "errno", None) in (errno.ENOSPC, errno.EDQUOT) else "fix the cause"
     return (f"the last good checkpoint is {ckpt_dir / str(good[0])} (iteration {(good[0] + 1) * per_chunk}), "
             f"left intact; {fix}, then continue with: {resume_cmd}")
-
-
-def run_main(argv: list[str]) -> dict:
-    """``python -m experiments.run``: a fresh run from overrides, or ``resume=RUN_DIR``."""
-    with faults.reporting():
-        if any(a.startswith("resume=") for a in argv):
-            cfg, hp, run_opts, flat, run_dir = load_for_resume(argv)
-            with faults.StopSignals(run_opts["preempt_checkpoint"]):
-                return train_and_write(cfg, hp, run_opts, flat, resume_dir=run_dir)
-        cfg, hp, run_opts, flat = resolve(argv)
-        if run_opts["resume"] is not None:
-            fail("resume= must be given on the command line")
-        with faults.StopSignals(run_opts["preempt_checkpoint"]):
-            return train_and_write(cfg, hp, run_opts, flat)

@@ -1,4 +1,4 @@
-"""``experiments.sweep``'s work: traced hyperparameters over a grid × seeds as one compiled program
+"""A sweep directory (``experiments.sweep``'s work): traced hyperparameters over a grid × seeds as one compiled program
 (``host.sweep.sweep``, split into equal groups by its memory plan), written into one sweep directory
 <out>/sweep_<env>_<algo>_<timestamp>/: config.yaml, a run directory per point, sweep.csv, sweep.md,
 curves.png and returns.png (``reporting.sweep_report``). sweep.json records the command, the groups and
@@ -12,51 +12,14 @@ import types
 from pathlib import Path
 
 from gedisc_jax import faults
-from gedisc_jax.config import HYPERPARAM_KEYS
-from gedisc_jax.host.cli import (closest, fail, known_keys, parse_argument, resolve, resume_dir_arg, steps_note,
-                                 unknown_value)
+from gedisc_jax.faults import BadInput
+from gedisc_jax.host.training import steps_note
 from gedisc_jax.host.startup import join_processes
 from gedisc_jax.reporting.console import (print_sweep, sweep_eval_line, sweep_header, sweep_progress_line,
                                           sweep_resumed_line)
 
 MANIFEST = "sweep.json"  # the command, the groups and which of them finished (what resume= reads)
 GROUPS_DIR = "groups"  # group_<g>.npz: a finished group's results, exact
-OWN_KEYS = ("memory_gb",)
-
-
-def parse_grid(argv: list[str]) -> tuple[dict, list[str], float | None]:
-    """Split the arguments into (grid {key: [values]}, overrides for experiments.run, memory_gb)."""
-    grid, rest, memory_gb = {}, [], None
-    for arg in argv:
-        o = parse_argument(arg)
-        key, value = o.key_or_group, o.value()
-        if key == "memory_gb":
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or value <= 0:
-                fail(f"memory_gb={value!r} must be a positive number")
-            memory_gb = float(value)
-        elif isinstance(value, list):
-            if key not in known_keys():  # a typo, not a key that cannot be swept
-                fail(unknown_value("config key", repr(key), key, known_keys(), "keys"))
-            if key not in HYPERPARAM_KEYS:
-                near = closest(key, HYPERPARAM_KEYS)
-                fail(f"{key!r} cannot be swept in one program (it is not a traced hyperparameter"
-                     + (f"; did you mean {near}?" if near else "") + f"); sweepable: {', '.join(HYPERPARAM_KEYS)}")
-            if not value or len(set(map(str, value))) != len(value):
-                fail(f"{key}={value!r} must be a non-empty list of distinct values")
-            grid[key] = [_number(key, v) for v in value]
-        else:
-            rest.append(arg)
-    if not grid:
-        fail("no grid given: name at least one hyperparameter with a list, e.g. eps1=[0.2,0.4]")
-    return grid, rest, memory_gb
-
-
-def _number(key, v):
-    if isinstance(v, str) and v.strip().lower() in ("inf", ".inf", "+inf"):
-        return float("inf")
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        fail(f"{key}: {v!r} is not a number")
-    return float(v)
 
 
 def write_sweep(sweep_dir, result, run_opts: dict, flat: dict) -> list[dict]:
@@ -121,39 +84,7 @@ def load_group(sweep_dir: Path, g: int):
             train_episodes={k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("episodes/")})
 
 
-def _resume_args(argv: list[str]) -> tuple[Path, dict, list[str]]:
-    """``resume=SWEEP_DIR`` (alone, or with progress=): the directory, its sweep.json and the original
-    arguments. One-line error, exit 2, otherwise."""
-    sweep_dir, progress = resume_dir_arg(argv, "sweep", MANIFEST)
-    if sweep_dir is None or not (sweep_dir / MANIFEST).is_file():
-        fail(f"resume={str(sweep_dir)!r} is not a sweep directory (no {MANIFEST})")
-    from gedisc_jax.reporting.sweep_report import SWEEP_CSV
-
-    if (sweep_dir / SWEEP_CSV).is_file():
-        fail(f"resume={str(sweep_dir)!r}: this sweep already finished ({SWEEP_CSV} exists); nothing to resume")
-    try:
-        manifest = json.loads((sweep_dir / MANIFEST).read_text())
-        command = [a for a in manifest["command"] if not a.startswith("progress=")] + progress
-        int(manifest["points_per_program"])
-    except (ValueError, KeyError, TypeError) as e:
-        fail(f"resume={str(sweep_dir)!r}: {sweep_dir / MANIFEST} is damaged ({e}); the sweep cannot be resumed")
-    return sweep_dir, manifest, command
-
-
-def sweep_main(argv: list[str]) -> list[dict]:
-    """``python -m experiments.sweep``: a fresh sweep from ``KEY=[...]`` grid axes and overrides, or
-    ``resume=SWEEP_DIR``; every point's config is checked before anything compiles."""
-    with faults.reporting():
-        sweep_dir = manifest = None
-        if any(a.startswith("resume=") for a in argv):
-            sweep_dir, manifest, argv = _resume_args(argv)
-        grid, rest, memory_gb = parse_grid(argv)
-        cfg, hp, run_opts, flat = resolve(rest)
-        with faults.StopSignals(run_opts["preempt_checkpoint"]):
-            return _sweep(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, sweep_dir, manifest)
-
-
-def _sweep(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, sweep_dir, manifest) -> list[dict]:
+def sweep_into_directory(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, sweep_dir, manifest) -> list[dict]:
     follows = flat.get("value_clip") is None and "value_clip" not in grid
     from gedisc_jax.config import ConfigError, validate
     from gedisc_jax.host.sweep import grid_points
@@ -162,7 +93,7 @@ def _sweep(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, sweep_dir, mani
         for p in grid_points(grid):  # every point is checked before anything compiles
             validate(cfg, hp.replace(**p))
     except ConfigError as e:
-        fail(str(e))
+        raise BadInput(str(e)) from None
     from omegaconf import OmegaConf
 
     from gedisc_jax.reporting.results import CONFIG_FILE, new_run_dir
@@ -181,7 +112,7 @@ def _sweep(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, sweep_dir, mani
         try:
             sweep_dir = new_run_dir(run_opts["out"], f"sweep_{cfg.env}_{cfg.algo}")
         except OSError as e:
-            fail(f"cannot create a sweep directory under out={run_opts['out']!r}: {e.strerror or e}")
+            raise BadInput(f"cannot create a sweep directory under out={run_opts['out']!r}: {e.strerror or e}")
         manifest = {"command": list(argv), "points_per_program": None, "done": []}
     resume_cmd = f"python -m experiments.sweep resume={sweep_dir}"
 
