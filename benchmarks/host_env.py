@@ -34,7 +34,7 @@ def python_loop_sps(env_id: str, n: int, steps: int, seed: int = 0, mode: str = 
     import gymnasium as gym
     import numpy as np
 
-    from gedisc_jax.envs.host import _PoolVector, _SyncVector, _make_gym, usable_cores
+    from gedisc_jax.envs.gymnasium import _PoolVector, _SyncVector, _make_gym, usable_cores
 
     make = functools.partial(_make_gym, gym.spec(env_id), None)
     vec = _PoolVector(make, n, usable_cores()) if mode == "async" else _SyncVector(make, n)
@@ -116,7 +116,7 @@ def main() -> None:
     import gymnasium
     import mujoco
 
-    from gedisc_jax.envs.host import HostEnv, gym_id, usable_cores
+    from gedisc_jax.envs.gymnasium import HostEnv, gym_id, usable_cores
 
     rows = []
     modes = args.modes.split(",")

@@ -19,7 +19,7 @@ from gedisc_jax.core.networks import ACTIVATIONS as _ACTIVATIONS, TRUNKS, choose
 from gedisc_jax.core.objectives import ADV_NORMS as _ADV_NORMS, OBJECTIVES as _OBJECTIVES
 from gedisc_jax.envs.atari import ATARI_PREFIX, OBS_SHAPE as ATARI_OBS_SHAPE
 from gedisc_jax.envs.gymnax import GYMNAX_ENVS
-from gedisc_jax.envs.host import HOST_VECTOR_MODES
+from gedisc_jax.envs.gymnasium import HOST_VECTOR_MODES
 from gedisc_jax.envs.registry import ENV_NAMES
 
 # Valid choices: the keys of the registries the trainer looks its algorithm and parts up in (core.algorithms,

@@ -27,7 +27,7 @@ def test_compiled_rollout_matches_a_plain_ale_loop():
     from ale_py.vector_env import AtariVectorEnv
 
     from gedisc_jax.envs.atari import rom_name
-    from gedisc_jax.envs.host import instance_keys, seeds_from_keys
+    from gedisc_jax.envs.gymnasium import instance_keys, seeds_from_keys
 
     env = make_env("atari/Breakout")
     assert (env.obs_shape, env.action_size, env.discrete) == ((84, 84, 4), 4, True)
@@ -108,7 +108,7 @@ def test_frame_cap_truncates_and_final_obs_at_life_and_game_ends(monkeypatch):
     from ale_py.vector_env import AtariVectorEnv
 
     from gedisc_jax.envs import atari
-    from gedisc_jax.envs.host import instance_keys, seeds_from_keys
+    from gedisc_jax.envs.gymnasium import instance_keys, seeds_from_keys
 
     monkeypatch.setattr(atari, "MAX_FRAMES", CAP_FRAMES)
     monkeypatch.setattr(atari, "_SETS", {})  # engines built with the real cap are not reused

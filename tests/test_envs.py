@@ -30,7 +30,7 @@ def test_adapter_class_and_host_stepped_follow_the_adapters():
     from gedisc_jax.envs.atari import AtariEnv
     from gedisc_jax.envs.atari_ffi import AtariFfiEnv
     from gedisc_jax.envs.gymnax import GymnaxEnv
-    from gedisc_jax.envs.host import HostEnv
+    from gedisc_jax.envs.gymnasium import HostEnv
     from gedisc_jax.envs.registry import adapter_class, host_stepped
 
     cases = {("humanoid", "host"): (BraxEnv, False), ("cartpole", "host"): (GymnaxEnv, False),

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from gedisc_jax.envs.registry import ENV_NAMES, make_env
-from gedisc_jax.envs.host import HostEnv, instance_keys, seeds_from_keys
+from gedisc_jax.envs.gymnasium import HostEnv, instance_keys, seeds_from_keys
 from helpers import config_from_overrides
 
 SEEDS, ENVS = 2, 3
@@ -128,7 +128,7 @@ def test_async_equals_sync_with_staggered_starts():
     12 − ⌊i·12/4⌋, then every 12; the worker pool gives the very same arrays as the in-process vector env
     (and the two slices of the 8 instances really are stepped in two processes)."""
     from gedisc_jax.envs.base import stagger_starts
-    from gedisc_jax.envs.host import usable_cores
+    from gedisc_jax.envs.gymnasium import usable_cores
     from test_stagger import _balanced_actions, _trunc_steps, expected_truncations
 
     limit, steps, envs = 12, 30, 4
@@ -163,7 +163,7 @@ def test_async_equals_sync_with_staggered_starts():
 
 def test_host_vector_auto_and_validation(monkeypatch):
     from gedisc_jax import ConfigError, preset
-    from gedisc_jax.envs import host as host_envs
+    from gedisc_jax.envs import gymnasium as host_envs
 
     monkeypatch.setattr(host_envs, "usable_cores", lambda: 1)
     assert host_envs.vector_mode("auto") == "sync"

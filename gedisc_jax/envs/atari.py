@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .base import EnvState, StepResult, record_step
-from .host import HostEnv, HostPhysics, flat_instances, instance_keys, seeds_from_keys
+from .gymnasium import HostEnv, HostPhysics, flat_instances, instance_keys, seeds_from_keys
 
 ATARI_PREFIX = "atari/"  # ALE games from pixels, stepped by ale-py on the host
 # The 49 games of the Nature DQN paper (the paper's Table I suite), in ale-py's CamelCase names.

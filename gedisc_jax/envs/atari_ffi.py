@@ -34,7 +34,7 @@ from flax import struct
 
 from .atari import AtariEnv, ale_vector_env
 from .base import EnvState, StepResult, record_step
-from .host import instance_keys
+from .gymnasium import instance_keys
 
 _STEP, _RESET = "atari_vector_xla_step", "atari_vector_xla_reset"
 _REGISTERED = threading.Lock(), []

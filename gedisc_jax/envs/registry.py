@@ -6,7 +6,7 @@ from .atari import ATARI49, ATARI_PREFIX, AtariEnv
 from .atari_ffi import AtariFfiEnv
 from .brax import BRAX_ENVS, BraxEnv
 from .gymnax import GYMNAX_ENVS, GymnaxEnv
-from .host import GYM_PREFIX, HostEnv
+from .gymnasium import GYM_PREFIX, HostEnv
 
 # gymnasium tasks without JAX physics, stepped on the host (host.HostEnv); any gym/<id> works
 # through make_env, these are the ones the CLI accepts.

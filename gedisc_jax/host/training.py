@@ -81,7 +81,7 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
     # Heavy imports only once the input is known to be good.
     from omegaconf import OmegaConf
 
-    from gedisc_jax.envs.host import HostEnvError
+    from gedisc_jax.envs.gymnasium import HostEnvError
     from gedisc_jax.host.checkpoint import CheckpointError, Checkpoints, NoUsableCheckpoint
     from gedisc_jax.host.runner import NonFiniteError, blocks_per_chunk, run
     from gedisc_jax.reporting.results import (RunWriter, eval_axis_label, new_run_dir, plot_curve, summarize,

@@ -215,7 +215,7 @@ class _PoolVector:
     def __init__(self, make, n: int, workers: int, env_id: str = "host env"):
         self.env_id = env_id
         ctx = multiprocessing.get_context("forkserver")
-        ctx.set_forkserver_preload(["gedisc_jax.envs.host"])  # imported once in the server, not per worker
+        ctx.set_forkserver_preload(["gedisc_jax.envs.gymnasium"])  # imported once in the server, not per worker
         workers = max(1, min(workers, n))
         self.bounds = [n * w // workers for w in range(workers + 1)]
         self.conns, self.procs = [], []
