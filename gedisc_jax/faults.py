@@ -8,7 +8,6 @@ line (``gedisc_jax.cli``) prints as its one line and turns into the exit code. T
 """
 from __future__ import annotations
 
-import errno as _errno
 import os
 import re
 import signal
@@ -17,8 +16,6 @@ import threading
 from pathlib import Path
 
 SIGNAL_NAMES = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}
-# Tests make a write site fail with ENOSPC: "site[:n],..." (the n-th write there fails; n = 1 if left out).
-INJECT_ENV = "GEDISC_INJECT_ENOSPC"
 
 
 class Fault(Exception):
@@ -92,35 +89,13 @@ def _chain(error):
     return seen
 
 
-_injected: dict[str, int] = {}
-
-
-def inject(site: str, path) -> None:
-    """Fault injection for tests: raise OSError(ENOSPC) at the n-th write of ``site`` when
-    GEDISC_INJECT_ENOSPC names it (``eval.csv``, ``metrics.csv``, ``tb``, ``checkpoint``, ``curve.png``,
-    ``summary.json``, ``comparison.json``, ``report``, ``sweep``)."""
-    spec = os.environ.get(INJECT_ENV)
-    if not spec:
-        return
-    for item in spec.split(","):
-        name, _, n = item.strip().partition(":")
-        if name == site:
-            _injected[site] = count = _injected.get(site, 0) + 1
-            if count == int(n or 1):
-                raise OSError(_errno.ENOSPC, os.strerror(_errno.ENOSPC), str(path))
-
-
-def reset_injection() -> None:
-    _injected.clear()
-
-
 def atomic_write(path, data: str | bytes, site: str | None = None) -> None:
     """Write ``path`` whole or not at all: a temporary file in the same directory, then a rename (an
-    earlier version of the file stays if the write fails). Raises WriteFailed."""
+    earlier version of the file stays if the write fails). Raises WriteFailed. ``site``: the write's name
+    (default the file's), which tests use to pick a write to fail (tests/helpers.py, ``fail_writes``)."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
-        inject(site or path.name, path)
         with open(tmp, "wb") as f:
             f.write(data.encode() if isinstance(data, str) else data)
             f.flush()
@@ -136,7 +111,6 @@ def save_figure(fig, path, site: str | None = None, **kwargs) -> None:
     path = Path(path)
     tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
     try:
-        inject(site or path.name, path)
         fig.savefig(tmp, **kwargs)
         os.replace(tmp, path)
     except OSError as e:
@@ -168,7 +142,6 @@ class AppendFile:
         encoded = text.encode()
         data = memoryview(encoded)
         try:
-            inject(self.site, self.path)
             while data:
                 data = data[self._f.write(data):]
         except OSError as e:

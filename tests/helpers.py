@@ -2,6 +2,10 @@
 their programs are identical and compile once) and the tolerances of the unit tests' NumPy comparisons."""
 from __future__ import annotations
 
+import errno
+import os
+from pathlib import Path
+
 import numpy as np
 
 RTOL = 1e-5
@@ -73,3 +77,38 @@ def cnn_rollout(env, num_envs: int, steps: int, reward_scale: bool = False):
         return batch, stats, EpisodeLog.create().record(stats), norm
 
     return go(jax.random.PRNGKey(1))
+
+
+def fail_writes(monkeypatch, spec: str) -> None:
+    """Make writes fail with ENOSPC, as a full disk does: ``spec`` is "site[:n],..." (the n-th write of each site
+    fails; n = 1 if left out). Sites: a file name written whole or appended to (``eval.csv``, ``metrics.csv``,
+    ``summary.json``, ``curve.png``, ``comparison.json``, …), ``tb`` (TensorBoard's event files: made, then
+    flushed) and ``checkpoint`` (a save). Each write raises before it writes anything, as the OS would."""
+    from gedisc_jax import faults
+    from gedisc_jax.host.checkpoint import Checkpoints
+    from gedisc_jax.reporting import results
+
+    due = {name: int(n or 1) for name, _, n in (item.strip().partition(":") for item in spec.split(","))}
+    count: dict[str, int] = {}
+
+    def check(site, path):
+        count[site] = count.get(site, 0) + 1
+        if count[site] == due.get(site):
+            error = OSError(errno.ENOSPC, os.strerror(errno.ENOSPC), str(path))
+            raise faults.WriteFailed(path, error) from error
+
+    def wrap(owner, name, site_and_path):
+        original = getattr(owner, name)
+
+        def failing(*args, **kwargs):
+            check(*site_and_path(*args, **kwargs))
+            return original(*args, **kwargs)
+
+        monkeypatch.setattr(owner, name, failing)
+
+    wrap(faults, "atomic_write", lambda path, data, site=None: (site or Path(path).name, Path(path)))
+    wrap(faults, "save_figure", lambda fig, path, site=None, **kw: (site or Path(path).name, Path(path)))
+    wrap(faults.AppendFile, "append", lambda self, text: (self.site, self.path))
+    wrap(results._EventFile, "__init__", lambda self, logdir: ("tb", Path(logdir)))
+    wrap(results._EventFile, "flush", lambda self: ("tb", self._writer._file_name))
+    wrap(Checkpoints, "save", lambda self, chunk, *a: ("checkpoint", self.step_dir(chunk)))

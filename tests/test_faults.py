@@ -17,7 +17,7 @@ import pytest
 
 from gedisc_jax import faults
 from gedisc_jax.host.checkpoint import CHECKPOINT_DIR, DAMAGED_DIR, MANIFEST, verify, write_manifest
-from helpers import CHECKPOINT_ARGS as ARGS, final_checkpoint
+from helpers import CHECKPOINT_ARGS as ARGS, fail_writes, final_checkpoint
 
 ROOT = Path(__file__).resolve().parents[1]
 # orbax leaves an asyncio loop behind after a failed read or write, which Python reports when collecting it
@@ -145,13 +145,13 @@ def test_a_failed_append_leaves_whole_rows_and_a_failed_replace_the_old_file(tmp
     assert (tmp_path / "eval.csv").read_bytes() == b"seed,env_steps,return\r\n0,0,9.5\r\n"
 
     faults.atomic_write(tmp_path / "summary.json", "{}\n")
-    os.environ[faults.INJECT_ENV] = "summary.json"
-    try:
-        faults.reset_injection()
+    def full_disk(fd):  # the temporary file is written, then the disk is full
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(os, "fsync", full_disk)
         with pytest.raises(faults.WriteFailed, match=r"summary.json failed: No space left on device"):
             faults.atomic_write(tmp_path / "summary.json", '{"env": "cartpole"}\n')
-    finally:
-        del os.environ[faults.INJECT_ENV]
     assert (tmp_path / "summary.json").read_text() == "{}\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["eval.csv", "summary.json"]  # no temporary left
 
@@ -167,9 +167,9 @@ def test_a_write_that_fails_is_one_line_exit_1_and_the_last_checkpoint_stays(ref
                                                                             monkeypatch, site):
     from experiments.run import main
 
-    monkeypatch.setenv(faults.INJECT_ENV, site)
-    faults.reset_injection()
-    run_dir, err = _failed_run(main, tmp_path, capsys)
+    with pytest.MonkeyPatch.context() as patch:
+        fail_writes(patch, site)
+        run_dir, err = _failed_run(main, tmp_path, capsys)
     assert len(err) == 1, err
     name = site.split(":")[0]
     assert err[0].startswith(f"error: writing {run_dir}") and name.replace("tb", "tb/seed_") in err[0]
@@ -186,7 +186,6 @@ def test_a_write_that_fails_is_one_line_exit_1_and_the_last_checkpoint_stays(ref
             text = (run_dir / log).read_bytes()
             assert text.endswith(b"\r\n") and (reference / log).read_bytes().startswith(text)
     if site == "metrics.csv:4":  # continue as the line says: the same run as the uninterrupted one
-        monkeypatch.delenv(faults.INJECT_ENV)
         main([f"resume={run_dir}", "progress=false"])
         _assert_same_run(run_dir, reference)
 

@@ -179,7 +179,6 @@ class Checkpoints:
                 "metrics": {k: np.concatenate([m[k] for m in metrics], axis=1) for k in metrics[0]}}
         path = self.step_dir(chunk)
         try:
-            faults.inject("checkpoint", path)
             with _quiet_orbax():
                 self._manager.save(chunk, args=ocp.args.Composite(
                     state=ocp.args.StandardSave(_nonempty_leaves(state)), logs=ocp.args.StandardSave(logs)))

@@ -60,7 +60,6 @@ class _EventFile:
 
         self.dir = Path(logdir)
         try:
-            faults.inject("tb", self.dir)
             self.dir.mkdir(parents=True, exist_ok=True)
             self._writer = EventsWriter(str(self.dir / "events"))
         except OSError as e:
@@ -78,7 +77,6 @@ class _EventFile:
 
     def flush(self) -> None:
         try:
-            faults.inject("tb", self._writer._file_name)
             self._writer.flush()
         except OSError as e:
             raise faults.WriteFailed(self._writer._file_name, e) from e
