@@ -30,7 +30,7 @@ def test_eval_group_chunks():
     assert eval_group_chunks(paper, blocks=3, num_chunks=16, host_stepped=False) == 4
 
 
-def test_grouped_evaluations_equal_per_chunk_evaluations(checkpoint_reference, monkeypatch):
+def test_grouped_evaluations_equal_per_chunk_evaluations(checkpoint_reference):
     """CHECKPOINT_ARGS's config (8 evaluations in 8 chunks of one block: the session's init and chunk programs,
     so only the evaluate programs are new) evaluated one chunk per call (eval_batch=1) and 3 chunks per call
     (eval_batch=3: calls of 3, 3 and 2 chunks, the last padded to 3) must log the same evaluations, metrics and
@@ -39,8 +39,7 @@ def test_grouped_evaluations_equal_per_chunk_evaluations(checkpoint_reference, m
     (its own small programs) with eval_batch 1 and 6 (calls of 3 chunks = 6 points, then 1 chunk padded to 3)
     must log them too: with several blocks per chunk a call's points are stacked chunk by chunk and its
     callback steps are chunk index × blocks, which one block per chunk cannot tell apart. The groups are those of
-    eval_batch alone (EVAL_CALLS_MIN = 1; with the default 4, 8 chunks would be evaluated at most 2 per call)."""
-    monkeypatch.setattr(runner, "EVAL_CALLS_MIN", 1)
+    eval_batch alone (eval_calls_min = 1; with the default 4, 8 chunks would be evaluated at most 2 per call)."""
     cfg0, hp, opts = config_from_overrides(CHECKPOINT_ARGS)
     seeds, seed, chunks = opts["seeds"], opts["seed"], opts["chunks"]
     results, calls = {}, {}
@@ -54,8 +53,9 @@ def test_grouped_evaluations_equal_per_chunk_evaluations(checkpoint_reference, m
             seen["metric_rows"] += next(iter(metrics.values())).shape[1] if metrics else 0
             seen["trained"].append(done)
 
-        results[n_chunks, eval_batch] = run(cfg, hp, seeds=seeds, seed=seed, chunks=n_chunks, on_chunk=on_chunk)
-        program, _ = compiled_run(cfg, seeds, seed, n_chunks)
+        results[n_chunks, eval_batch] = run(cfg, hp, seeds=seeds, seed=seed, chunks=n_chunks, on_chunk=on_chunk,
+                                            eval_calls_min=1)
+        program, _ = compiled_run(cfg, seeds, seed, n_chunks, eval_calls_min=1)
         assert (program.blocks, program.num_chunks, program.eval_group) == layout
     per_chunk, grouped = results[chunks, 1], results[chunks, 3]
     for key in ((4, 1), (4, 6)):  # two blocks per chunk: the same evaluations and metrics
@@ -146,11 +146,10 @@ def test_a_nan_stop_keeps_the_evaluations_before_it(checkpoint_reference, monkey
     """Evaluations wait for their group (here all 8 chunks in one call): a NaN/Inf in chunk 2 (iteration 6 of 16)
     stops the run, but the evaluations of chunks 0 and 1 (steps 4,096 and 8,192), still waiting, are
     evaluated and reported first, with the reference run's values; chunk 2's is not (it holds the NaN)."""
-    monkeypatch.setattr(runner, "EVAL_CALLS_MIN", 1)
     cfg0, hp, opts = config_from_overrides(CHECKPOINT_ARGS)
     cfg = dataclasses.replace(cfg0, eval_batch=8)
     seeds, seed, chunks = opts["seeds"], opts["seed"], opts["chunks"]
-    program, _ = compiled_run(cfg, seeds, seed, chunks)
+    program, _ = compiled_run(cfg, seeds, seed, chunks, eval_calls_min=1)
     assert (program.blocks, program.num_chunks, program.eval_group) == (1, 8, 8)
     compiled_chunk, calls = program.chunk, []
 
@@ -167,7 +166,8 @@ def test_a_nan_stop_keeps_the_evaluations_before_it(checkpoint_reference, monkey
     monkeypatch.setattr(program, "chunk", chunk_with_a_nan)
     seen = []
     with pytest.raises(runner.NonFiniteError, match=r"at iteration 38 of seed 1"):
-        run(cfg, hp, seeds=seeds, seed=seed, chunks=chunks, on_chunk=lambda d, s, e, m: seen.append((s, e)))
+        run(cfg, hp, seeds=seeds, seed=seed, chunks=chunks, on_chunk=lambda d, s, e, m: seen.append((s, e)),
+            eval_calls_min=1)
     steps = [int(s) for s, _ in seen for s in s]
     assert steps == [0, 4096, 8192]
     ref = {int(r[1]): [] for r in _read_csv(checkpoint_reference / "eval.csv")[1:]}

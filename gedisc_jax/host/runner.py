@@ -114,15 +114,16 @@ class RunResult:
 EVAL_CALLS_MIN = 4  # a run evaluates in at least this many calls after step 0, so its progress line follows
 
 
-def eval_group_chunks(cfg: TrainConfig, blocks: int, num_chunks: int, host_stepped: bool) -> int:
+def eval_group_chunks(cfg: TrainConfig, blocks: int, num_chunks: int, host_stepped: bool,
+                      eval_calls_min: int = EVAL_CALLS_MIN) -> int:
     """How many chunks' eval points one evaluation call takes: ⌈eval_batch / blocks⌉, but no more than
-    ⌈num_chunks / EVAL_CALLS_MIN⌉, so that even a short run reports its returns as it goes (and at least
+    ⌈num_chunks / eval_calls_min⌉, so that even a short run reports its returns as it goes (and at least
     one chunk). Evaluating many points side by side costs about as much as one (a call lasts as long as
     its longest episode), so fewer, wider calls take most of the evaluation time away. Host-stepped
     envs (gym/, atari/) keep one chunk per call: their eval instances live on the CPU, one per env."""
     if host_stepped:
         return 1
-    return max(1, min(-(-num_chunks // EVAL_CALLS_MIN), -(-cfg.eval_batch // blocks)))
+    return max(1, min(-(-num_chunks // eval_calls_min), -(-cfg.eval_batch // blocks)))
 
 
 @contextlib.contextmanager
@@ -148,10 +149,12 @@ class CompiledRun:
 
     Hyperparameters are arguments, not constants, so one CompiledRun serves any values of them."""
 
-    def __init__(self, trainer: Trainer, seeds: int, seed: int, chunks: int, points: int = 0):
+    def __init__(self, trainer: Trainer, seeds: int, seed: int, chunks: int, points: int = 0,
+                 eval_calls_min: int = EVAL_CALLS_MIN):
         """``points = 0``: one hyperparameter set shared by the seeds; ``points = G``: a sweep of G sets,
         ``G × seeds`` runs ordered point-major (run g·seeds + i is point g, seed i), hyperparameters
-        batched along the same run axis. Either way one compiled program."""
+        batched along the same run axis. Either way one compiled program. ``eval_calls_min``: see
+        ``eval_group_chunks``."""
         cfg = trainer.cfg
         self.trainer, self.seeds, self.seed, self.points = trainer, seeds, seed, points
         self.runs = runs = seeds * max(points, 1)
@@ -162,7 +165,7 @@ class CompiledRun:
         self.num_chunks = cfg.num_evals // blocks
         # gym/, atari/: the engine's state lives in this process, outside the train state (see fresh_envs)
         self.host_stepped = getattr(trainer.env, "host_stepped", False)
-        self.eval_group = eval_group_chunks(cfg, blocks, self.num_chunks, self.host_stepped)
+        self.eval_group = eval_group_chunks(cfg, blocks, self.num_chunks, self.host_stepped, eval_calls_min)
         self.sharding = sharding = seed_sharding(runs, one_device)  # every leaf of the vmapped state: run axis first
         self.replicated = replicated = NamedSharding(sharding.mesh, PartitionSpec())
         # the same seed keys at every grid point: points differ only in their hyperparameters
@@ -255,17 +258,17 @@ RUN_AXIS = "runs"  # the name of the vmap axis over seeds × grid points
 _COMPILED: dict = {}
 
 
-def compiled_run(cfg: TrainConfig, seeds: int, seed: int, chunks: int, points: int = 0) -> tuple[CompiledRun, bool]:
-    """Compile once per process for each (config, seeds, seed, chunks, points); later runs reuse the
-    programs. Returns (programs, whether they came from this cache). EVAL_CALLS_MIN is part of the key: it
-    shapes the evaluate program (eval_group_chunks), and tests change it."""
-    key = (cfg, seeds, seed, chunks, points, EVAL_CALLS_MIN)
+def compiled_run(cfg: TrainConfig, seeds: int, seed: int, chunks: int, points: int = 0,
+                 eval_calls_min: int = EVAL_CALLS_MIN) -> tuple[CompiledRun, bool]:
+    """Compile once per process for each (config, seeds, seed, chunks, points, eval_calls_min: it shapes the
+    evaluate program); later runs reuse the programs. Returns (programs, whether they came from this cache)."""
+    key = (cfg, seeds, seed, chunks, points, eval_calls_min)
     if key in _COMPILED:
         _COMPILED[key] = _COMPILED.pop(key)  # most recently used last
         return _COMPILED[key], True
     if len(_COMPILED) >= 32:  # the least recently used goes; programs are small next to the device memory
         _COMPILED.pop(next(iter(_COMPILED)))
-    _COMPILED[key] = CompiledRun(make_train(cfg, run_axis=RUN_AXIS), seeds, seed, chunks, points)
+    _COMPILED[key] = CompiledRun(make_train(cfg, run_axis=RUN_AXIS), seeds, seed, chunks, points, eval_calls_min)
     return _COMPILED[key], False
 
 
@@ -274,7 +277,8 @@ class NonFiniteError(RuntimeError):
 
 
 def run(cfg: TrainConfig, hp: Hyperparams, seeds: int = 1, seed: int = 0, chunks: int = 20,
-        on_chunk: Callable | None = None, checkpoints=None, resume: bool = False) -> RunResult:
+        on_chunk: Callable | None = None, checkpoints=None, resume: bool = False,
+        eval_calls_min: int = EVAL_CALLS_MIN) -> RunResult:
     """Train ``seeds`` seeds of ``cfg`` as one compiled program.
 
     ``on_chunk(done_evals, eval_steps, eval_returns [seeds, n], metrics {name: [seeds, iters]})``
@@ -283,9 +287,10 @@ def run(cfg: TrainConfig, hp: Hyperparams, seeds: int = 1, seed: int = 0, chunks
     run continues from its latest checkpoint (``on_chunk`` first receives the restored rows at once); a
     host-stepped env's training envs are then reset afresh (``CompiledRun.fresh_envs``), so only JAX-native
     envs resume bit-identically. A NaN/Inf raises ``NonFiniteError`` after the chunk it appears in; the last
-    checkpoint stays."""
+    checkpoint stays. ``eval_calls_min``: see ``eval_group_chunks``."""
     validate(cfg, hp)
-    return _train(cfg, hp, seeds, seed, chunks, on_chunk, points=0, checkpoints=checkpoints, resume=resume)
+    return _train(cfg, hp, seeds, seed, chunks, on_chunk, points=0, checkpoints=checkpoints, resume=resume,
+                  eval_calls_min=eval_calls_min)
 
 
 def run_sweep(cfg: TrainConfig, hps: Sequence[Hyperparams], seeds: int = 1, seed: int = 0, chunks: int = 20,
@@ -297,9 +302,10 @@ def run_sweep(cfg: TrainConfig, hps: Sequence[Hyperparams], seeds: int = 1, seed
     return _train(cfg, list(hps), seeds, seed, chunks, on_chunk, points=len(hps))
 
 
-def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None, resume: bool = False) -> RunResult:
+def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None, resume: bool = False,
+           eval_calls_min: int = EVAL_CALLS_MIN) -> RunResult:
     t_start = time.perf_counter()
-    compiled, cached = compiled_run(cfg, seeds, seed, chunks, points)
+    compiled, cached = compiled_run(cfg, seeds, seed, chunks, points, eval_calls_min)
     compile_s = 0.0 if cached else compiled.compile_s
     hp_dev = compiled.put_hyperparams(hp)
     runs, blocks = compiled.runs, compiled.blocks
