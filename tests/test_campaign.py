@@ -96,7 +96,7 @@ def test_a_program_that_overruns_is_cut_at_the_reserve_and_rerun_from_scratch(fa
     (attempt,) = state["programs"]["slow"]["attempts"]
     assert attempt["status"] == "cut" and 2.0 <= attempt["wall_s"] < 3.5  # cut at budget − reserve
     assert not (results / "slow" / "DONE.json").exists()
-    assert (results / "slow" / "log.txt").read_text().startswith("started")  # the partial output is kept
+    assert "started" in (results / "slow" / "log.txt").read_text().splitlines()  # the partial output is kept
     # the next estimate is ≥ 1.25 × the time it ran: with 2.5 s left it is not started again
     assert C.estimate(C.Program("slow", "compare", [], 1.0), state["programs"]["slow"]) >= 1.25 * 2.0
     main([str(plan), "budget_s=4", "reserve_s=1.5", "report=false", f"pack={fake / 'OUT'}"])

@@ -74,3 +74,26 @@ def test_status_reads_done_in_progress_and_not_started(tmp_path):
     assert "not started" in lines[2] and "≈ 0.1 h left" in lines[2]  # the plan's 500 s
     assert lines[3].startswith("1/3 done; ≈ 0.4 h of programs left")
     assert C.progress(programs[1], results) == (0.25, 1000, 4000)
+
+
+def test_a_program_in_progress_resumes_only_from_the_commit_it_started_with(tmp_path):
+    results = tmp_path / "results"
+    program = C.Program("b", "compare", ["algo=gedisc"], 1000.0)
+    run = results / "b" / "compare_1" / "run_b"
+    run.mkdir(parents=True)
+    (results / "b" / "compare_1" / "comparison.json").write_text(json.dumps(
+        {"command": ["python", "-m", "experiments.compare", "algo=gedisc"], "programs": [{}], "runs": [],
+         "started": {"1": "run_b"}}))
+    (run / "config.yaml").write_text("total_steps: 4000\n")
+    (run / "eval.csv").write_text("seed,env_steps,return\n0,0,1\n0,1000,2\n")
+    (results / "b" / "log.txt").write_text("# 2026-12-18T15:29:51 commit aaaa111: -m experiments.compare\nsteps\n"
+                                          "# 2026-12-18T17:00:00 commit bbbb222: -m experiments.compare resume=x\n")
+    assert C.started_commit(results / "b") == "aaaa111"  # the start, not the latest resume
+    C.check_same_commit([program], results, "aaaa111")  # the same code: fine
+    import pytest
+
+    with pytest.raises(C.CampaignBusy, match="program b was started at commit aaaa111 and this checkout is "
+                                             "cccc333: resume it from a checkout of that commit"):
+        C.check_same_commit([program], results, "cccc333")
+    (results / "b" / C.DONE).write_text("{}")  # finished: the next program may use newer code
+    C.check_same_commit([program], results, "cccc333")

@@ -13,14 +13,14 @@ from gedisc_jax.host.campaign import (RESERVE_S, CampaignBusy, campaign, git_com
 from .process import exit_with_help, exits_on_bad_input
 
 USAGE = ("usage: python -m experiments.campaign PLAN.yaml [status] [budget_s=540] [results=DIR] [pack=DIR] "
-         "[reserve_s=30] [parallel=1] [dry_run=false] [report=true] [commit=false]")
+         "[reserve_s=30] [parallel=1] [dry_run=false] [report=true] [commit=false] [same_commit=true]")
 
 
 def _parse(argv: list[str]) -> tuple[str, dict]:
     if not argv or "=" in argv[0]:
         raise BadInput("give the plan file first. " + USAGE)
     opts = {"budget_s": 540.0, "results": None, "pack": None, "reserve_s": RESERVE_S, "dry_run": False, "report": True,
-            "parallel": 1, "commit": False, "status": False}
+            "parallel": 1, "commit": False, "status": False, "same_commit": True}
     rest = argv[1:]
     if rest and rest[0] == "status":
         opts["status"], rest = True, rest[1:]
@@ -39,7 +39,7 @@ def _parse(argv: list[str]) -> tuple[str, dict]:
             if not value.isdigit() or int(value) < 1:
                 raise BadInput(f"parallel={value!r} must be a positive integer")
             opts[key] = int(value)
-        elif key in ("dry_run", "report", "commit"):
+        elif key in ("dry_run", "report", "commit", "same_commit"):
             if value.lower() not in ("true", "false"):
                 raise BadInput(f"{key}={value!r} must be true or false")
             opts[key] = value.lower() == "true"
@@ -74,7 +74,7 @@ def _campaign_main(argv: list[str]) -> dict:
     on_finished = git_committer(f"campaign {Path(plan_path).stem}") if opts["commit"] else None
     try:
         state = campaign(programs, results, budget, opts["reserve_s"], opts["dry_run"], opts["parallel"],
-                         on_finished=on_finished)
+                         on_finished=on_finished, same_commit=opts["same_commit"])
     except CampaignBusy as e:
         raise BadInput(str(e)) from None
     out = {"results": str(results), "state": state}

@@ -328,7 +328,34 @@ def _tail(path: Path, lines: int = 3) -> str:
 # --- the campaign ----------------------------------------------------------------------------------
 
 class CampaignBusy(RuntimeError):
-    """A program of the plan is still in flight from an earlier campaign (one-line message)."""
+    """A program of the plan is still in flight from an earlier campaign, or would be resumed by other code
+    than it started with (one-line message)."""
+
+
+def started_commit(out: Path) -> str | None:
+    """The commit the program's current directory was started with: the first line of its log.txt,
+    written by ``start_program`` (``# <time> commit <sha>: <command>``), so it survives a SIGKILL."""
+    try:
+        with open(out / "log.txt") as f:
+            first = f.readline()
+    except OSError:
+        return None
+    m = re.match(r"# \S+ commit (\S+): ", first)
+    return m.group(1) if m else None
+
+
+def check_same_commit(programs: list[Program], results: Path, here: str) -> None:
+    """A program in progress is resumed only by the code it started with: the campaign moves to newer code
+    between programs. ``CampaignBusy`` names the program, both commits and how to go on."""
+    for p in programs:
+        out = results / p.name
+        if finished(results, p.name) is None and progress(p, results)[0] > 0:
+            began = started_commit(out)
+            if began is not None and began != here:
+                raise CampaignBusy(
+                    f"program {p.name} was started at commit {began} and this checkout is {here}: resume it from "
+                    f"a checkout of that commit (git worktree add --detach ../campaign {began.split('+')[0]}), "
+                    f"or give same_commit=false where a test shows the training maths unchanged")
 
 
 RESULTS_GITIGNORE = "checkpoints/\ncheckpoints_damaged/\n" + PID_FILE + "\n_unfinished/\n*.tgz\n*.tmp\n"
@@ -336,11 +363,12 @@ RESULTS_GITIGNORE = "checkpoints/\ncheckpoints_damaged/\n" + PID_FILE + "\n_unfi
 
 def campaign(programs: list[Program], results: Path, budget_s: float, reserve_s: float = RESERVE_S,
              dry_run: bool = False, parallel: int = 1, log=print, poll_s: float = 0.2,
-             on_finished=None) -> dict:
+             on_finished=None, same_commit: bool = True) -> dict:
     """Run the unfinished programs that fit into ``budget_s`` (from now, ``reserve_s`` kept for packing), at
     most ``parallel`` at a time, in plan order, each resumed from its checkpoints where it has them; returns
     the state written to RESULTS/campaign.json. ``on_finished(name, paths)`` is called after each program
-    that finished, with the files to keep (e.g. to commit them)."""
+    that finished, with the files to keep (e.g. to commit them). ``same_commit``: a program in progress is
+    resumed only from the commit it started with (``check_same_commit``)."""
     start = time.monotonic()
     deadline = start + budget_s - reserve_s
     busy = [(p.name, pid) for p in programs if (pid := running_pid(results / p.name)) is not None]
@@ -348,6 +376,8 @@ def campaign(programs: list[Program], results: Path, budget_s: float, reserve_s:
         name, pid = busy[0]
         raise CampaignBusy(f"program {name} is still running (process group {pid}) from an earlier campaign; "
                            f"wait for it or stop it (kill -- -{pid}), then start the campaign again")
+    if same_commit:
+        check_same_commit(programs, results, source_commit())
     results.mkdir(parents=True, exist_ok=True)
     if not dry_run and not (results / ".gitignore").exists():  # checkpoints and partial attempts stay out of git
         (results / ".gitignore").write_text(RESULTS_GITIGNORE)
