@@ -97,3 +97,24 @@ def test_a_program_in_progress_resumes_only_from_the_commit_it_started_with(tmp_
         C.check_same_commit([program], results, "cccc333")
     (results / "b" / C.DONE).write_text("{}")  # finished: the next program may use newer code
     C.check_same_commit([program], results, "cccc333")
+
+
+def test_a_program_that_finished_while_no_campaign_watched_is_recorded_not_rerun(tmp_path):
+    """The campaign was killed while its program went on and finished (it runs in its own session): the next
+    campaign writes its DONE.json, records it, hands it to on_finished, and starts nothing."""
+    results = tmp_path / "results"
+    d = results / "a" / "compare_1"
+    d.mkdir(parents=True)
+    (d / "comparison.json").write_text(json.dumps({"command": ["python", "-m", "experiments.compare", "algo=ppo"],
+                                                   "programs": [{}], "runs": [{"dir": "run"}], "started": {"1": "run"}}))
+    (d / "results.md").write_text("# results\n")
+    (results / "a" / "log.txt").write_text("# 2026-12-18T15:29:51 commit aaaa111: -m experiments.compare\n")
+    (results / "a" / C.PID_FILE).write_text("999999999\n")  # its process has ended
+    kept, lines = [], []
+    state = C.campaign([C.Program("a", "compare", ["algo=ppo"], 10.0)], results, budget_s=60, reserve_s=1,
+                       log=lines.append, on_finished=lambda name, paths: kept.append(name))
+    assert kept == ["a"] and lines == ["[campaign] a: finished while no campaign watched it; recorded"]
+    assert json.loads((results / "a" / C.DONE).read_text())["dir"] == "a/compare_1"
+    assert state["programs"]["a"]["status"] == "finished"
+    assert state["programs"]["a"]["attempts"][-1]["commit"] == "aaaa111"
+    assert not (results / "a" / C.PID_FILE).exists()

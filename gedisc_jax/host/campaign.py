@@ -358,6 +358,22 @@ def check_same_commit(programs: list[Program], results: Path, here: str) -> None
                     f"or give same_commit=false where a test shows the training maths unchanged")
 
 
+def mark_unwatched_finishes(programs: list[Program], results: Path) -> list[Program]:
+    """Programs whose output is complete though no campaign recorded it (the campaign was killed while the
+    program went on and finished): their DONE.json is written now, so they are never run again. Returns them."""
+    found = []
+    for p in programs:
+        out = results / p.name
+        if finished(results, p.name) is None and out.is_dir() and running_pid(out) is None and \
+                (sub := complete_output(p.module, out)) is not None:
+            (out / DONE).write_text(json.dumps({"name": p.name, "wall_s": None, "dir": f"{p.name}/{sub}",
+                                                "command": None, "note": "finished while no campaign watched it"},
+                                               indent=2) + "\n")
+            (out / PID_FILE).unlink(missing_ok=True)
+            found.append(p)
+    return found
+
+
 RESULTS_GITIGNORE = "checkpoints/\ncheckpoints_damaged/\n" + PID_FILE + "\n_unfinished/\n*.tgz\n*.tmp\n"
 
 
@@ -376,6 +392,7 @@ def campaign(programs: list[Program], results: Path, budget_s: float, reserve_s:
         name, pid = busy[0]
         raise CampaignBusy(f"program {name} is still running (process group {pid}) from an earlier campaign; "
                            f"wait for it or stop it (kill -- -{pid}), then start the campaign again")
+    unwatched = [] if dry_run else mark_unwatched_finishes(programs, results)
     if same_commit:
         check_same_commit(programs, results, source_commit())
     results.mkdir(parents=True, exist_ok=True)
@@ -395,6 +412,13 @@ def campaign(programs: list[Program], results: Path, budget_s: float, reserve_s:
         else:
             rec["status"] = rec.get("status") if rec.get("status") in ("cut", "failed") else "pending"
             queue.append(p)
+    for p in unwatched:
+        log(f"[campaign] {p.name}: finished while no campaign watched it; recorded")
+        records[p.name]["attempts"].append({"status": "finished", "note": "finished while no campaign watched it",
+                                            "commit": started_commit(results / p.name), "dir": records[p.name]["dir"]})
+        _save_state(results, state)
+        if on_finished is not None:
+            on_finished(p.name, [results / p.name, results / STATE, results / ".gitignore"])
     running: list[Running] = []
     planned_end = [start] * parallel  # dry run: when each slot would be free again
     retried: set[str] = set()
