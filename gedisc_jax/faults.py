@@ -3,8 +3,9 @@ SIGTERM: finish the chunk in flight, save a checkpoint, stop), a write that fail
 and the OS error, nothing half-written) and, in ``checkpoint.py``, a damaged checkpoint (skipped).
 
 Nothing here exits the process: a fault is an exception (``Fault``; a bad input ``BadInput``), which the command
-line (``gedisc_jax.cli``) prints as its one line and turns into the exit code. The commands train under
-``StopSignals``; the runner asks ``stop_requested()`` after each chunk and raises ``interrupt(...)``.
+line (``gedisc_jax.cli``) prints as its one line and turns into the exit code. A command trains under
+``StopSignals`` and passes it into the run (``stop=``), which asks it after each chunk and raises
+``interrupt(...)``.
 """
 from __future__ import annotations
 
@@ -161,12 +162,9 @@ class AppendFile:
 
 # --- SIGINT / SIGTERM ---------------------------------------------------------------------------------
 
-_active: "StopSignals | None" = None
-
-
 class StopSignals:
     """While active (``with StopSignals(): ...``, main thread only), the first SIGINT or SIGTERM asks the
-    run to stop after the chunk in flight (``stop_requested()``); it prints one line and restores the
+    run to stop after the chunk in flight (``requested()``); it prints one line and restores the
     default actions, so that a second signal stops the process at once."""
 
     def __init__(self, preempt_checkpoint: bool = True):
@@ -188,19 +186,15 @@ class StopSignals:
                 os.write(2, (line + "\n").encode())
 
     def __enter__(self) -> "StopSignals":
-        global _active
         if threading.current_thread() is threading.main_thread():
             for s in SIGNAL_NAMES:
                 self._old[s] = signal.signal(s, self._handle)
-        self._previous, _active = _active, self
         return self
 
     def __exit__(self, *exc) -> None:
-        global _active
         for s, old in self._old.items():
             signal.signal(s, old)
         self._old.clear()
-        _active = self._previous
 
     def requested(self) -> int | None:
         """The signal received, agreed by every process of a distributed run (a collective: all processes
@@ -216,20 +210,15 @@ class StopSignals:
         return int(got.max()) or None
 
 
-def active() -> StopSignals | None:
-    return _active
+def stop_requested(stop: StopSignals | None) -> int | None:
+    """The signal (SIGINT/SIGTERM) that asked the run in progress to stop, or None (also without ``stop``)."""
+    return stop.requested() if stop is not None else None
 
 
-def stop_requested() -> int | None:
-    """The signal (SIGINT/SIGTERM) that asked the run in progress to stop, or None."""
-    return _active.requested() if _active is not None else None
-
-
-def interrupt(chunk: int, iteration: int, checkpoints, state, evals, metrics) -> Interrupted:
+def interrupt(chunk: int, iteration: int, checkpoints, state, evals, metrics, stop: StopSignals | None) -> Interrupted:
     """The runner's hook after chunk ``chunk`` (iterations done: ``iteration``) once a stop is requested:
     save a checkpoint of it (with checkpoints on; on SIGTERM also without, if ``preempt_checkpoint``),
     unless it was just saved, and return the ``Interrupted`` to raise."""
-    stop = _active
     signum = stop.requested() if stop is not None else signal.SIGINT
     if checkpoints is None and signum == signal.SIGTERM and stop.preempt_checkpoint and stop.checkpoint_factory:
         checkpoints = stop.checkpoint_factory()

@@ -363,14 +363,14 @@ def test_sweep_resume_skips_the_finished_groups(tmp_path, capsys, monkeypatch):
 
     trained = []
 
-    def fake_run_sweep(cfg, hps, seeds, seed, chunks, on_chunk):
+    def fake_run_sweep(cfg, hps, seeds, seed, chunks, on_chunk, stop):
         (hp,) = hps
         n, iters = cfg.num_evals + 1, cfg.num_iterations
         trained.append(float(hp.eps_b))
         if len(trained) == 2 and interrupt:
             os.kill(os.getpid(), signal.SIGINT)  # delivered in the second group's first chunk
-            if faults.stop_requested():
-                raise faults.interrupt(0, 4, None, None, None, None)
+            if faults.stop_requested(stop):
+                raise faults.interrupt(0, 4, None, None, None, None, stop)
         value = np.float32(hp.eps_b) * np.arange(seeds * n, dtype=np.float32).reshape(seeds, n) / 7
         return runner.RunResult(cfg=cfg, hp=hps, seeds=seeds, seed=seed,
                                 eval_steps=cfg.eval_every * np.arange(n), eval_returns=value,

@@ -126,8 +126,8 @@ def compare_main(argv: list[str], doc: str = "", usage: str = "") -> dict:
         if resuming:
             cmp_dir, manifest, argv = _resume_plan(argv)
         p = plan(argv)
-        with faults.StopSignals(p.programs[0].run_opts["preempt_checkpoint"]):
+        with faults.StopSignals(p.programs[0].run_opts["preempt_checkpoint"]) as stop:
             if not join_processes(p.programs[0].run_opts):  # another host of a distributed comparison:
-                follow(p, cmp_dir if resuming else None, manifest if resuming else None)
+                follow(p, cmp_dir if resuming else None, manifest if resuming else None, stop)
                 return {}
-            return compare(p, argv, cmp_dir if resuming else None, manifest if resuming else None)
+            return compare(p, argv, cmp_dir if resuming else None, manifest if resuming else None, stop)

@@ -15,10 +15,10 @@ def run_main(argv: list[str], doc: str = "", usage: str = "") -> dict:
     with exits_on_faults():
         if any(a.startswith("resume=") for a in argv):
             cfg, hp, run_opts, flat, run_dir = load_for_resume(argv)
-            with faults.StopSignals(run_opts["preempt_checkpoint"]):
-                return train_and_write(cfg, hp, run_opts, flat, resume_dir=run_dir)
+            with faults.StopSignals(run_opts["preempt_checkpoint"]) as stop:
+                return train_and_write(cfg, hp, run_opts, flat, resume_dir=run_dir, stop=stop)
         cfg, hp, run_opts, flat = resolve(argv)
         if run_opts["resume"] is not None:
             raise BadInput("resume= must be given on the command line")
-        with faults.StopSignals(run_opts["preempt_checkpoint"]):
-            return train_and_write(cfg, hp, run_opts, flat)
+        with faults.StopSignals(run_opts["preempt_checkpoint"]) as stop:
+            return train_and_write(cfg, hp, run_opts, flat, stop=stop)

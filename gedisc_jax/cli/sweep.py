@@ -82,5 +82,6 @@ def sweep_main(argv: list[str], doc: str = "", usage: str = "") -> list[dict]:
             sweep_dir, manifest, argv = _resume_args(argv)
         grid, rest, memory_gb = parse_grid(argv)
         cfg, hp, run_opts, flat = resolve(rest)
-        with faults.StopSignals(run_opts["preempt_checkpoint"]):
-            return sweep_into_directory(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, sweep_dir, manifest)
+        with faults.StopSignals(run_opts["preempt_checkpoint"]) as stop:
+            return sweep_into_directory(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, sweep_dir, manifest,
+                                        stop)

@@ -81,7 +81,7 @@ def _program_state(cmp_dir: Path | None, manifest: dict | None, i: int, q: Progr
     return ("resume", run_dir) if (run_dir / CHECKPOINT_DIR).is_dir() else ("fresh", run_dir)
 
 
-def follow(p: Plan, cmp_dir: Path | None, manifest: dict | None) -> None:
+def follow(p: Plan, cmp_dir: Path | None, manifest: dict | None, stop: faults.StopSignals | None = None) -> None:
     """A non-lead process: its share of each program process 0 trains (train_and_write's follower path,
     no files), making the same choices from the same files and asking for a stop at the same points."""
     from gedisc_jax.host.checkpoint import NoUsableCheckpoint
@@ -90,10 +90,10 @@ def follow(p: Plan, cmp_dir: Path | None, manifest: dict | None) -> None:
         kind, where = _program_state(cmp_dir, manifest, i, q)
         if kind in ("done", "recorded"):
             continue
-        if (signum := faults.stop_requested()) is not None:
+        if (signum := faults.stop_requested(stop)) is not None:
             raise faults.Interrupted(signum, 0, None, f"interrupted before program {i}")
         run = lambda resume_dir: train_and_write(q.cfg, q.hp, q.run_opts, q.flat, name=q.name,  # noqa: E731
-                                                 label=q.label, resume_dir=resume_dir)
+                                                 label=q.label, resume_dir=resume_dir, stop=stop)
         try:
             run(where if kind == "resume" else None)
         except NoUsableCheckpoint:
@@ -102,7 +102,8 @@ def follow(p: Plan, cmp_dir: Path | None, manifest: dict | None) -> None:
             run(None)
 
 
-def compare(p: Plan, argv: list[str], cmp_dir: Path | None, manifest: dict | None) -> dict:
+def compare(p: Plan, argv: list[str], cmp_dir: Path | None, manifest: dict | None,
+            stop: faults.StopSignals | None = None) -> dict:
     from gedisc_jax.host.checkpoint import NoUsableCheckpoint
     from gedisc_jax.reporting.report import MANIFEST, load_runs, write_report
     from gedisc_jax.reporting.results import new_run_dir
@@ -144,7 +145,7 @@ def compare(p: Plan, argv: list[str], cmp_dir: Path | None, manifest: dict | Non
             print(program_kept_line(where, Path(known["run_dir"]).name), flush=True)
             summaries.append(known)
             continue
-        if kind != "recorded" and (signum := faults.stop_requested()) is not None:
+        if kind != "recorded" and (signum := faults.stop_requested(stop)) is not None:
             raise faults.Interrupted(signum, 0, None, f"interrupted before {where}; continue with: {resume_cmd}")
         print(f"\n{where}", flush=True)
         resume_dir = known if kind == "resume" else None
@@ -161,7 +162,7 @@ def compare(p: Plan, argv: list[str], cmp_dir: Path | None, manifest: dict | Non
             if summary is None:
                 run = lambda resume_dir: train_and_write(  # noqa: E731
                     q.cfg, q.hp, {**q.run_opts, "out": str(cmp_dir)}, q.flat, name=q.name, label=q.label,
-                    resume_dir=resume_dir, on_run_dir=on_run_dir, continue_with=resume_cmd)
+                    resume_dir=resume_dir, on_run_dir=on_run_dir, continue_with=resume_cmd, stop=stop)
                 try:
                     summary = run(resume_dir)
                 except NoUsableCheckpoint as e:

@@ -278,7 +278,7 @@ class NonFiniteError(RuntimeError):
 
 def run(cfg: TrainConfig, hp: Hyperparams, seeds: int = 1, seed: int = 0, chunks: int = 20,
         on_chunk: Callable | None = None, checkpoints=None, resume: bool = False,
-        eval_calls_min: int = EVAL_CALLS_MIN) -> RunResult:
+        eval_calls_min: int = EVAL_CALLS_MIN, stop: faults.StopSignals | None = None) -> RunResult:
     """Train ``seeds`` seeds of ``cfg`` as one compiled program.
 
     ``on_chunk(done_evals, eval_steps, eval_returns [seeds, n], metrics {name: [seeds, iters]})``
@@ -287,23 +287,24 @@ def run(cfg: TrainConfig, hp: Hyperparams, seeds: int = 1, seed: int = 0, chunks
     run continues from its latest checkpoint (``on_chunk`` first receives the restored rows at once); a
     host-stepped env's training envs are then reset afresh (``CompiledRun.fresh_envs``), so only JAX-native
     envs resume bit-identically. A NaN/Inf raises ``NonFiniteError`` after the chunk it appears in; the last
-    checkpoint stays. ``eval_calls_min``: see ``eval_group_chunks``."""
+    checkpoint stays. ``eval_calls_min``: see ``eval_group_chunks``. ``stop``: the command's SIGINT/SIGTERM
+    flag, asked after each chunk (None: the run never stops early)."""
     validate(cfg, hp)
     return _train(cfg, hp, seeds, seed, chunks, on_chunk, points=0, checkpoints=checkpoints, resume=resume,
-                  eval_calls_min=eval_calls_min)
+                  eval_calls_min=eval_calls_min, stop=stop)
 
 
 def run_sweep(cfg: TrainConfig, hps: Sequence[Hyperparams], seeds: int = 1, seed: int = 0, chunks: int = 20,
-              on_chunk: Callable | None = None) -> RunResult:
+              on_chunk: Callable | None = None, stop: faults.StopSignals | None = None) -> RunResult:
     """Train every hyperparameter set of ``hps`` on ``seeds`` seeds as one compiled program (one
     compile for the whole grid). The result's run axis is point-major: ``len(hps) × seeds`` rows."""
     for hp in hps:
         validate(cfg, hp)
-    return _train(cfg, list(hps), seeds, seed, chunks, on_chunk, points=len(hps))
+    return _train(cfg, list(hps), seeds, seed, chunks, on_chunk, points=len(hps), stop=stop)
 
 
 def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None, resume: bool = False,
-           eval_calls_min: int = EVAL_CALLS_MIN) -> RunResult:
+           eval_calls_min: int = EVAL_CALLS_MIN, stop: faults.StopSignals | None = None) -> RunResult:
     t_start = time.perf_counter()
     compiled, cached = compiled_run(cfg, seeds, seed, chunks, points, eval_calls_min)
     compile_s = 0.0 if cached else compiled.compile_s
@@ -413,11 +414,11 @@ def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None
                 # the next chunk donates this state's buffers, so save before dispatching it
                 read_until(None)
                 checkpoints.save(c, state, evals, metrics)
-            if c < compiled.num_chunks - 1 and faults.stop_requested():  # faults: SIGINT/SIGTERM after this chunk
+            if c < compiled.num_chunks - 1 and faults.stop_requested(stop):  # SIGINT/SIGTERM after this chunk
                 # evaluate what waits and read everything, so that the checkpoint holds the logs up to chunk c
                 dispatch_evals(c)
                 read_until(None)
-                raise faults.interrupt(c, (c + 1) * per_chunk_iters, checkpoints, state, evals, metrics)
+                raise faults.interrupt(c, (c + 1) * per_chunk_iters, checkpoints, state, evals, metrics, stop)
         read_until(None)
     except NonFiniteError:
         evaluate_before_nan(c)

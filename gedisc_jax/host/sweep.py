@@ -114,7 +114,8 @@ def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float
           chunks: int = 20, memory_bytes: int | None = None, on_chunk: Callable | None = None,
           on_plan: Callable | None = print, value_clip_follows_eps1: bool = False,
           points_per_program: int | None = None, done_groups: Mapping[int, object] | None = None,
-          on_group: Callable | None = None, on_start: Callable | None = None) -> SweepResult:
+          on_group: Callable | None = None, on_start: Callable | None = None,
+          stop: faults.StopSignals | None = None) -> SweepResult:
     """Train every point of ``grid`` (on top of ``base``) on ``seeds`` seeds; see the module docstring.
 
     ``on_chunk(group, done_evals, eval_steps, eval_returns [points_in_group·seeds, n], metrics)`` is
@@ -124,7 +125,8 @@ def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float
 
     Resuming: ``points_per_program`` fixes the groups (the plan of the first attempt), ``done_groups``
     {group: its earlier result} are not trained again, and ``on_group(group, result)`` is called as each
-    group finishes (to keep it); ``on_start(plan)`` before the first. A SIGINT/SIGTERM (``faults``) stops after the chunk in flight."""
+    group finishes (to keep it); ``on_start(plan)`` before the first. A SIGINT/SIGTERM (``stop``, the command's
+    ``faults.StopSignals``) stops after the chunk in flight."""
     import time
 
     from gedisc_jax.core.algorithms import ALGORITHMS
@@ -159,13 +161,14 @@ def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float
         if done_groups and g in done_groups:
             parts.append(done_groups[g])
             continue
-        if (signum := faults.stop_requested()) is not None:
+        if (signum := faults.stop_requested(stop)) is not None:
             stop = faults.Interrupted(signum, 0, None, f"interrupted before group {g + 1} of {plan.programs}")
             stop.group = g
             raise stop
         callback = None if on_chunk is None else (lambda *a, g=g: on_chunk(g, *a))
         try:
-            r = run_sweep(cfg, hps[g * k:(g + 1) * k], seeds=seeds, seed=seed, chunks=chunks, on_chunk=callback)
+            r = run_sweep(cfg, hps[g * k:(g + 1) * k], seeds=seeds, seed=seed, chunks=chunks, on_chunk=callback,
+                          stop=stop)
         except faults.Interrupted as e:
             e.group = g  # which group was in flight
             raise

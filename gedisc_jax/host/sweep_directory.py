@@ -84,7 +84,8 @@ def load_group(sweep_dir: Path, g: int):
             train_episodes={k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("episodes/")})
 
 
-def sweep_into_directory(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, sweep_dir, manifest) -> list[dict]:
+def sweep_into_directory(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, sweep_dir, manifest,
+                         stop: faults.StopSignals | None = None) -> list[dict]:
     follows = flat.get("value_clip") is None and "value_clip" not in grid
     from gedisc_jax.config import ConfigError, validate
     from gedisc_jax.host.sweep import grid_points
@@ -101,7 +102,7 @@ def sweep_into_directory(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, s
 
     memory_bytes = None if memory_gb is None else int(memory_gb * 1024 ** 3)
     sweep_args = dict(seeds=run_opts["seeds"], seed=run_opts["seed"], chunks=run_opts["chunks"],
-                      memory_bytes=memory_bytes, value_clip_follows_eps1=follows)
+                      memory_bytes=memory_bytes, value_clip_follows_eps1=follows, stop=stop)
     if not join_processes(run_opts):  # another host of a distributed sweep: its share; process 0 writes
         resumed = {} if manifest is None else dict(points_per_program=manifest["points_per_program"],
                                                    done_groups={g: load_group(sweep_dir, g) for g in manifest["done"]})

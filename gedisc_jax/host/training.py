@@ -50,7 +50,7 @@ def autotune_note(cfg, backend: str, xla_flags: str) -> str | None:
             "trained 28x slower with it on an H100 (docs/BENCHMARKS.md); drop the flag to let XLA time cuDNN's algorithms")
 
 
-def run_follower(cfg, hp, run_opts: dict, checkpoints=None, resume: bool = False) -> dict:
+def run_follower(cfg, hp, run_opts: dict, checkpoints=None, resume: bool = False, stop=None) -> dict:
     """A non-lead process of a distributed run: the same compiled program over its devices, no files of
     its own (it takes part in every checkpoint save and restore, which are collective)."""
     from gedisc_jax.host.runner import run
@@ -58,7 +58,7 @@ def run_follower(cfg, hp, run_opts: dict, checkpoints=None, resume: bool = False
 
     try:
         result = run(cfg, hp, seeds=run_opts["seeds"], seed=run_opts["seed"], chunks=run_opts["chunks"],
-                     checkpoints=checkpoints, resume=resume)
+                     checkpoints=checkpoints, resume=resume, stop=stop)
     finally:
         if checkpoints:
             checkpoints.close()
@@ -66,7 +66,8 @@ def run_follower(cfg, hp, run_opts: dict, checkpoints=None, resume: bool = False
 
 
 def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | None = None,
-                    label: str | None = None, resume_dir=None, on_run_dir=None, continue_with: str | None = None) -> dict:
+                    label: str | None = None, resume_dir=None, on_run_dir=None, continue_with: str | None = None,
+                    stop: faults.StopSignals | None = None) -> dict:
     """Train a validated config on ``run_opts['seeds']`` seeds as one compiled program and write a run
     directory under ``run_opts['out']`` (config.yaml, eval.csv, metrics.csv, tb/, summary.json,
     curve.png); print progress and the closing table. Returns the summary (summary.json's content).
@@ -124,11 +125,10 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
         if resume_dir is not None and not checkpoints.usable_steps():  # checksums, before anything compiles
             checkpoints.close()
             raise checkpoints._none_usable()
-    stop = faults.active()
     if stop is not None and checkpoints is None:  # SIGTERM with checkpoint_every=0: a preemption checkpoint
         stop.checkpoint_factory = lambda: Checkpoints(run_dir, 0, per_chunk, keep)
     if not lead:
-        return run_follower(cfg, hp, run_opts, checkpoints, resume=resume_dir is not None)
+        return run_follower(cfg, hp, run_opts, checkpoints, resume=resume_dir is not None, stop=stop)
     seeds = run_opts["seeds"]
     print(run_header(cfg, seeds, run_dir), flush=True)
     import jax
@@ -156,7 +156,7 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
         try:
             writer = RunWriter(run_dir, seeds, cfg.batch_size)
             result = run(cfg, hp, seeds=seeds, seed=run_opts["seed"], chunks=run_opts["chunks"], on_chunk=on_chunk,
-                         checkpoints=checkpoints, resume=resume_dir is not None)
+                         checkpoints=checkpoints, resume=resume_dir is not None, stop=stop)
         finally:
             if progress:
                 progress.close()
