@@ -110,28 +110,56 @@ class SweepResult:
         return mean_return(self.eval_returns)
 
 
+def memory_plan(cfg: TrainConfig, points: int, seeds: int, memory_bytes: int | None,
+                points_per_program: int | None) -> SweepPlan:
+    """The groups of ``points`` × ``seeds`` runs that fit the device memory (``memory_bytes`` overrides it), or
+    the groups of an earlier attempt (``points_per_program``)."""
+    from gedisc_jax.core.algorithms import ALGORITHMS
+    from gedisc_jax.envs.registry import make_env
+
+    from .runner import usable_devices
+
+    env = make_env(cfg.env, cfg.episode_length, cfg.host_vector, cfg.atari_engine)
+    # the algorithm's trainer says what one run holds (train.estimate_run_bytes: M batches; ACER: its replay)
+    trainer = ALGORITHMS[cfg.algo].trainer
+    run_bytes = trainer.run_bytes(cfg, env, 1 if cfg.network == "nature_cnn" else 4)
+    budget = int(MEMORY_FRACTION * (memory_bytes or device_memory_bytes()))
+    # atari_engine=ffi keeps every run on one device
+    plan = plan_sweep(points, seeds, run_bytes, budget, usable_devices(getattr(env, "single_device", False)))
+    if points_per_program is not None:
+        if points_per_program <= 0 or points % points_per_program:
+            raise ConfigError(f"points_per_program={points_per_program} must divide the {points} points")
+        plan = dataclasses.replace(plan, points_per_program=points_per_program)
+    return plan
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepResume:
+    """What a resumable sweep keeps of its groups: ``points_per_program`` fixes them (the plan of the first
+    attempt), ``done_groups`` {group: its earlier result} are not trained again, ``on_start(plan)`` is called
+    before the first group and ``on_group(group, result)`` as each finishes (to keep it)."""
+
+    points_per_program: int | None = None
+    done_groups: Mapping[int, object] = dataclasses.field(default_factory=dict)
+    on_start: Callable | None = None
+    on_group: Callable | None = None
+
+
 def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float]], seeds: int = 1, seed: int = 0,
           chunks: int = 20, memory_bytes: int | None = None, on_chunk: Callable | None = None,
           on_plan: Callable | None = print, value_clip_follows_eps1: bool = False,
-          points_per_program: int | None = None, done_groups: Mapping[int, object] | None = None,
-          on_group: Callable | None = None, on_start: Callable | None = None,
-          stop: faults.StopSignals | None = None) -> SweepResult:
+          resume: SweepResume = SweepResume(), stop: faults.StopSignals | None = None) -> SweepResult:
     """Train every point of ``grid`` (on top of ``base``) on ``seeds`` seeds; see the module docstring.
 
     ``on_chunk(group, done_evals, eval_steps, eval_returns [points_in_group·seeds, n], metrics)`` is
     called after each chunk of each program call; ``on_plan`` receives the memory plan's one-line text.
     ``value_clip_follows_eps1``: each point's value clip is its ε₁ (the GeDISC code's rule, what
-    ``value_clip: null`` means in the config).
-
-    Resuming: ``points_per_program`` fixes the groups (the plan of the first attempt), ``done_groups``
-    {group: its earlier result} are not trained again, and ``on_group(group, result)`` is called as each
-    group finishes (to keep it); ``on_start(plan)`` before the first. A SIGINT/SIGTERM (``stop``, the command's
-    ``faults.StopSignals``) stops after the chunk in flight."""
+    ``value_clip: null`` means in the config). ``resume``: the groups of an earlier attempt and the hooks that
+    keep each new one (``SweepResume``). A SIGINT/SIGTERM (``stop``, the command's ``faults.StopSignals``)
+    stops after the chunk in flight."""
     import time
 
-    from gedisc_jax.core.algorithms import ALGORITHMS
-    from gedisc_jax.envs.registry import make_env
-    from .runner import run_sweep, usable_devices
+    from .runner import run_sweep
 
     points = grid_points(grid)
     hps = [base.replace(**p) for p in points]
@@ -139,21 +167,12 @@ def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float
         hps = [hp.replace(value_clip=hp.eps1) for hp in hps]
     for hp in hps:
         validate(cfg, hp)
-    env = make_env(cfg.env, cfg.episode_length, cfg.host_vector, cfg.atari_engine)
-    # the algorithm's trainer says what one run holds (train.estimate_run_bytes: M batches; ACER: its replay)
-    trainer = ALGORITHMS[cfg.algo].trainer
-    run_bytes = trainer.run_bytes(cfg, env, 1 if cfg.network == "nature_cnn" else 4)
-    budget = int(MEMORY_FRACTION * (memory_bytes or device_memory_bytes()))
-    # atari_engine=ffi keeps every run on one device
-    plan = plan_sweep(len(points), seeds, run_bytes, budget, usable_devices(getattr(env, "single_device", False)))
-    if points_per_program is not None:
-        if points_per_program <= 0 or len(points) % points_per_program:
-            raise ConfigError(f"points_per_program={points_per_program} must divide the {len(points)} points")
-        plan = dataclasses.replace(plan, points_per_program=points_per_program)
+    plan = memory_plan(cfg, len(points), seeds, memory_bytes, resume.points_per_program)
     if on_plan:
         on_plan(plan.describe())
-    if on_start:
-        on_start(plan)
+    if resume.on_start:
+        resume.on_start(plan)
+    done_groups, on_group = resume.done_groups, resume.on_group
     t0 = time.perf_counter()
     parts, compile_s = [], 0.0
     k = plan.points_per_program
@@ -162,9 +181,9 @@ def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float
             parts.append(done_groups[g])
             continue
         if (signum := faults.stop_requested(stop)) is not None:
-            stop = faults.Interrupted(signum, 0, None, f"interrupted before group {g + 1} of {plan.programs}")
-            stop.group = g
-            raise stop
+            interrupted = faults.Interrupted(signum, 0, None, f"interrupted before group {g + 1} of {plan.programs}")
+            interrupted.group = g
+            raise interrupted
         callback = None if on_chunk is None else (lambda *a, g=g: on_chunk(g, *a))
         try:
             r = run_sweep(cfg, hps[g * k:(g + 1) * k], seeds=seeds, seed=seed, chunks=chunks, on_chunk=callback,

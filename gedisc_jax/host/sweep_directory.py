@@ -98,15 +98,15 @@ def sweep_into_directory(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, s
     from omegaconf import OmegaConf
 
     from gedisc_jax.reporting.results import CONFIG_FILE, new_run_dir
-    from gedisc_jax.host.sweep import sweep
+    from gedisc_jax.host.sweep import SweepResume, sweep
 
     memory_bytes = None if memory_gb is None else int(memory_gb * 1024 ** 3)
     sweep_args = dict(seeds=run_opts["seeds"], seed=run_opts["seed"], chunks=run_opts["chunks"],
                       memory_bytes=memory_bytes, value_clip_follows_eps1=follows, stop=stop)
     if not join_processes(run_opts):  # another host of a distributed sweep: its share; process 0 writes
-        resumed = {} if manifest is None else dict(points_per_program=manifest["points_per_program"],
-                                                   done_groups={g: load_group(sweep_dir, g) for g in manifest["done"]})
-        sweep(cfg, hp, grid, on_plan=None, **resumed, **sweep_args)  # the groups process 0 trains, no more
+        resumed = SweepResume() if manifest is None else SweepResume(
+            manifest["points_per_program"], {g: load_group(sweep_dir, g) for g in manifest["done"]})
+        sweep(cfg, hp, grid, on_plan=None, resume=resumed, **sweep_args)  # the groups process 0 trains, no more
         return []
     resuming = sweep_dir is not None
     if not resuming:
@@ -152,9 +152,9 @@ def sweep_into_directory(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, s
         save_manifest()
 
     try:
-        result = sweep(cfg, hp, grid, on_chunk=on_chunk, on_plan=on_plan, done_groups=done, on_group=on_group,
-                       points_per_program=manifest["points_per_program"],
-                       on_start=lambda plan: _record_plan(manifest, plan, save_manifest), **sweep_args)
+        resume = SweepResume(manifest["points_per_program"], done, on_group=on_group,
+                             on_start=lambda plan: _record_plan(manifest, plan, save_manifest))
+        result = sweep(cfg, hp, grid, on_chunk=on_chunk, on_plan=on_plan, resume=resume, **sweep_args)
         rows = write_sweep(sweep_dir, result, run_opts, flat)
     except faults.Interrupted as e:
         g = getattr(e, "group", None)

@@ -80,32 +80,13 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
     (``Interrupted``) — each saying how to continue (``continue_with``, default this command's
     ``resume=RUN_DIR``); no usable checkpoint to resume from (``NoUsableCheckpoint``, exit code 2)."""
     # Heavy imports only once the input is known to be good.
-    from omegaconf import OmegaConf
-
     from gedisc_jax.envs.gymnasium import HostEnvError
-    from gedisc_jax.host.checkpoint import CheckpointError, Checkpoints, NoUsableCheckpoint
-    from gedisc_jax.host.runner import NonFiniteError, blocks_per_chunk, run
-    from gedisc_jax.reporting.results import (RunWriter, eval_axis_label, new_run_dir, plot_curve, summarize,
-                                              write_summary)
+    from gedisc_jax.host.checkpoint import CheckpointError, NoUsableCheckpoint
+    from gedisc_jax.host.runner import NonFiniteError, blocks_per_chunk
 
     lead = join_processes(run_opts)
     if resume_dir is None:
-        run_dir, error = None, None
-        if lead:
-            try:
-                run_dir = new_run_dir(run_opts["out"], name or f"{cfg.env}_{cfg.algo}")
-            except OSError as e:
-                run_dir, error = None, f"cannot create a run directory under out={run_opts['out']!r}: {e.strerror or e}"
-            else:
-                try:
-                    faults.atomic_write(run_dir / CONFIG_FILE, OmegaConf.to_yaml(OmegaConf.create(
-                        {**flat_config, **run_opts})), site="config.yaml")
-                except faults.WriteFailed as e:
-                    error = f"{e}; nothing was trained"
-                    run_dir = None
-        run_dir = share_path(run_dir)  # the other processes need it for the (collective) checkpoints
-        if run_dir is None:
-            raise BadInput(error or "process 0 could not create the run directory (see its output)")
+        run_dir = make_run_dir(cfg, run_opts, flat_config, name, lead)
     else:
         run_dir = resume_dir
         if lead:
@@ -114,65 +95,12 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
         on_run_dir(run_dir)
     resume_cmd = continue_with or f"python -m experiments.run resume={run_dir}"
     per_chunk = blocks_per_chunk(cfg.num_evals, run_opts["chunks"]) * cfg.iters_per_eval
-    keep = run_opts["keep_checkpoints"]
-    checkpoints = None
-    if run_opts["checkpoint_every"] > 0 or resume_dir is not None:
-        try:
-            quiet = {} if lead else {"warn": lambda message: None}  # process 0 tells
-            checkpoints = Checkpoints(run_dir, run_opts["checkpoint_every"], per_chunk, keep, **quiet)
-        except CheckpointError as e:
-            raise BadInput(str(e)) from None
-        if resume_dir is not None and not checkpoints.usable_steps():  # checksums, before anything compiles
-            checkpoints.close()
-            raise checkpoints._none_usable()
-    if stop is not None and checkpoints is None:  # SIGTERM with checkpoint_every=0: a preemption checkpoint
-        stop.checkpoint_factory = lambda: Checkpoints(run_dir, 0, per_chunk, keep)
+    checkpoints = open_checkpoints(run_dir, run_opts, per_chunk, resume_dir is not None, lead, stop)
     if not lead:
         return run_follower(cfg, hp, run_opts, checkpoints, resume=resume_dir is not None, stop=stop)
-    seeds = run_opts["seeds"]
-    print(run_header(cfg, seeds, run_dir), flush=True)
-    import jax
-
-    for note in (steps_note(cfg), autotune_note(cfg, jax.default_backend(), os.environ.get("XLA_FLAGS", "")),
-                 resume_note(cfg) if resume_dir is not None else None):
-        if note is not None:
-            print(note, flush=True)
-    devices = jax.devices()
-    print(f"compiling for {jax.default_backend()} ({devices[0].device_kind} × {len(devices)}; one program for "
-          f"all seeds)…", flush=True)
-    progress = None
-    writer = None
-
-    def on_chunk(done_evals, steps, evals, metrics):
-        nonlocal progress
-        if progress is None:
-            progress = Progress(cfg.env_steps, seeds, run_opts["progress"])
-        writer.write_chunk(steps, evals, metrics)
-        if metrics:
-            progress.trained(done_evals * cfg.eval_every)
-        progress.evaluated(steps, evals.mean(axis=0))
-
+    print_preamble(cfg, run_opts["seeds"], run_dir, resume_dir is not None)
     try:
-        try:
-            writer = RunWriter(run_dir, seeds, cfg.batch_size)
-            result = run(cfg, hp, seeds=seeds, seed=run_opts["seed"], chunks=run_opts["chunks"], on_chunk=on_chunk,
-                         checkpoints=checkpoints, resume=resume_dir is not None, stop=stop)
-        finally:
-            if progress:
-                progress.close()
-            if writer:
-                writer.close()
-            if checkpoints:
-                checkpoints.close()
-        summary = summarize(result, cfg.env, cfg.algo)
-        if label is not None:
-            summary["label"] = label
-        summary["run_dir"] = str(run_dir)
-        shown = cfg.algo if label is None else label
-        plot_curve(run_dir / CURVE_FILE, result.eval_steps, result.eval_returns, shown,
-                   f"{cfg.env}: {shown}, {seeds} seeds (mean ± std)",
-                   eval_axis_label(cfg.eval_episodes, cfg.eval_policy))
-        write_summary(run_dir / SUMMARY_FILE, summary)  # last: it marks the run as finished
+        summary = train_logged(cfg, hp, run_opts, run_dir, checkpoints, resume_dir is not None, label, stop)
     except faults.Interrupted as e:
         raise faults.Interrupted(e.signum, e.iteration, e.checkpoint,
                                  interrupted_message(e, run_dir, resume_cmd, run_opts)) from None
@@ -186,6 +114,109 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
     except HostEnvError as e:  # a host env's worker died: one line, how to continue
         raise faults.Fault(f"{e}; {kept_message(run_dir, per_chunk, resume_cmd, None)}") from None
     print_table(summary)
+    return summary
+
+
+def make_run_dir(cfg, run_opts: dict, flat_config: dict, name: str | None, lead: bool):
+    """A new run directory with its config.yaml (process 0 makes it, the others are told where); a
+    ``BadInput`` if it cannot be made or written."""
+    from omegaconf import OmegaConf
+
+    from gedisc_jax.reporting.results import new_run_dir
+
+    run_dir, error = None, None
+    if lead:
+        try:
+            run_dir = new_run_dir(run_opts["out"], name or f"{cfg.env}_{cfg.algo}")
+        except OSError as e:
+            run_dir, error = None, f"cannot create a run directory under out={run_opts['out']!r}: {e.strerror or e}"
+        else:
+            try:
+                faults.atomic_write(run_dir / CONFIG_FILE, OmegaConf.to_yaml(OmegaConf.create(
+                    {**flat_config, **run_opts})), site="config.yaml")
+            except faults.WriteFailed as e:
+                error = f"{e}; nothing was trained"
+                run_dir = None
+    run_dir = share_path(run_dir)  # the other processes need it for the (collective) checkpoints
+    if run_dir is None:
+        raise BadInput(error or "process 0 could not create the run directory (see its output)")
+    return run_dir
+
+
+def open_checkpoints(run_dir, run_opts: dict, per_chunk: int, resuming: bool, lead: bool, stop):
+    """The run's checkpoints (None when off), checked before anything compiles when resuming; without them,
+    ``stop`` gets a factory for a SIGTERM's preemption checkpoint."""
+    from gedisc_jax.host.checkpoint import CheckpointError, Checkpoints
+
+    keep = run_opts["keep_checkpoints"]
+    checkpoints = None
+    if run_opts["checkpoint_every"] > 0 or resuming:
+        try:
+            quiet = {} if lead else {"warn": lambda message: None}  # process 0 tells
+            checkpoints = Checkpoints(run_dir, run_opts["checkpoint_every"], per_chunk, keep, **quiet)
+        except CheckpointError as e:
+            raise BadInput(str(e)) from None
+        if resuming and not checkpoints.usable_steps():  # checksums, before anything compiles
+            checkpoints.close()
+            raise checkpoints._none_usable()
+    if stop is not None and checkpoints is None:  # SIGTERM with checkpoint_every=0: a preemption checkpoint
+        stop.checkpoint_factory = lambda: Checkpoints(run_dir, 0, per_chunk, keep)
+    return checkpoints
+
+
+def print_preamble(cfg, seeds: int, run_dir, resuming: bool) -> None:
+    """The run header, the notes that apply and the line naming the backend compiled for."""
+    import jax
+
+    print(run_header(cfg, seeds, run_dir), flush=True)
+    for note in (steps_note(cfg), autotune_note(cfg, jax.default_backend(), os.environ.get("XLA_FLAGS", "")),
+                 resume_note(cfg) if resuming else None):
+        if note is not None:
+            print(note, flush=True)
+    devices = jax.devices()
+    print(f"compiling for {jax.default_backend()} ({devices[0].device_kind} × {len(devices)}; one program for "
+          f"all seeds)…", flush=True)
+
+
+def train_logged(cfg, hp, run_opts: dict, run_dir, checkpoints, resuming: bool, label: str | None, stop) -> dict:
+    """The run itself, its logs streamed after each chunk (eval.csv, metrics.csv, tb/, the progress line), then
+    curve.png and summary.json (last: it marks the run as finished). Returns the summary."""
+    from gedisc_jax.host.runner import run
+    from gedisc_jax.reporting.results import RunWriter, eval_axis_label, plot_curve, summarize, write_summary
+
+    seeds = run_opts["seeds"]
+    progress = None
+    writer = None
+
+    def on_chunk(done_evals, steps, evals, metrics):
+        nonlocal progress
+        if progress is None:
+            progress = Progress(cfg.env_steps, seeds, run_opts["progress"])
+        writer.write_chunk(steps, evals, metrics)
+        if metrics:
+            progress.trained(done_evals * cfg.eval_every)
+        progress.evaluated(steps, evals.mean(axis=0))
+
+    try:
+        writer = RunWriter(run_dir, seeds, cfg.batch_size)
+        result = run(cfg, hp, seeds=seeds, seed=run_opts["seed"], chunks=run_opts["chunks"], on_chunk=on_chunk,
+                     checkpoints=checkpoints, resume=resuming, stop=stop)
+    finally:
+        if progress:
+            progress.close()
+        if writer:
+            writer.close()
+        if checkpoints:
+            checkpoints.close()
+    summary = summarize(result, cfg.env, cfg.algo)
+    if label is not None:
+        summary["label"] = label
+    summary["run_dir"] = str(run_dir)
+    shown = cfg.algo if label is None else label
+    plot_curve(run_dir / CURVE_FILE, result.eval_steps, result.eval_returns, shown,
+               f"{cfg.env}: {shown}, {seeds} seeds (mean ± std)",
+               eval_axis_label(cfg.eval_episodes, cfg.eval_policy))
+    write_summary(run_dir / SUMMARY_FILE, summary)  # last: it marks the run as finished
     return summary
 
 
