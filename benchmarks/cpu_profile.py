@@ -42,7 +42,7 @@ def profile(env: str, algo: str, seeds: int, stored: int, reps: int, overrides: 
     from gedisc_jax.core.algorithms import make_train
     from gedisc_jax.core.buffer import add_batch
     from gedisc_jax.core.rollout import collect_rollout
-    from gedisc_jax.core.update import run_epochs
+    from gedisc_jax.core.update import StepCoefficients, run_epochs
 
     flat = compose([f"env={env}", f"algo={algo}", *overrides])
     for k in RUN_KEYS:
@@ -75,7 +75,7 @@ def profile(env: str, algo: str, seeds: int, stored: int, reps: int, overrides: 
     def epochs(state, pre):
         lr, critic_lr = trainer._learning_rates(state, hp, state.iteration + 1)
         return run_epochs(jax.random.fold_in(state.key, 2), state.params, state.opt_state, pre.samples, pre.included,
-                          trainer.networks, hp, state.alpha, lr, critic_lr, cfg, None, trainer.parts)
+                          trainer.networks, StepCoefficients(hp, state.alpha, lr, critic_lr), cfg, None, trainer.parts)
 
     epochs_fn = jax.jit(jax.vmap(epochs))
     eval_fn = jax.jit(jax.vmap(trainer.evaluate))

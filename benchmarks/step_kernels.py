@@ -26,7 +26,7 @@ import optax  # noqa: E402
 from gedisc_jax import preset  # noqa: E402
 from gedisc_jax.core.networks import make_networks  # noqa: E402
 from gedisc_jax.core.objectives import OBJECTIVES  # noqa: E402
-from gedisc_jax.core.update import Samples, run_epochs  # noqa: E402
+from gedisc_jax.core.update import Samples, StepCoefficients, run_epochs  # noqa: E402
 
 SKIP = {"parameter", "tuple", "get-tuple-element", "constant", "bitcast", "copy-start", "copy-done"}
 
@@ -53,7 +53,7 @@ def main():
     opt_state = optax.scale_by_adam(eps=cfg.adam_eps).init(params)
     args = (jax.random.PRNGKey(1), params, opt_state, samples, included, networks, hp.as_arrays(), jnp.float32(1.0),
             jnp.float32(3e-4), jnp.float32(3e-4), cfg)
-    fn = lambda *xs: run_epochs(*xs[:5], networks, *xs[5:9], cfg)
+    fn = lambda *xs: run_epochs(*xs[:5], networks, StepCoefficients(*xs[5:9]), cfg)
     hlo = jax.jit(fn).lower(*[x for i, x in enumerate(args) if i not in (5, 10)]).compile().as_text()
     # computations: "name { ... }" blocks; the gradient step is the innermost loop body with a gather
     comps = dict(re.findall(r"\n(?:ENTRY )?%?([\w.\-]+) [^\n]*\{\n(.*?)\n\}", hlo, re.S))

@@ -18,7 +18,8 @@ from gedisc_jax.core.networks import make_networks
 from gedisc_jax.core.parts import parts_of
 from gedisc_jax.core.sampling import SAMPLERS
 from gedisc_jax.core.update import (DIAGNOSTIC_METRICS, STEP_METRICS, Samples, clip_by_global_norm, minibatch_loss,
-                                    minibatch_widths, pack_samples, run_epochs, width_index)
+                                    StepCoefficients, minibatch_widths, pack_samples, run_epochs,
+                                    width_index)
 from helpers import close, f32
 
 OBS, ACT, N, S = 3, 2, 32, 4  # obs dim, action dim, batch size, minibatches
@@ -162,8 +163,9 @@ def test_run_epochs_equals_the_plain_loop(case):
     actor_lr, critic_lr = 3e-3, 1e-3 if cfg.optimizer == "split" else 3e-3
     opt_state = optax.scale_by_adam(eps=cfg.adam_eps).init(params)
     got_params, got_opt, metrics = jax.jit(
-        lambda p, o, smp: run_epochs(key, p, o, smp, included, networks, hp.as_arrays(), jnp.float32(0.5),
-                                     jnp.float32(actor_lr), jnp.float32(critic_lr), cfg))(params, opt_state, samples)
+        lambda p, o, smp: run_epochs(key, p, o, smp, included, networks, StepCoefficients(
+            hp.as_arrays(), jnp.float32(0.5), jnp.float32(actor_lr), jnp.float32(critic_lr)), cfg))(
+        params, opt_state, samples)
     want_params, want_mu, want_nu, want_steps, want_diags = reference_epochs(
         key, params, samples, included, networks, hp, 0.5, actor_lr, critic_lr, cfg)
     tol = dict(rtol=2e-4, atol=2e-6)
@@ -201,8 +203,9 @@ def test_diagnostics_do_not_change_the_update(case):
 
     def update(diagnostics):
         return jax.jit(lambda p, o, smp: run_epochs(jax.random.PRNGKey(3), p, o, smp, jnp.asarray(included),
-                                                    networks, hp, jnp.float32(0.5), jnp.float32(3e-3),
-                                                    jnp.float32(3e-3), cfg, diagnostics=diagnostics))(
+                                                    networks, StepCoefficients(hp, jnp.float32(0.5), jnp.float32(3e-3),
+                                                                               jnp.float32(3e-3)),
+                                                    cfg, diagnostics=diagnostics))(
             params, opt_state, samples)
 
     with_diag, without = update(True), update(False)
@@ -226,8 +229,8 @@ def test_width_follows_the_largest_n_act_over_a_named_run_axis():
     keys = jax.random.split(jax.random.PRNGKey(6), 2)
 
     def one(key, inc, axis):
-        return run_epochs(key, params, opt_state, samples, inc, networks, hp, jnp.float32(1.0),
-                          jnp.float32(3e-3), jnp.float32(3e-3), cfg, axis)
+        return run_epochs(key, params, opt_state, samples, inc, networks,
+                          StepCoefficients(hp, jnp.float32(1.0), jnp.float32(3e-3), jnp.float32(3e-3)), cfg, axis)
 
     together = jax.jit(jax.vmap(lambda k, i: one(k, i, "runs"), axis_name="runs"))(keys, included)
     np.testing.assert_array_equal(np.asarray(together[2]["minibatch_rows"]), [8 * (N // S)] * 2)  # n_act 5 → 8

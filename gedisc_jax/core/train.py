@@ -24,7 +24,7 @@ from .normalization import Normalizer
 from .parts import Parts, parts_of
 from .pre_update import PreUpdate, pre_update
 from .rollout import EpisodeLog, collect_rollout
-from .update import make_optimizer, run_epochs
+from .update import StepCoefficients, make_optimizer, run_epochs
 
 
 class TrainState(struct.PyTreeNode):
@@ -182,8 +182,8 @@ class Trainer:
         k = state.iteration + 1
         lr, critic_lr = self._learning_rates(state, hp, k)
         params, opt_state, step_metrics = run_epochs(
-            k_upd, state.params, state.opt_state, pre.samples, pre.included, self.networks, hp,
-            state.alpha, lr, critic_lr, self.cfg, self.run_axis, self.parts)
+            k_upd, state.params, state.opt_state, pre.samples, pre.included, self.networks,
+            StepCoefficients(hp, state.alpha, lr, critic_lr), self.cfg, self.run_axis, self.parts)
         alpha = self._adapt_alpha(state.alpha, step_metrics, hp)
         actor_lr, lr_metrics = self.parts.lr_rule.after_update(state.actor_lr, params, self.networks, pre, hp,
                                                                 self.cfg)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import operator
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -129,9 +130,31 @@ def pack_samples(samples: Samples):
     return tuple(arrays), unpack
 
 
-def run_epochs(key, params, opt_state, samples: Samples, included, networks: Networks, hp, alpha,
-               actor_lr, critic_lr, cfg, run_axis: str | None = None, parts: Parts | None = None,
-               diagnostics: bool = True):
+class StepCoefficients(NamedTuple):
+    """What an iteration's gradient steps are taken with: the traced hyperparameters, α_IS and the learning
+    rates of the actor and (``optimizer='split'``) the critic."""
+
+    hp: object
+    alpha: object
+    actor_lr: object
+    critic_lr: object
+
+
+def flat_step_sizes(params, actor_lr, critic_lr, split: bool):
+    """(learning rate per parameter, mask of the parameters whose gradient is clipped: the actor's when
+    ``split``, else None) as flat vectors in ``ravel_pytree(params)``'s order."""
+    lrs = {"actor": actor_lr, "critic": critic_lr, "shared": actor_lr}
+    lr_vec, _ = ravel_pytree({g: jax.tree_util.tree_map(lambda p, g=g: jnp.full(p.shape, lrs[g], p.dtype), params[g])
+                              for g in params})
+    clip_mask = None
+    if split:  # GePPO: only the actor's gradient is clipped
+        clip_mask, _ = ravel_pytree({g: jax.tree_util.tree_map(lambda p, g=g: jnp.full(p.shape, g == "actor", p.dtype),
+                                                               params[g]) for g in params})
+    return lr_vec, clip_mask
+
+
+def run_epochs(key, params, opt_state, samples: Samples, included, networks: Networks, coefficients: StepCoefficients,
+               cfg, run_axis: str | None = None, parts: Parts | None = None, diagnostics: bool = True):
     """Epochs × minibatches gradient steps as nested ``lax.scan``s. ``cfg`` (a TrainConfig, static) sets the
     sizes and the optimiser split; ``parts`` (default ``parts_of(cfg)``, as the trainer looked them up)
     the sampler, objective and advantage normalisation. Returns
@@ -145,19 +168,14 @@ def run_epochs(key, params, opt_state, samples: Samples, included, networks: Net
     ``vmap`` axis over runs; the width then follows the largest n_act over the runs, so the switch is
     not batched (a batched switch would run every branch)."""
     parts = parts_of(cfg) if parts is None else parts
+    hp, alpha = coefficients.hp, coefficients.alpha
     optimizer = make_optimizer(cfg.adam_eps)
     per_batch = cfg.batch_size // cfg.minibatches
     packs, unpack = pack_samples(samples)
     flat, unravel = ravel_pytree(params)
     mu, _ = ravel_pytree(opt_state.mu)
     nu, _ = ravel_pytree(opt_state.nu)
-    lrs = {"actor": actor_lr, "critic": critic_lr, "shared": actor_lr}
-    lr_vec, _ = ravel_pytree({g: jax.tree_util.tree_map(lambda p, g=g: jnp.full(p.shape, lrs[g], p.dtype), params[g])
-                              for g in params})
-    clip_mask = None
-    if cfg.optimizer == "split":  # GePPO: only the actor's gradient is clipped
-        clip_mask, _ = ravel_pytree({g: jax.tree_util.tree_map(lambda p, g=g: jnp.full(p.shape, g == "actor", p.dtype),
-                                                               params[g]) for g in params})
+    lr_vec, clip_mask = flat_step_sizes(params, coefficients.actor_lr, coefficients.critic_lr, cfg.optimizer == "split")
 
     def loss_fn(flat_params, mb, mask, diagnostics):
         return minibatch_loss(unravel(flat_params), networks, mb, mask, hp, alpha, cfg.is_penalty, parts.objective,
