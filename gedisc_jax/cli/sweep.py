@@ -83,5 +83,4 @@ def sweep_main(argv: list[str], doc: str = "", usage: str = "") -> list[dict]:
         grid, rest, memory_gb = parse_grid(argv)
         cfg, hp, run_opts, flat = resolve(rest)
         with faults.StopSignals(run_opts["preempt_checkpoint"]) as stop:
-            return sweep_into_directory(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, sweep_dir, manifest,
-                                        stop)
+            return sweep_into_directory(argv, grid, memory_gb, cfg, hp, run_opts, flat, sweep_dir, manifest, stop)

@@ -84,23 +84,16 @@ def load_group(sweep_dir: Path, g: int):
             train_episodes={k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("episodes/")})
 
 
-def sweep_into_directory(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, sweep_dir, manifest,
+def sweep_into_directory(argv, grid, memory_gb, cfg, hp, run_opts, flat, sweep_dir, manifest,
                          stop: faults.StopSignals | None = None) -> list[dict]:
-    follows = flat.get("value_clip") is None and "value_clip" not in grid
-    from gedisc_jax.config import ConfigError, validate
-    from gedisc_jax.host.sweep import grid_points
-
-    try:
-        for p in grid_points(grid):  # every point is checked before anything compiles
-            validate(cfg, hp.replace(**p))
-    except ConfigError as e:
-        raise BadInput(str(e)) from None
-    from omegaconf import OmegaConf
-
-    from gedisc_jax.reporting.results import CONFIG_FILE, new_run_dir
+    """Train the grid × seeds (``host.sweep.sweep``) into a new sweep directory, or into ``sweep_dir`` (resumed:
+    its ``manifest``, sweep.json's content), recording each finished group; print the closing table. Returns the
+    rows of sweep.csv."""
     from gedisc_jax.host.sweep import SweepResume, sweep
 
+    check_points(cfg, hp, grid)
     memory_bytes = None if memory_gb is None else int(memory_gb * 1024 ** 3)
+    follows = flat.get("value_clip") is None and "value_clip" not in grid
     sweep_args = dict(seeds=run_opts["seeds"], seed=run_opts["seed"], chunks=run_opts["chunks"],
                       memory_bytes=memory_bytes, value_clip_follows_eps1=follows, stop=stop)
     if not join_processes(run_opts):  # another host of a distributed sweep: its share; process 0 writes
@@ -108,43 +101,11 @@ def sweep_into_directory(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, s
             manifest["points_per_program"], {g: load_group(sweep_dir, g) for g in manifest["done"]})
         sweep(cfg, hp, grid, on_plan=None, resume=resumed, **sweep_args)  # the groups process 0 trains, no more
         return []
-    resuming = sweep_dir is not None
-    if not resuming:
-        try:
-            sweep_dir = new_run_dir(run_opts["out"], f"sweep_{cfg.env}_{cfg.algo}")
-        except OSError as e:
-            raise BadInput(f"cannot create a sweep directory under out={run_opts['out']!r}: {e.strerror or e}")
-        manifest = {"command": list(argv), "points_per_program": None, "done": []}
+    sweep_dir, manifest, save_manifest = open_sweep_dir(argv, grid, cfg, run_opts, flat, sweep_dir, manifest)
     resume_cmd = f"python -m experiments.sweep resume={sweep_dir}"
-
-    def save_manifest():
-        faults.atomic_write(sweep_dir / MANIFEST, json.dumps(manifest, indent=2) + "\n", site="sweep.json")
-
-    n_points = len(grid_points(grid))
-    try:
-        if not resuming:
-            faults.atomic_write(sweep_dir / CONFIG_FILE,
-                                OmegaConf.to_yaml(OmegaConf.create({**flat, **run_opts, "grid": grid})))
-            save_manifest()
-    except faults.WriteFailed as e:
-        raise faults.Fault(f"{e}; nothing was trained: free some space and start the sweep again") from None
-    print(sweep_header(grid, n_points, run_opts["seeds"], cfg, sweep_dir), flush=True)
-    if (note := steps_note(cfg)) is not None:
-        print(note, flush=True)
     done = {g: load_group(sweep_dir, g) for g in manifest["done"]}
     if done:
         print(sweep_resumed_line(done), flush=True)
-
-    def on_chunk(group, done_evals, steps, evals, metrics):
-        if not run_opts["progress"]:
-            return
-        if metrics:  # a chunk trained
-            print(sweep_progress_line(group, done_evals * cfg.eval_every, cfg.env_steps), flush=True)
-        for step, mean in zip(steps, evals.mean(axis=0)):  # evaluations as they are written
-            print(sweep_eval_line(group, int(step), float(mean)), flush=True)
-
-    def on_plan(text):
-        print(text, flush=True)
 
     def on_group(g, r):
         save_group(sweep_dir, g, r)
@@ -154,17 +115,11 @@ def sweep_into_directory(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, s
     try:
         resume = SweepResume(manifest["points_per_program"], done, on_group=on_group,
                              on_start=lambda plan: _record_plan(manifest, plan, save_manifest))
-        result = sweep(cfg, hp, grid, on_chunk=on_chunk, on_plan=on_plan, resume=resume, **sweep_args)
+        result = sweep(cfg, hp, grid, on_chunk=progress_printer(cfg, run_opts["progress"]),
+                       on_plan=lambda text: print(text, flush=True), resume=resume, **sweep_args)
         rows = write_sweep(sweep_dir, result, run_opts, flat)
     except faults.Interrupted as e:
-        g = getattr(e, "group", None)
-        total = manifest.get("groups") or "?"
-        kept = len(manifest["done"])
-        at = f"at iteration {e.iteration} of group {g + 1} of {total}" if g is not None and e.iteration else (
-            f"before group {g + 1} of {total}" if g is not None else "")
-        raise faults.Interrupted(e.signum, e.iteration, None,
-                                 f"interrupted {at}; {kept} finished group(s) kept (a group in flight starts again: "
-                                 f"sweeps save no checkpoints within a group); continue with: {resume_cmd}") from None
+        raise faults.Interrupted(e.signum, e.iteration, None, interrupted_message(e, manifest, resume_cmd)) from None
     except OSError as e:
         e = e if isinstance(e, faults.WriteFailed) else faults.WriteFailed(getattr(e, "filename", None) or sweep_dir, e)
         raise faults.Fault(f"{e}; {len(manifest['done'])} finished group(s) are kept; free some space, then "
@@ -173,6 +128,73 @@ def sweep_into_directory(argv, grid, rest, memory_gb, cfg, hp, run_opts, flat, s
 
     print_sweep(sweep_markdown(result, rows), sweep_dir)
     return rows
+
+
+def check_points(cfg, hp, grid) -> None:
+    """Every point's config checked before anything compiles (a ``BadInput`` naming the first bad one)."""
+    from gedisc_jax.config import ConfigError, validate
+    from gedisc_jax.host.sweep import grid_points
+
+    try:
+        for p in grid_points(grid):
+            validate(cfg, hp.replace(**p))
+    except ConfigError as e:
+        raise BadInput(str(e)) from None
+
+
+def open_sweep_dir(argv, grid, cfg, run_opts: dict, flat: dict, sweep_dir, manifest):
+    """(sweep directory, its manifest, the function that saves it): a new directory with config.yaml and
+    sweep.json, or the resumed one; then the sweep's header and notes are printed."""
+    from omegaconf import OmegaConf
+
+    from gedisc_jax.host.sweep import grid_points
+    from gedisc_jax.reporting.results import CONFIG_FILE, new_run_dir
+
+    resuming = sweep_dir is not None
+    if not resuming:
+        try:
+            sweep_dir = new_run_dir(run_opts["out"], f"sweep_{cfg.env}_{cfg.algo}")
+        except OSError as e:
+            raise BadInput(f"cannot create a sweep directory under out={run_opts['out']!r}: {e.strerror or e}")
+        manifest = {"command": list(argv), "points_per_program": None, "done": []}
+
+    def save_manifest():
+        faults.atomic_write(sweep_dir / MANIFEST, json.dumps(manifest, indent=2) + "\n", site="sweep.json")
+
+    try:
+        if not resuming:
+            faults.atomic_write(sweep_dir / CONFIG_FILE,
+                                OmegaConf.to_yaml(OmegaConf.create({**flat, **run_opts, "grid": grid})))
+            save_manifest()
+    except faults.WriteFailed as e:
+        raise faults.Fault(f"{e}; nothing was trained: free some space and start the sweep again") from None
+    print(sweep_header(grid, len(grid_points(grid)), run_opts["seeds"], cfg, sweep_dir), flush=True)
+    if (note := steps_note(cfg)) is not None:
+        print(note, flush=True)
+    return sweep_dir, manifest, save_manifest
+
+
+def progress_printer(cfg, progress: bool):
+    """``sweep``'s on_chunk: a line per trained chunk and per evaluation (nothing with ``progress=false``)."""
+    def on_chunk(group, done_evals, steps, evals, metrics):
+        if not progress:
+            return
+        if metrics:  # a chunk trained
+            print(sweep_progress_line(group, done_evals * cfg.eval_every, cfg.env_steps), flush=True)
+        for step, mean in zip(steps, evals.mean(axis=0)):  # evaluations as they are written
+            print(sweep_eval_line(group, int(step), float(mean)), flush=True)
+
+    return on_chunk
+
+
+def interrupted_message(e, manifest: dict, resume_cmd: str) -> str:
+    """The line an interrupted sweep prints: where it stopped, the groups kept and how to continue."""
+    g = getattr(e, "group", None)
+    total = manifest.get("groups") or "?"
+    at = f"at iteration {e.iteration} of group {g + 1} of {total}" if g is not None and e.iteration else (
+        f"before group {g + 1} of {total}" if g is not None else "")
+    return (f"interrupted {at}; {len(manifest['done'])} finished group(s) kept (a group in flight starts again: "
+            f"sweeps save no checkpoints within a group); continue with: {resume_cmd}")
 
 
 def _record_plan(manifest: dict, plan, save_manifest) -> None:
