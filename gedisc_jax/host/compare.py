@@ -6,6 +6,7 @@ comparison.json (``report.MANIFEST``) records the command, the programs and thos
 ``resume=COMPARE_DIR`` continues where it stopped."""
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import re
@@ -102,28 +103,92 @@ def follow(p: Plan, cmp_dir: Path | None, manifest: dict | None, stop: faults.St
             run(None)
 
 
-def compare(p: Plan, argv: list[str], cmp_dir: Path | None, manifest: dict | None,
-            stop: faults.StopSignals | None = None) -> dict:
+def train_program(q: Program, cmp_dir: Path, resume_dir, where: str, on_run_dir, resume_cmd: str, stop) -> dict:
+    """One program into the comparison directory (``training.train_and_write``), continued from ``resume_dir``
+    when given; started again if that has no usable checkpoint. Returns its summary."""
     from gedisc_jax.host.checkpoint import NoUsableCheckpoint
-    from gedisc_jax.reporting.report import MANIFEST, load_runs, write_report
+
+    def run(resume_dir):
+        return train_and_write(q.cfg, q.hp, {**q.run_opts, "out": str(cmp_dir)}, q.flat, name=q.name, label=q.label,
+                               resume_dir=resume_dir, on_run_dir=on_run_dir, continue_with=resume_cmd, stop=stop)
+
+    try:
+        return run(resume_dir)
+    except NoUsableCheckpoint as e:
+        if resume_dir is None:
+            raise
+        print(f"{where}: {e}; starting the program again", flush=True)
+        return run(None)
+
+
+def report_comparison(cmp_dir: Path, manifest: dict, summaries: list[dict]) -> dict:
+    """results.md, results.csv and the figures of the finished comparison, then its closing lines."""
+    from gedisc_jax.reporting.report import load_runs, write_report
+
+    runs, info = load_runs([cmp_dir])
+    try:
+        markdown = write_report(cmp_dir, runs, **info)
+    except faults.WriteFailed as e:
+        raise faults.Fault(f"{e}; every program finished and is kept; free some space, then write the report "
+                           f"with: python -m experiments.plot {cmp_dir}") from None
+    print_comparison(markdown, manifest["runs"], cmp_dir)
+    return {"dir": str(cmp_dir), "summaries": summaries, "markdown": markdown}
+
+
+@contextlib.contextmanager
+def program_faults(where: str, finished: int, resume_cmd: str):
+    """A fault of one program (``where``: which) as its one line: what is kept (``finished`` programs before it)
+    and how to continue; a bad input as it is."""
+    try:
+        yield
+    except faults.Interrupted as e:
+        if e.checkpoint is None:  # no checkpoint of this program: it starts again, the finished ones stay
+            raise faults.Interrupted(e.signum, e.iteration, None,
+                                     f"{where}: interrupted at iteration {e.iteration} (no checkpoint saved: "
+                                     f"checkpoint_every=0; this program starts again, the {finished} finished "
+                                     f"ones are kept); continue with: {resume_cmd}") from None
+        raise faults.Interrupted(e.signum, e.iteration, e.checkpoint, f"{where}: {e}") from None
+    except faults.WriteFailed as e:  # comparison.json (train_and_write says what it keeps itself)
+        raise faults.Fault(f"{where}: {e}; the {finished} finished programs are kept; free some space, then "
+                           f"continue with: {resume_cmd}") from None
+    except BadInput:
+        raise
+    except faults.Fault as e:
+        e.args = (f"{where}: {e}",)
+        raise
+
+
+def new_comparison(p: Plan, argv: list[str]) -> tuple[Path, dict]:
+    """A new comparison directory and its manifest (written by ``compare``): the command, the programs, the runs
+    finished and started."""
     from gedisc_jax.reporting.results import new_run_dir
 
+    out = p.programs[0].run_opts["out"]
+    try:
+        cmp_dir = new_run_dir(out, "compare")
+    except OSError as e:
+        raise BadInput(f"cannot create a comparison directory under out={out!r}: {e.strerror or e}")
+    manifest = {
+        "command": ["python", "-m", "experiments.compare", *argv],
+        "title": p.title, "envs": p.envs, "labels": p.labels, "ablation": p.ablation,
+        "row_name": "algorithm" if p.ablation is None else "variant", "reference": p.reference,
+        "seeds": p.programs[0].run_opts["seeds"],
+        "programs": [{"env": q.env, "label": q.label, "algo": q.algo, "overrides": q.overrides}
+                     for q in p.programs],
+        "runs": [],  # appended as each program finishes: what experiments.plot reads
+        "started": {},  # program index -> its run directory, once it has one (what resume= continues)
+    }
+    return cmp_dir, manifest
+
+
+def compare(p: Plan, argv: list[str], cmp_dir: Path | None, manifest: dict | None,
+            stop: faults.StopSignals | None = None) -> dict:
+    """Train the programs of ``p`` in turn into a new comparison directory, or into ``cmp_dir`` (resumed: its
+    ``manifest``, comparison.json's content), recording each as it finishes; then the report of them all."""
+    from gedisc_jax.reporting.report import MANIFEST
+
     if cmp_dir is None:
-        out = p.programs[0].run_opts["out"]
-        try:
-            cmp_dir = new_run_dir(out, "compare")
-        except OSError as e:
-            raise BadInput(f"cannot create a comparison directory under out={out!r}: {e.strerror or e}")
-        manifest = {
-            "command": ["python", "-m", "experiments.compare", *argv],
-            "title": p.title, "envs": p.envs, "labels": p.labels, "ablation": p.ablation,
-            "row_name": "algorithm" if p.ablation is None else "variant", "reference": p.reference,
-            "seeds": p.programs[0].run_opts["seeds"],
-            "programs": [{"env": q.env, "label": q.label, "algo": q.algo, "overrides": q.overrides}
-                         for q in p.programs],
-            "runs": [],  # appended as each program finishes: what experiments.plot reads
-            "started": {},  # program index -> its run directory, once it has one (what resume= continues)
-        }
+        cmp_dir, manifest = new_comparison(p, argv)
     resume_cmd = f"python -m experiments.compare resume={cmp_dir}"
 
     def save_manifest():
@@ -157,46 +222,15 @@ def compare(p: Plan, argv: list[str], cmp_dir: Path | None, manifest: dict | Non
             started[str(i)] = Path(d).name
             save_manifest()
 
-        try:
+        with program_faults(where, i - 1, resume_cmd):
             summary = known if kind == "recorded" else None  # finished, but not yet recorded
             if summary is None:
-                run = lambda resume_dir: train_and_write(  # noqa: E731
-                    q.cfg, q.hp, {**q.run_opts, "out": str(cmp_dir)}, q.flat, name=q.name, label=q.label,
-                    resume_dir=resume_dir, on_run_dir=on_run_dir, continue_with=resume_cmd, stop=stop)
-                try:
-                    summary = run(resume_dir)
-                except NoUsableCheckpoint as e:
-                    if resume_dir is None:
-                        raise
-                    print(f"{where}: {e}; starting the program again", flush=True)
-                    summary = run(None)
+                summary = train_program(q, cmp_dir, resume_dir, where, on_run_dir, resume_cmd, stop)
             summaries.append(summary)
             manifest["runs"].append({"env": q.env, "label": q.label, "algo": q.algo,
                                      "dir": Path(summary["run_dir"]).name,
                                      "wall_s": summary["wall_s"], "compile_s": summary["compile_s"]})
             save_manifest()
-        except faults.Interrupted as e:
-            if e.checkpoint is None:  # no checkpoint of this program: it starts again, the finished ones stay
-                raise faults.Interrupted(e.signum, e.iteration, None,
-                                         f"{where}: interrupted at iteration {e.iteration} (no checkpoint saved: "
-                                         f"checkpoint_every=0; this program starts again, the {i - 1} finished "
-                                         f"ones are kept); continue with: {resume_cmd}") from None
-            raise faults.Interrupted(e.signum, e.iteration, e.checkpoint, f"{where}: {e}") from None
-        except faults.WriteFailed as e:  # comparison.json (train_and_write says what it keeps itself)
-            raise faults.Fault(f"{where}: {e}; the {i - 1} finished programs are kept; free some space, then "
-                               f"continue with: {resume_cmd}") from None
-        except BadInput:
-            raise
-        except faults.Fault as e:
-            e.args = (f"{where}: {e}",)
-            raise
         print(program_wall_line(where, summary), flush=True)
 
-    runs, info = load_runs([cmp_dir])
-    try:
-        markdown = write_report(cmp_dir, runs, **info)
-    except faults.WriteFailed as e:
-        raise faults.Fault(f"{e}; every program finished and is kept; free some space, then write the report "
-                           f"with: python -m experiments.plot {cmp_dir}") from None
-    print_comparison(markdown, manifest["runs"], cmp_dir)
-    return {"dir": str(cmp_dir), "summaries": summaries, "markdown": markdown}
+    return report_comparison(cmp_dir, manifest, summaries)
