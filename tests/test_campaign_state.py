@@ -89,6 +89,9 @@ def test_a_program_in_progress_resumes_only_from_the_commit_it_started_with(tmp_
     (results / "b" / "log.txt").write_text("# 2026-12-18T15:29:51 commit aaaa111: -m experiments.compare\nsteps\n"
                                           "# 2026-12-18T17:00:00 commit bbbb222: -m experiments.compare resume=x\n")
     assert C.started_commit(results / "b") == "aaaa111"  # the start, not the latest resume
+    C.check_same_commit([program], results, "cccc333")  # no checkpoint yet: it restarts its run, any code may
+    (run / "checkpoints" / "3").mkdir(parents=True)
+    (run / "checkpoints" / "3" / "SHA256SUMS").write_text("")
     C.check_same_commit([program], results, "aaaa111")  # the same code: fine
     import pytest
 

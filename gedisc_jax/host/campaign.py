@@ -344,12 +344,20 @@ def started_commit(out: Path) -> str | None:
     return m.group(1) if m else None
 
 
+def _holds_state(program: Program, out: Path) -> bool:
+    """Whether resuming would continue trained state: a complete checkpoint of a comparison's run, or a
+    sweep's finished groups (without either, the program starts its run afresh, by any code)."""
+    if program.module == "sweep":
+        return any(out.glob("sweep_*/groups/group_*.npz"))
+    return any(out.glob("compare_*/*/checkpoints/*/SHA256SUMS"))
+
+
 def check_same_commit(programs: list[Program], results: Path, here: str) -> None:
     """A program in progress is resumed only by the code it started with: the campaign moves to newer code
     between programs. ``CampaignBusy`` names the program, both commits and how to go on."""
     for p in programs:
         out = results / p.name
-        if finished(results, p.name) is None and progress(p, results)[0] > 0:
+        if finished(results, p.name) is None and progress(p, results)[0] > 0 and _holds_state(p, out):
             began = started_commit(out)
             if began is not None and began != here:
                 raise CampaignBusy(
