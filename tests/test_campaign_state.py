@@ -53,19 +53,24 @@ def test_commit_keeps_exactly_the_finished_programs_files(tmp_path):
     assert _git(repo, "status", "--short", "other.py").strip() == "M other.py"  # left as it was
 
 
+def _in_progress(out: Path, arg: str, eval_rows: str) -> Path:
+    """A comparison of one program started in ``out`` (total_steps 4,000) whose run has evaluated ``eval_rows``."""
+    run = out / "compare_1" / "run_b"
+    run.mkdir(parents=True)
+    (out / "compare_1" / "comparison.json").write_text(json.dumps(
+        {"command": ["python", "-m", "experiments.compare", arg], "programs": [{}], "runs": [], "started": {"1": "run_b"}}))
+    (run / "config.yaml").write_text("total_steps: 4000\n")
+    (run / "eval.csv").write_text("seed,env_steps,return\n" + eval_rows)
+    return run
+
+
 def test_status_reads_done_in_progress_and_not_started(tmp_path):
     results = tmp_path / "results"
     programs = [C.Program("a", "compare", ["algo=ppo"], 100.0), C.Program("b", "compare", ["algo=gedisc"], 1000.0),
                 C.Program("c", "compare", ["algo=disc"], 500.0)]
     (results / "a").mkdir(parents=True)
     (results / "a" / C.DONE).write_text(json.dumps({"wall_s": 90.0, "dir": "a/compare_1"}))
-    run = results / "b" / "compare_1" / "run_b"
-    run.mkdir(parents=True)
-    (results / "b" / "compare_1" / "comparison.json").write_text(json.dumps(
-        {"command": ["python", "-m", "experiments.compare", "algo=gedisc"], "programs": [{}], "runs": [],
-         "started": {"1": "run_b"}}))
-    (run / "config.yaml").write_text("total_steps: 4000\n")
-    (run / "eval.csv").write_text("seed,env_steps,return\n0,0,1\n0,1000,2\n1,1000,2\n")
+    run = _in_progress(results / "b", "algo=gedisc", "0,0,1\n0,1000,2\n1,1000,2\n")
     (results / C.STATE).write_text(json.dumps({"programs": {"b": {"attempts": [{"status": "cut", "wall_s": 300.0}]}}}))
     lines = C.status_lines(programs, results)
     assert lines[0].split()[:2] == ["a", "done"]
@@ -79,13 +84,7 @@ def test_status_reads_done_in_progress_and_not_started(tmp_path):
 def test_a_program_in_progress_resumes_only_from_the_commit_it_started_with(tmp_path):
     results = tmp_path / "results"
     program = C.Program("b", "compare", ["algo=gedisc"], 1000.0)
-    run = results / "b" / "compare_1" / "run_b"
-    run.mkdir(parents=True)
-    (results / "b" / "compare_1" / "comparison.json").write_text(json.dumps(
-        {"command": ["python", "-m", "experiments.compare", "algo=gedisc"], "programs": [{}], "runs": [],
-         "started": {"1": "run_b"}}))
-    (run / "config.yaml").write_text("total_steps: 4000\n")
-    (run / "eval.csv").write_text("seed,env_steps,return\n0,0,1\n0,1000,2\n")
+    run = _in_progress(results / "b", "algo=gedisc", "0,0,1\n0,1000,2\n")
     (results / "b" / "log.txt").write_text("# 2026-12-18T15:29:51 commit aaaa111: -m experiments.compare\nsteps\n"
                                           "# 2026-12-18T17:00:00 commit bbbb222: -m experiments.compare resume=x\n")
     assert C.started_commit(results / "b") == "aaaa111"  # the start, not the latest resume
