@@ -8,7 +8,8 @@
 # on 2 cores, so a stop loses at most that. estimate_s: wall seconds alone on the 2-core machine, from the
 # measured hopper 1M runs (GeDISC 4,283 s, PPO 1,884 s, shared); the other tasks scaled by guess; status
 # replaces them with each program's own rate once it has run.
-# Order: hopper first (GeDISC trails there; the J_IS target is the lead), then GeDISC and PPO on the other
+# Order: hopper first (GeDISC trails there; the J_IS target is the lead): the Table II pair at this protocol
+# before the second j_target point, then GeDISC and PPO on the other
 # six, then DISC and GePPO on all seven. The j_target points are two compare programs, not one sweep: a
 # sweep keeps no checkpoint inside a group, and a 1M group on 2 cores runs for hours.
 results: docs/results/cpu-paper-1M
@@ -16,15 +17,15 @@ programs:
   - name: hopper_gedisc_jtarget-3e-3
     args: [env=gym/Hopper-v5, algo=gedisc, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28, j_target=0.003]
     estimate_s: 4500
-  - name: hopper_gedisc_jtarget-1e-2
-    args: [env=gym/Hopper-v5, algo=gedisc, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28, j_target=0.01]
-    estimate_s: 4500
-  - name: hopper_gedisc
-    args: [env=gym/Hopper-v5, algo=gedisc, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
-    estimate_s: 4500
   - name: hopper_ppo
     args: [env=gym/Hopper-v5, algo=ppo, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
     estimate_s: 2100
+  - name: hopper_gedisc
+    args: [env=gym/Hopper-v5, algo=gedisc, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    estimate_s: 4500
+  - name: hopper_gedisc_jtarget-1e-2
+    args: [env=gym/Hopper-v5, algo=gedisc, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28, j_target=0.01]
+    estimate_s: 4500
   - name: hopper_gedisc_envs1
     args: [env=gym/Hopper-v5, algo=gedisc, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28, num_envs=1]
     estimate_s: 9000
