@@ -7,6 +7,7 @@ import csv
 import datetime as _dt
 import json
 import io
+import logging
 import math
 import os
 import time
@@ -58,6 +59,9 @@ class _EventFile:
     def __init__(self, logdir: Path):
         from tensorboardX.event_file_writer import EventsWriter
 
+        # a NaN scalar is a value of the run (train_return before the first finished episode; a diverged loss,
+        # which the run reports itself): written as NaN, without tensorboardX's "NaN or Inf found" warning
+        logging.getLogger("tensorboardX.x2num").setLevel(logging.ERROR)
         self.dir = Path(logdir)
         try:
             self.dir.mkdir(parents=True, exist_ok=True)
