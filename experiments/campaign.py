@@ -1,14 +1,16 @@
 """Run the programs of a plan that have no finished result yet, within a time budget, then pack the results.
 
     python -m experiments.campaign PLAN.yaml budget_s=540
-    python -m experiments.campaign experiments/plans/paper-1M.yaml budget_s=540 results=docs/results/2026-12-16-paper-1M pack=$OUT
+    python -m experiments.campaign experiments/plans/paper-cpu.yaml budget_s=86400 commit=true   # in the background
+    python -m experiments.campaign experiments/plans/paper-cpu.yaml status
+    python -m experiments.campaign PLAN.yaml budget_s=540 results=runs/my-campaign pack=/tmp/packs
     python -m experiments.campaign PLAN.yaml dry_run=true          # what would run, nothing started
 
 A plan is a YAML file: a list of programs, or a mapping with ``results:`` (the default results directory)
 and ``programs:`` (that list). Each program is one ``experiments.compare`` or ``experiments.sweep``
 invocation:
 
-    results: docs/results/2026-12-16-paper-1M
+    results: runs/my-campaign
     programs:
       - name: humanoid_gedisc          # unique; its results go to RESULTS/humanoid_gedisc/
         module: compare                # compare (default) | sweep
@@ -34,7 +36,7 @@ SIGKILL of every process:
   the time left estimated from each program's own rate;
 - at the end RESULTS/campaign.json and campaign.md are written, the finished comparisons are reported
   together (RESULTS/report/, ``experiments.plot``; ``report=false`` skips it), and RESULTS is packed into one
-  tarball without checkpoints: PACK/<results dir name>.tgz (``pack=``, default $OUT if set, else RESULTS' parent).
+  tarball without checkpoints: PACK/<results dir name>.tgz (``pack=``, default RESULTS' parent).
 """
 from __future__ import annotations
 

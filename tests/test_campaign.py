@@ -159,3 +159,24 @@ def test_the_paper_plan_resolves():
         pairs.add((prog.env, prog.algo))
     assert {e for e, _ in pairs} == {"humanoid", "humanoidstandup", "ant", "halfcheetah", "hopper", "walker2d"}
     assert len(pairs) == 24
+
+
+def test_help_names_no_machine_or_dated_path(capsys):
+    """--help describes the command, not one machine's conventions: no $OUT default, no dated results path."""
+    import re
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["--help"])
+    text = capsys.readouterr().out
+    assert exit_info.value.code == 0
+    assert "experiments/plans/paper-cpu.yaml status" in text and "usage: python -m experiments.campaign" in text
+    assert "$OUT" not in text and "device" not in text
+    assert not re.search(r"\d{4}-\d{2}-\d{2}", text), re.findall(r"\S*\d{4}-\d{2}-\d{2}\S*", text)
+
+
+def test_pack_defaults_beside_the_results_even_with_out_set(fake, monkeypatch):
+    results = fake / "results" / "2027-01-01-tiny"
+    plan = _plan(fake, [{"name": "a", "args": ["sleep=0.1"], "estimate_s": 1}])
+    monkeypatch.setenv("OUT", str(fake / "elsewhere"))
+    out = main([str(plan), "budget_s=60", "reserve_s=5", "report=false"])
+    assert out["tarball"] == str(results.parent / "2027-01-01-tiny.tgz")

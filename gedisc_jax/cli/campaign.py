@@ -2,7 +2,6 @@
 (budget_s, results, pack, …). The work is ``host.campaign``'s."""
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 
@@ -83,7 +82,7 @@ def _campaign_main(argv: list[str]) -> dict:
     if opts["report"]:  # within the reserve, leaving 10 s of it for the tarball
         left = opts["budget_s"] - (time.monotonic() - t0) - 10.0
         out["report"] = str(report(results, programs, left) or "")
-    dest = Path(opts["pack"] or os.environ.get("OUT") or results.parent)
+    dest = Path(opts["pack"] or results.parent)
     out["tarball"] = str(pack(results, dest))
     recs = state["programs"]
     done = [p.name for p in programs if recs[p.name].get("status") == "finished"]
