@@ -160,7 +160,7 @@ class CompiledRun:
         self.runs = runs = seeds * max(points, 1)
         # the state's run axis is padded to a multiple of the device count (results keep the first `runs`)
         one_device = getattr(trainer.env, "single_device", False)
-        self.padded_runs = padded = padded_runs(runs, one_device)
+        self.padded_runs = padded_runs(runs, one_device)
         self.blocks = blocks = blocks_per_chunk(cfg.num_evals, chunks)
         self.num_chunks = cfg.num_evals // blocks
         # gym/, atari/: the engine's state lives in this process, outside the train state (see fresh_envs)
@@ -171,9 +171,24 @@ class CompiledRun:
         # the same seed keys at every grid point: points differ only in their hyperparameters
         keys = np.tile(np.asarray(seed_keys(seed, seeds)), (max(points, 1), 1))
         self.keys = put(self.pad(keys), sharding)
-        hp_axis = 0 if points else None
+        self.hp_axis = 0 if points else None
         self.hp_sharding = sharding if points else replicated
-        leaf = jax.ShapeDtypeStruct((padded,) if points else (), jnp.float32, sharding=self.hp_sharding)
+        t0 = time.perf_counter()
+        lowered = self._lower()
+        self.compile_times: dict[str, float] = {}
+        # XLA compiles outside the GIL: the programs (each with its own copy of the physics) compile
+        # in parallel, so compile time is the longest of them, not their sum.
+        with no_persistent_cache(one_device), concurrent.futures.ThreadPoolExecutor(len(lowered)) as pool:
+            self.init, self._evaluate, self.chunk = pool.map(lambda name: self._compile(name, lowered[name]), lowered)
+        self.one_device = one_device
+        self.compile_s = time.perf_counter() - t0
+        self._fresh_envs = None  # compiled at the first resume that needs it (host-stepped envs only)
+
+    def _lower(self) -> dict:
+        """The init, evaluate and chunk programs traced and lowered for this layout (tracing is single-threaded:
+        each program is traced once, before the parallel compile)."""
+        trainer, blocks, sharding, hp_sharding = self.trainer, self.blocks, self.sharding, self.hp_sharding
+        leaf = jax.ShapeDtypeStruct((self.padded_runs,) if self.points else (), jnp.float32, sharding=hp_sharding)
         hp_shape = Hyperparams(**{k: leaf for k in HYPERPARAM_KEYS})
 
         def init_fn(key, hp):
@@ -187,35 +202,25 @@ class CompiledRun:
             points = jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs, axis=1), *stacks)
             return jax.vmap(trainer.evaluate_points)(points)
 
-        t0 = time.perf_counter()
-        init = jax.jit(jax.vmap(init_fn, in_axes=(0, hp_axis)), in_shardings=(sharding, self.hp_sharding),
+        init = jax.jit(jax.vmap(init_fn, in_axes=(0, self.hp_axis)), in_shardings=(sharding, hp_sharding),
                        out_shardings=sharding)
-        lowered_init = init.lower(self.keys, hp_shape)  # tracing is single-threaded: trace each program once
+        lowered_init = init.lower(self.keys, hp_shape)
         state_shape, points_shape = jax.tree_util.tree_map(
             lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), lowered_init.out_info)
         self.state_shape = state_shape  # what a checkpoint restores into
         evaluate = jax.jit(evaluate_fn, in_shardings=(sharding,), out_shardings=sharding)
         # axis_name: the update picks one minibatch width for all runs (update.run_epochs)
-        chunk = jax.jit(jax.vmap(lambda s, h: trainer.run_chunk(s, h, blocks), in_axes=(0, hp_axis),
+        chunk = jax.jit(jax.vmap(lambda s, h: trainer.run_chunk(s, h, blocks), in_axes=(0, self.hp_axis),
                                  axis_name=trainer.run_axis),
-                        in_shardings=(sharding, self.hp_sharding), out_shardings=sharding, donate_argnums=0)
-        lowered = {"init": lowered_init, "evaluate": evaluate.lower((points_shape,) * self.eval_group),
-                   "chunk": chunk.lower(state_shape, hp_shape)}
-        self.compile_times: dict[str, float] = {}
+                        in_shardings=(sharding, hp_sharding), out_shardings=sharding, donate_argnums=0)
+        return {"init": lowered_init, "evaluate": evaluate.lower((points_shape,) * self.eval_group),
+                "chunk": chunk.lower(state_shape, hp_shape)}
 
-        def compile_one(name):
-            t = time.perf_counter()
-            program = lowered[name].compile()
-            self.compile_times[name] = time.perf_counter() - t
-            return program
-
-        # XLA compiles outside the GIL: the programs (each with its own copy of the physics) compile
-        # in parallel, so compile time is the longest of them, not their sum.
-        with no_persistent_cache(one_device), concurrent.futures.ThreadPoolExecutor(len(lowered)) as pool:
-            self.init, self._evaluate, self.chunk = pool.map(compile_one, lowered)
-        self.one_device = one_device
-        self.compile_s = time.perf_counter() - t0
-        self._fresh_envs = None  # compiled at the first resume that needs it (host-stepped envs only)
+    def _compile(self, name: str, lowered):
+        t = time.perf_counter()
+        program = lowered.compile()
+        self.compile_times[name] = time.perf_counter() - t
+        return program
 
     def fresh_envs(self, state):
         """A restored state with its training envs reset afresh (``Trainer.fresh_envs``, vmapped over the run
@@ -305,133 +310,190 @@ def run_sweep(cfg: TrainConfig, hps: Sequence[Hyperparams], seeds: int = 1, seed
 
 def _train(cfg, hp, seeds, seed, chunks, on_chunk, points: int, checkpoints=None, resume: bool = False,
            eval_calls_min: int = EVAL_CALLS_MIN, stop: faults.StopSignals | None = None) -> RunResult:
+    """Compile (or reuse) the programs, start or restore the state, run every chunk, gather the result."""
     t_start = time.perf_counter()
     compiled, cached = compiled_run(cfg, seeds, seed, chunks, points, eval_calls_min)
-    compile_s = 0.0 if cached else compiled.compile_s
     hp_dev = compiled.put_hyperparams(hp)
-    runs, blocks = compiled.runs, compiled.blocks
-    per_block = cfg.iters_per_eval * cfg.batch_size
-    per_chunk_iters = blocks * cfg.iters_per_eval
     t_run = time.perf_counter()
-    evals: list[np.ndarray] = []  # [runs, n] pieces in step order, step 0 first
-    metrics: list[dict] = []
-    no_evals, no_steps = np.zeros((runs, 0), np.float32), np.zeros(0, np.int64)
-
-    trained = [0]  # eval periods trained so far (for on_chunk's progress)
-    clean_blocks = [None]  # after a NaN/Inf: the eval blocks wholly before it (only their evaluations are kept)
-
-    host_failure = getattr(compiled.trainer.env, "failure", None) if compiled.host_stepped else None
-
-    def check_host():  # a host env's lost worker: its steps were answered with blanks, stop before using them
-        if host_failure is not None and (error := host_failure()) is not None:
-            raise error
-
-    def read_metrics(c, m):
-        m = {k: v[:runs].reshape(runs, -1) for k, v in to_host(m).items()}  # the chunk's host round-trip
-        check_host()
-        bad = np.argwhere(m["nonfinite"] > 0)
-        if len(bad):
-            run_i, it = bad[np.argmin(bad[:, 1])]
-            where = f"seed {run_i}" if not points else f"run {run_i} (point {run_i // seeds}, seed {run_i % seeds})"
-            last = checkpoints.latest() if checkpoints else None
-            clean_blocks[0] = (c * per_chunk_iters + int(it)) // cfg.iters_per_eval
-            raise NonFiniteError(f"NaN/Inf in params, loss or gradients at iteration {c * per_chunk_iters + it + 1} "
-                                 f"of {where}; stopped" + (f" (last good checkpoint: chunk {last})" if last is not None
-                                                           else ""))
-        metrics.append(m)
-        trained[0] = (c + 1) * blocks
-        if on_chunk:
-            on_chunk(trained[0], no_steps, no_evals, m)
-
-    def read_evals(first_block, n_blocks, ev):
-        if clean_blocks[0] is not None:  # stopping at a NaN: the evaluations before it only
-            n_blocks = min(n_blocks, clean_blocks[0] - first_block)
-            if n_blocks <= 0:
-                return
-        ev = to_host(ev)[:runs, :n_blocks]
-        check_host()
-        evals.append(ev)
-        if on_chunk:
-            on_chunk(trained[0], per_block * np.arange(first_block + 1, first_block + n_blocks + 1), ev, {})
-
+    logs = _RunLogs(compiled, points, on_chunk, checkpoints)
     if resume:
+        start, state = logs.restore(checkpoints)
+    else:
+        start, state = 0, logs.start(hp_dev)
+    state = _run_chunks(compiled, logs, state, hp_dev, start, checkpoints, stop)
+    jax.block_until_ready(state)
+    t_end = time.perf_counter()
+    return RunResult(cfg=cfg, hp=hp, seeds=compiled.runs, seed=seed,
+                     eval_steps=logs.per_block * np.arange(cfg.num_evals + 1),
+                     eval_returns=np.concatenate(logs.evals, axis=1), metrics=logs.all_metrics(),
+                     final_state=state, compile_s=0.0 if cached else compiled.compile_s,
+                     wall_s=t_end - t_start, train_s=t_end - t_run,
+                     compile_times={} if cached else dict(compiled.compile_times),
+                     train_episodes=_train_episodes(state, compiled.runs))
+
+
+def _train_episodes(state, runs: int) -> dict:
+    """Table I's per-run statistics of the finished training episodes, the padding rows dropped."""
+    train_episodes = to_host(jax.vmap(lambda e: e.summary())(state.episodes))
+    train_episodes["train_episodes"] = to_host(state.episodes.count)
+    return {k: v[:runs] for k, v in train_episodes.items()}
+
+
+class _RunLogs:
+    """The host's copy of a run's logs, read chunk by chunk: evaluations as [runs, n] pieces in step order
+    (step 0 first) and each chunk's metrics, handed to ``on_chunk`` as they arrive. Reading a chunk is where
+    a NaN/Inf or a lost host-env worker is noticed."""
+
+    def __init__(self, compiled: CompiledRun, points: int, on_chunk: Callable | None, checkpoints):
+        cfg = compiled.trainer.cfg
+        self.compiled, self.points, self.on_chunk, self.checkpoints = compiled, points, on_chunk, checkpoints
+        self.runs, self.blocks, self.iters_per_eval = compiled.runs, compiled.blocks, cfg.iters_per_eval
+        self.per_block = cfg.iters_per_eval * cfg.batch_size
+        self.per_chunk_iters = compiled.blocks * cfg.iters_per_eval
+        self.evals: list[np.ndarray] = []
+        self.metrics: list[dict] = []
+        self.trained = 0  # eval periods trained so far (for on_chunk's progress)
+        self.clean_blocks = None  # after a NaN/Inf: the eval blocks wholly before it (only their evaluations are kept)
+        trainer_env = compiled.trainer.env
+        self.host_failure = getattr(trainer_env, "failure", None) if compiled.host_stepped else None
+
+    def start(self, hp_dev):
+        """A fresh state and its step-0 evaluation."""
+        state, points0 = self.compiled.init(self.compiled.keys, hp_dev)
+        self.evals.append(to_host(self.compiled.evaluate([points0]))[:self.runs, :1])
+        if self.on_chunk:
+            self.on_chunk(0, np.zeros(1, np.int64), self.evals[0], {})
+        return state
+
+    def restore(self, checkpoints) -> tuple[int, object]:
+        """(the first chunk still to run, the state) of the latest checkpoint, its logs handed to ``on_chunk``
+        at once so that writers can rebuild their files."""
+        compiled, blocks, per_block = self.compiled, self.blocks, self.per_block
         last, state, old_evals, old_metrics = checkpoints.restore(compiled.state_shape)
         if compiled.host_stepped:  # the engine instances of this process were never reset: new episodes
             state = compiled.fresh_envs(state)
         start = last + 1
-        trained[0] = start * blocks
-        evals.append(old_evals)
-        metrics.append(old_metrics)
-        if on_chunk:  # the restored logs, so that writers can rebuild their files
-            on_chunk(0, np.zeros(1, np.int64), old_evals[:, :1], {})
+        self.trained = start * blocks
+        self.evals.append(old_evals)
+        self.metrics.append(old_metrics)
+        if self.on_chunk:
+            self.on_chunk(0, np.zeros(1, np.int64), old_evals[:, :1], {})
             if old_evals.shape[1] > 1:
-                on_chunk(start * blocks, per_block * np.arange(1, old_evals.shape[1]), old_evals[:, 1:],
-                         old_metrics)
-    else:
-        start = 0
-        state, points0 = compiled.init(compiled.keys, hp_dev)
-        evals.append(to_host(compiled.evaluate([points0]))[:runs, :1])
-        if on_chunk:
-            on_chunk(0, np.zeros(1, np.int64), evals[0], {})
+                self.on_chunk(start * blocks, per_block * np.arange(1, old_evals.shape[1]), old_evals[:, 1:],
+                              old_metrics)
+        return start, state
 
-    # Eval points wait on the device until ``eval_group`` chunks' worth have gathered (or the run ends,
-    # or a checkpoint needs the logs complete), then run side by side in one call. Host reads lag one
-    # chunk behind the dispatches, so the device always has the next chunk queued while the host reads.
-    waiting: list = []  # (chunk, eval point stack) not yet evaluated
-    in_flight: list = []  # (chunk dispatched at, reader, args) not yet read, in dispatch order
+    def check_host(self):
+        """A host env's lost worker: its steps were answered with blanks, stop before using them."""
+        if self.host_failure is not None and (error := self.host_failure()) is not None:
+            raise error
 
-    def read_until(c):  # everything dispatched before chunk c (all of it for c = None)
-        while in_flight and (c is None or in_flight[0][0] < c):
-            _, reader, args = in_flight.pop(0)
+    def read_metrics(self, c, m):
+        """Chunk ``c``'s metrics (the chunk's host round-trip); NonFiniteError at the first NaN/Inf in them."""
+        runs = self.runs
+        m = {k: v[:runs].reshape(runs, -1) for k, v in to_host(m).items()}
+        self.check_host()
+        bad = np.argwhere(m["nonfinite"] > 0)
+        if len(bad):
+            run_i, it = bad[np.argmin(bad[:, 1])]
+            seeds = self.compiled.seeds
+            where = f"seed {run_i}" if not self.points else f"run {run_i} (point {run_i // seeds}, seed {run_i % seeds})"
+            last = self.checkpoints.latest() if self.checkpoints else None
+            self.clean_blocks = (c * self.per_chunk_iters + int(it)) // self.iters_per_eval
+            raise NonFiniteError(f"NaN/Inf in params, loss or gradients at iteration {c * self.per_chunk_iters + it + 1} "
+                                 f"of {where}; stopped" + (f" (last good checkpoint: chunk {last})" if last is not None
+                                                           else ""))
+        self.metrics.append(m)
+        self.trained = (c + 1) * self.blocks
+        if self.on_chunk:
+            self.on_chunk(self.trained, np.zeros(0, np.int64), np.zeros((runs, 0), np.float32), m)
+
+    def read_evals(self, first_block, n_blocks, ev):
+        """The returns of ``n_blocks`` eval blocks from ``first_block`` on (at a NaN stop, those before it)."""
+        if self.clean_blocks is not None:
+            n_blocks = min(n_blocks, self.clean_blocks - first_block)
+            if n_blocks <= 0:
+                return
+        ev = to_host(ev)[:self.runs, :n_blocks]
+        self.check_host()
+        self.evals.append(ev)
+        if self.on_chunk:
+            self.on_chunk(self.trained, self.per_block * np.arange(first_block + 1, first_block + n_blocks + 1), ev, {})
+
+    def all_metrics(self) -> dict:
+        return {k: np.concatenate([m[k] for m in self.metrics], axis=1) for k in self.metrics[0]}
+
+
+class _ChunkPipeline:
+    """Eval points wait on the device until ``eval_group`` chunks' worth have gathered (or the run ends, or a
+    checkpoint needs the logs complete), then run side by side in one call. Host reads lag one chunk behind
+    the dispatches, so the device always has the next chunk queued while the host reads."""
+
+    def __init__(self, compiled: CompiledRun, logs: _RunLogs):
+        self.compiled, self.logs = compiled, logs
+        self.waiting: list = []  # (chunk, eval point stack) not yet evaluated
+        self.in_flight: list = []  # (chunk dispatched at, reader, args) not yet read, in dispatch order
+
+    def chunk_dispatched(self, c, m, eval_points):
+        self.in_flight.append((c, self.logs.read_metrics, (c, m)))
+        self.waiting.append((c, eval_points))
+
+    def read_until(self, c):
+        """Read everything dispatched before chunk ``c`` (all of it for ``c = None``)."""
+        while self.in_flight and (c is None or self.in_flight[0][0] < c):
+            _, reader, args = self.in_flight.pop(0)
             reader(*args)
 
-    def dispatch_evals(c):  # the waiting points, side by side in one evaluate call
-        if waiting:
-            in_flight.append((c, read_evals, (waiting[0][0] * blocks, len(waiting) * blocks,
-                                              compiled.evaluate([p for _, p in waiting]))))
-            waiting.clear()
+    def dispatch_evals(self, c):
+        """The waiting points, side by side in one evaluate call."""
+        if self.waiting:
+            blocks = self.compiled.blocks
+            self.in_flight.append((c, self.logs.read_evals, (self.waiting[0][0] * blocks, len(self.waiting) * blocks,
+                                                             self.compiled.evaluate([p for _, p in self.waiting]))))
+            self.waiting.clear()
 
-    def evaluate_before_nan(c):
+    def evaluate_before_nan(self, c):
         """At a NaN/Inf stop: evaluate the waiting points before it and read every evaluation in flight."""
-        waiting[:] = [(ch, p) for ch, p in waiting if ch * blocks < clean_blocks[0]]
-        dispatch_evals(c)
-        for _, reader, args in in_flight:
-            if reader is read_evals:
+        blocks, clean = self.compiled.blocks, self.logs.clean_blocks
+        self.waiting[:] = [(ch, p) for ch, p in self.waiting if ch * blocks < clean]
+        self.dispatch_evals(c)
+        for _, reader, args in self.in_flight:
+            if reader == self.logs.read_evals:
                 reader(*args)
-        in_flight.clear()
+        self.in_flight.clear()
 
+
+def _run_chunks(compiled: CompiledRun, logs: _RunLogs, state, hp_dev, start: int, checkpoints, stop):
+    """Chunks ``start`` … the last: each dispatched, its evaluations grouped, a checkpoint saved when due, and
+    the stop flag asked after it. Returns the final state."""
+    pipeline = _ChunkPipeline(compiled, logs)
+    last_chunk = compiled.num_chunks - 1
     c = start
     try:
         for c in range(start, compiled.num_chunks):
             state, (m, eval_points) = compiled.chunk(state, hp_dev)
-            in_flight.append((c, read_metrics, (c, m)))
-            waiting.append((c, eval_points))
-            save = checkpoints is not None and (checkpoints.due(c) or c == compiled.num_chunks - 1)
-            if len(waiting) == compiled.eval_group or c == compiled.num_chunks - 1 or save:
-                dispatch_evals(c)
-            read_until(c)
+            pipeline.chunk_dispatched(c, m, eval_points)
+            save = checkpoints is not None and (checkpoints.due(c) or c == last_chunk)
+            if len(pipeline.waiting) == compiled.eval_group or c == last_chunk or save:
+                pipeline.dispatch_evals(c)
+            pipeline.read_until(c)
             if save:
                 # the next chunk donates this state's buffers, so save before dispatching it
-                read_until(None)
-                checkpoints.save(c, state, evals, metrics)
-            if c < compiled.num_chunks - 1 and faults.stop_requested(stop):  # SIGINT/SIGTERM after this chunk
-                # evaluate what waits and read everything, so that the checkpoint holds the logs up to chunk c
-                dispatch_evals(c)
-                read_until(None)
-                raise faults.interrupt(c, (c + 1) * per_chunk_iters, checkpoints, state, evals, metrics, stop)
-        read_until(None)
+                pipeline.read_until(None)
+                checkpoints.save(c, state, logs.evals, logs.metrics)
+            if c < last_chunk and faults.stop_requested(stop):  # SIGINT/SIGTERM after this chunk
+                _stop_after_chunk(pipeline, c, state, checkpoints, stop)
+        pipeline.read_until(None)
     except NonFiniteError:
-        evaluate_before_nan(c)
+        pipeline.evaluate_before_nan(c)
         raise
-    jax.block_until_ready(state)
-    t_end = time.perf_counter()
-    eval_returns = np.concatenate(evals, axis=1)
-    train_episodes = to_host(jax.vmap(lambda e: e.summary())(state.episodes))
-    train_episodes["train_episodes"] = to_host(state.episodes.count)
-    train_episodes = {k: v[:runs] for k, v in train_episodes.items()}
-    all_metrics = {k: np.concatenate([m[k] for m in metrics], axis=1) for k in metrics[0]}
-    return RunResult(cfg=cfg, hp=hp, seeds=runs, seed=seed,
-                     eval_steps=per_block * np.arange(cfg.num_evals + 1),
-                     eval_returns=eval_returns, metrics=all_metrics, final_state=state,
-                     compile_s=compile_s, wall_s=t_end - t_start, train_s=t_end - t_run,
-                     compile_times={} if cached else dict(compiled.compile_times), train_episodes=train_episodes)
+    return state
+
+
+def _stop_after_chunk(pipeline: _ChunkPipeline, c: int, state, checkpoints, stop):
+    """Evaluate what waits and read everything, so that the checkpoint holds the logs up to chunk ``c``, then
+    raise the interruption."""
+    pipeline.dispatch_evals(c)
+    pipeline.read_until(None)
+    logs = pipeline.logs
+    raise faults.interrupt(c, (c + 1) * logs.per_chunk_iters, checkpoints, state, logs.evals, logs.metrics, stop)
