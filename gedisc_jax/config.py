@@ -45,7 +45,21 @@ FFI_ONE_PROCESS = ("atari_engine=ffi runs on one device of one process (XLA cann
 
 
 def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
-    """Raise ConfigError (one line) on the first bad value. Runs before anything compiles."""
+    """Raise ConfigError (one line) on the first bad value. Runs before anything compiles. The topics are
+    checked in this order (each number's range before anything divides by it), so that a config with several
+    bad values always names the same one."""
+    _check_names_and_sizes(cfg)
+    _check_algorithm_fits_env(cfg, hp)
+    _check_batching(cfg)
+    _check_parts(cfg)
+    _check_network_kind(cfg)
+    _check_switches(cfg)
+    _check_layers(cfg)
+    _check_hyperparameters(hp)
+
+
+def _check_names_and_sizes(cfg: TrainConfig) -> None:
+    """The env and algorithm exist; every count is a positive integer."""
     check_choice("env", cfg.env, ENV_NAMES)
     check_choice("algo", cfg.algo, ALGOS)
     for name in ("num_envs", "batch_size", "num_batches", "epochs", "minibatches", "total_steps",
@@ -53,6 +67,11 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
         check_positive_int(name, getattr(cfg, name))
     if cfg.episode_length is not None:
         check_positive_int("episode_length", cfg.episode_length)
+
+
+def _check_algorithm_fits_env(cfg: TrainConfig, hp: Hyperparams) -> None:
+    """The algorithm's policy suits the env's actions (``core.algorithms.Algorithm``), then the algorithm's own
+    checks (ACER's)."""
     if ALGORITHMS[cfg.algo].factorised_policy and cfg.env in GYMNAX_ENVS:
         others = [a for a in ALGOS if not ALGORITHMS[a].factorised_policy]
         raise ConfigError(f"algo={cfg.algo} needs a factorised (per-dimension) policy and cannot run on the discrete "
@@ -62,7 +81,12 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
         raise ConfigError(f"algo={cfg.algo} needs discrete actions and cannot run on the continuous env={cfg.env!r}; "
                           f"choose a discrete env: {', '.join(sorted(GYMNAX_ENVS))} or atari/<Game>, "
                           f"or algo {', '.join(others)}")
-    ALGORITHMS[cfg.algo].trainer.validate_config(cfg, hp)  # the algorithm's own checks (ACER's)
+    ALGORITHMS[cfg.algo].trainer.validate_config(cfg, hp)
+
+
+def _check_batching(cfg: TrainConfig) -> None:
+    """The sizes divide as the program's shapes need: envs × steps = batch = minibatches × rows, whole batches
+    per eval period, at least one period, and an lr horizon of at least one period."""
     if cfg.batch_size % cfg.num_envs:
         raise ConfigError(f"batch_size={cfg.batch_size} is not divisible by num_envs={cfg.num_envs}; "
                           f"choose num_envs among the divisors of {cfg.batch_size}")
@@ -77,6 +101,10 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
         if cfg.lr_horizon_steps < cfg.eval_every:  # a horizon stands for a run's total_steps: one eval period at least
             raise ConfigError(f"lr_horizon_steps={cfg.lr_horizon_steps} must be null (= total_steps) or at least "
                               f"eval_every={cfg.eval_every} (it is the total_steps of the run whose lr schedule to follow)")
+
+
+def _check_parts(cfg: TrainConfig) -> None:
+    """Each pluggable part names an entry of its registry; GePPO's age weights fit the buffer."""
     check_choice("eval_policy", cfg.eval_policy, EVAL_POLICIES)
     check_choice("truncation", cfg.truncation, TRUNCATION_MODES)
     check_choice("alpha_rule", cfg.alpha_rule, ALPHA_RULES)
@@ -92,6 +120,10 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
                                         or any(not isinstance(w, (int, float)) or w <= 0 for w in cfg.policy_weights)):
         raise ConfigError(f"policy_weights={list(cfg.policy_weights)!r} must be {cfg.num_batches} positive numbers "
                           f"(one per stored batch, num_batches={cfg.num_batches})")
+
+
+def _check_network_kind(cfg: TrainConfig) -> None:
+    """A shared-trunk network (categorical head) needs a discrete env and one optimiser for its trunk."""
     check_choice("network", cfg.network, NETWORKS)
     if cfg.network not in ("auto", "mlp"):
         if cfg.env not in GYMNAX_ENVS and not cfg.env.startswith("atari/"):
@@ -101,16 +133,26 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
             raise ConfigError(f"network={cfg.network!r} shares its trunk between policy and value, so "
                               f"optimizer='split' (separate actor/critic Adam) is not defined; use optimizer=joint")
     check_number("policy_head_gain", cfg.policy_head_gain, 0.0, math.inf, low_open=True, high_open=True)
+
+
+def _check_switches(cfg: TrainConfig) -> None:
+    """The env engines' choices, the on/off keys and Adam's ε."""
     check_choice("host_vector", cfg.host_vector, HOST_VECTORS)
     check_choice("atari_engine", cfg.atari_engine, ATARI_ENGINES)
     for flag in ("obs_norm", "reward_scale", "stagger_starts"):
-        if not isinstance(getattr(cfg, flag), bool):
-            raise ConfigError(f"{flag}={getattr(cfg, flag)!r} must be true or false")
+        _check_bool(flag, getattr(cfg, flag))
     check_number("adam_eps", cfg.adam_eps, 0.0, math.inf, low_open=True, high_open=True)
-    if not isinstance(cfg.filter_inclusive, bool):
-        raise ConfigError(f"filter_inclusive={cfg.filter_inclusive!r} must be true or false")
-    if not isinstance(cfg.is_penalty, bool):
-        raise ConfigError(f"is_penalty={cfg.is_penalty!r} must be true or false")
+    _check_bool("filter_inclusive", cfg.filter_inclusive)
+    _check_bool("is_penalty", cfg.is_penalty)
+
+
+def _check_bool(name: str, value) -> None:
+    if not isinstance(value, bool):
+        raise ConfigError(f"{name}={value!r} must be true or false")
+
+
+def _check_layers(cfg: TrainConfig) -> None:
+    """The MLPs' widths and activation, and the keys a fixed trunk or ACER's one network would ignore."""
     for name in ("hidden", "critic_hidden"):
         widths = getattr(cfg, name)
         if name == "critic_hidden" and widths is None:
@@ -124,6 +166,10 @@ def validate(cfg: TrainConfig, hp: Hyperparams) -> None:
         raise ConfigError(f"algo={cfg.algo} has one network with policy and Q heads (a tanh MLP of hidden); "
                           f"critic_hidden={cfg.critic_hidden!r} and activation={cfg.activation!r} are not defined "
                           f"for it: use critic_hidden=null activation=tanh")
+
+
+def _check_hyperparameters(hp: Hyperparams) -> None:
+    """Each traced number of the clip family in its range (ACER's own: ``AcerTrainer.validate_config``)."""
     check_number("gamma", hp.gamma, 0.0, 1.0, low_open=True)
     check_number("lam", hp.lam, 0.0, 1.0)
     check_number("eps1", hp.eps1, 0.0, math.inf, low_open=True)

@@ -3,7 +3,7 @@ compiled program) never import ``host/``, ``reporting/`` or the configuration ab
 ``envs/`` never imports ``core/``, ``reporting/`` never imports ``host/``, nothing imports the command line
 (``cli/``) but the entry points, ``core/config.py`` imports nothing else of the project; only ``cli/`` ends the
 process (``SystemExit``, ``sys.exit``, ``os._exit``); no module imports one that imports it back, at its top or inside a function; no module imports
-another module's private names. Read from the source with ``ast`` (nothing is imported): every ``import``,
+another module's private names; no function is longer than 60 lines. Read from the source with ``ast`` (nothing is imported): every ``import``,
 ``from … import`` and ``importlib.import_module("…")`` with a literal name, wherever it stands."""
 from __future__ import annotations
 
@@ -140,3 +140,27 @@ def test_the_exit_reader_sees_every_form(tmp_path):
                       "    os._exit(3)\n    except_ = SystemExit\n")
     assert process_exits(source) == ["probe.py:5 SystemExit", "probe.py:6 sys.exit()", "probe.py:7 os._exit()",
                                      "probe.py:8 SystemExit"]
+
+
+MAX_FUNCTION_LINES = 60  # a function longer than this is split along its steps into named functions
+
+
+def function_lengths(path: Path) -> list[tuple[int, str]]:
+    """(lines from ``def`` to the last line, ``file:line name``) of every function and method in ``path``, nested
+    ones too (read from the source with ``ast``)."""
+    return [(node.end_lineno - node.lineno + 1, f"{path.name}:{node.lineno} {node.name}")
+            for node in ast.walk(ast.parse(path.read_text()))
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef))]
+
+
+def test_no_function_is_longer_than_the_limit():
+    long = sorted((n, where) for path in MODULES.values() for n, where in function_lengths(path)
+                  if n > MAX_FUNCTION_LINES)
+    assert not long, f"functions over {MAX_FUNCTION_LINES} lines (split them along their steps): {long}"
+
+
+def test_the_length_reader_counts_def_to_last_line(tmp_path):
+    source = tmp_path / "probe.py"
+    source.write_text("def f():\n    def g():\n        return 1\n\n    return g\n\n\nclass C:\n"
+                      "    async def h(self):\n        pass\n")
+    assert sorted(function_lengths(source)) == [(2, "probe.py:2 g"), (2, "probe.py:9 h"), (5, "probe.py:1 f")]

@@ -168,13 +168,37 @@ def run_epochs(key, params, opt_state, samples: Samples, included, networks: Net
     ``vmap`` axis over runs; the width then follows the largest n_act over the runs, so the switch is
     not batched (a batched switch would run every branch)."""
     parts = parts_of(cfg) if parts is None else parts
-    hp, alpha = coefficients.hp, coefficients.alpha
-    optimizer = make_optimizer(cfg.adam_eps)
     per_batch = cfg.batch_size // cfg.minibatches
-    packs, unpack = pack_samples(samples)
     flat, unravel = ravel_pytree(params)
+    gradient_step, step_names = make_gradient_step(params, unravel, samples, networks, coefficients, cfg, parts,
+                                                   diagnostics)
     mu, _ = ravel_pytree(opt_state.mu)
     nu, _ = ravel_pytree(opt_state.nu)
+    adam_state = optax.ScaleByAdamState(count=opt_state.count, mu=mu, nu=nu)
+    widths = minibatch_widths(included.shape[0], cfg.minibatch_buckets)
+    n_act = included.sum()
+    if run_axis is not None:
+        n_act = jax.lax.pmax(n_act, run_axis)
+    branches = [functools.partial(epochs_at_width, key, w * per_batch, gradient_step, len(step_names) + 1, included,
+                                  cfg, parts.sampler) for w in widths]
+    choice = width_index(n_act, widths)
+    flat, adam_state, means = (branches[0](flat, adam_state) if len(branches) == 1 else
+                               jax.lax.switch(choice, branches, flat, adam_state))
+    metrics = {**dict(zip(step_names + ("grad_norm",), means)), "minibatch_rows": jnp.asarray(widths)[choice] * per_batch}
+    new_opt_state = optax.ScaleByAdamState(count=adam_state.count, mu=unravel(adam_state.mu),
+                                           nu=unravel(adam_state.nu))
+    return unravel(flat), new_opt_state, metrics
+
+
+def make_gradient_step(params, unravel, samples: Samples, networks: Networks, coefficients: StepCoefficients, cfg,
+                       parts: Parts, diagnostics: bool):
+    """(one gradient step for ``lax.scan``: (flat params, flat Adam state, metric sums), (rows, mask) → the same,
+    the names of the metrics it sums; the gradient norm is summed after them). Params and Adam's moments are
+    flat vectors in ``ravel_pytree(params)``'s order (``unravel`` its inverse), so that a step is one fused
+    update."""
+    hp, alpha = coefficients.hp, coefficients.alpha
+    optimizer = make_optimizer(cfg.adam_eps)
+    packs, unpack = pack_samples(samples)
     lr_vec, clip_mask = flat_step_sizes(params, coefficients.actor_lr, coefficients.critic_lr, cfg.optimizer == "split")
 
     def loss_fn(flat_params, mb, mask, diagnostics):
@@ -196,28 +220,19 @@ def run_epochs(key, params, opt_state, samples: Samples, included, networks: Net
         step_values = jnp.stack([aux[k] for k in step_names] + [grad_norm])
         return (flat - lr_vec * updates, adam_state, sums + step_values), None
 
-    def epochs(width, flat, adam_state):
-        def epoch(carry, epoch_key):
-            idx, mask = parts.sampler(epoch_key, included, cfg.batch_size, cfg.minibatches)
-            idx, mask = idx[:, :width], mask[:, :width]
-            carry, _ = jax.lax.scan(gradient_step, carry, (idx, mask))
-            return carry, None
+    return gradient_step, step_names
 
-        init = (flat, adam_state, jnp.zeros(len(step_names) + 1, jnp.float32))
-        (flat, adam_state, sums), _ = jax.lax.scan(epoch, init, jax.random.split(key, cfg.epochs))
-        return flat, adam_state, sums / (cfg.epochs * cfg.minibatches)
 
-    adam_state = optax.ScaleByAdamState(count=opt_state.count, mu=mu, nu=nu)
-    widths = minibatch_widths(included.shape[0], cfg.minibatch_buckets)
-    n_act = included.sum()
-    if run_axis is not None:
-        n_act = jax.lax.pmax(n_act, run_axis)
-    branches = [functools.partial(epochs, w * per_batch) for w in widths]
-    choice = width_index(n_act, widths)
-    flat, adam_state, means = (branches[0](flat, adam_state) if len(branches) == 1 else
-                               jax.lax.switch(choice, branches, flat, adam_state))
-    metrics = {**dict(zip(step_names + ("grad_norm",), means)), "minibatch_rows": jnp.asarray(widths)[choice] * per_batch}
-    new_opt_state = optax.ScaleByAdamState(count=adam_state.count, mu=unravel(adam_state.mu),
-                                           nu=unravel(adam_state.nu))
-    return unravel(flat), new_opt_state, metrics
+def epochs_at_width(key, width: int, gradient_step, n_sums: int, included, cfg, sampler, flat, adam_state):
+    """``cfg.epochs`` epochs of ``gradient_step`` over minibatches of the first ``width`` sampled columns (one
+    static width: a branch of ``run_epochs``' switch). Returns (flat params, Adam state, the step metrics'
+    means)."""
+    def epoch(carry, epoch_key):
+        idx, mask = sampler(epoch_key, included, cfg.batch_size, cfg.minibatches)
+        idx, mask = idx[:, :width], mask[:, :width]
+        carry, _ = jax.lax.scan(gradient_step, carry, (idx, mask))
+        return carry, None
 
+    init = (flat, adam_state, jnp.zeros(n_sums, jnp.float32))
+    (flat, adam_state, sums), _ = jax.lax.scan(epoch, init, jax.random.split(key, cfg.epochs))
+    return flat, adam_state, sums / (cfg.epochs * cfg.minibatches)

@@ -394,12 +394,7 @@ def campaign(programs: list[Program], results: Path, budget_s: float, reserve_s:
     that finished, with the files to keep (e.g. to commit them). ``same_commit``: a program in progress is
     resumed only from the commit it started with (``check_same_commit``)."""
     start = time.monotonic()
-    deadline = start + budget_s - reserve_s
-    busy = [(p.name, pid) for p in programs if (pid := running_pid(results / p.name)) is not None]
-    if busy:
-        name, pid = busy[0]
-        raise CampaignBusy(f"program {name} is still running (process group {pid}) from an earlier campaign; "
-                           f"wait for it or stop it (kill -- -{pid}), then start the campaign again")
+    refuse_if_running(programs, results)
     unwatched = [] if dry_run else mark_unwatched_finishes(programs, results)
     if same_commit:
         check_same_commit(programs, results, source_commit())
@@ -407,9 +402,32 @@ def campaign(programs: list[Program], results: Path, budget_s: float, reserve_s:
     if not dry_run and not (results / ".gitignore").exists():  # checkpoints and partial attempts stay out of git
         (results / ".gitignore").write_text(RESULTS_GITIGNORE)
     state = _load_state(results)
-    records = state.setdefault("programs", {})
     session = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "budget_s": budget_s, "parallel": parallel,
                "ran": [], "skipped": []}
+    queue = _unfinished(programs, results, state.setdefault("programs", {}))
+    _record_unwatched(unwatched, results, state, log, on_finished)
+    _Scheduler(programs, results, state, queue, session, start, start + budget_s - reserve_s, parallel, dry_run,
+               log, on_finished).run(poll_s)
+    state.setdefault("sessions", []).append({**session, "wall_s": round(time.monotonic() - start, 1)})
+    if not dry_run:
+        _save_state(results, state)
+        (results / "campaign.md").write_text(campaign_markdown(programs, state))
+    return state
+
+
+def refuse_if_running(programs: list[Program], results: Path) -> None:
+    """``CampaignBusy`` if a program of the plan still runs from an earlier campaign (two would write its
+    directory at once)."""
+    busy = [(p.name, pid) for p in programs if (pid := running_pid(results / p.name)) is not None]
+    if busy:
+        name, pid = busy[0]
+        raise CampaignBusy(f"program {name} is still running (process group {pid}) from an earlier campaign; "
+                           f"wait for it or stop it (kill -- -{pid}), then start the campaign again")
+
+
+def _unfinished(programs: list[Program], results: Path, records: dict) -> list[Program]:
+    """The programs still to run, in plan order; every program's record brought up to date (its plan entry,
+    finished from its DONE.json, else pending unless its last attempt was cut or failed)."""
     queue = []
     for p in programs:
         rec = records.setdefault(p.name, {"attempts": []})
@@ -420,6 +438,13 @@ def campaign(programs: list[Program], results: Path, budget_s: float, reserve_s:
         else:
             rec["status"] = rec.get("status") if rec.get("status") in ("cut", "failed") else "pending"
             queue.append(p)
+    return queue
+
+
+def _record_unwatched(unwatched: list[Program], results: Path, state: dict, log, on_finished) -> None:
+    """An attempt recorded for each program that finished while no campaign watched it
+    (``mark_unwatched_finishes``), and its files handed to ``on_finished``."""
+    records = state["programs"]
     for p in unwatched:
         log(f"[campaign] {p.name}: finished while no campaign watched it; recorded")
         records[p.name]["attempts"].append({"status": "finished", "note": "finished while no campaign watched it",
@@ -427,58 +452,75 @@ def campaign(programs: list[Program], results: Path, budget_s: float, reserve_s:
         _save_state(results, state)
         if on_finished is not None:
             on_finished(p.name, [results / p.name, results / STATE, results / ".gitignore"])
-    running: list[Running] = []
-    planned_end = [start] * parallel  # dry run: when each slot would be free again
-    retried: set[str] = set()
 
-    def record(attempt, program):
-        rec = records[program.name]
-        rec["attempts"].append(attempt)
-        rec["status"] = attempt["status"]
-        if attempt["status"] == "finished":
-            rec.update(dir=attempt["dir"], wall_s=attempt["wall_s"])
-        _save_state(results, state)
-        (results / "campaign.md").write_text(campaign_markdown(programs, state))
-        if attempt["status"] == "finished" and on_finished is not None:
-            on_finished(program.name, [results / program.name, results / STATE, results / "campaign.md",
-                                       results / ".gitignore"])
-        elif attempt["status"] == "failed" and program.name not in retried and progress(program, results)[0] > 0:
-            retried.add(program.name)  # e.g. a host env's worker died: resume it once more from its checkpoints
-            log(f"[campaign] {program.name}: resuming it once more from its checkpoints")
-            queue.insert(0, program)
 
-    while queue or running:
-        now = time.monotonic()
-        for p in list(queue):  # start what fits while a slot is free; what does not fit now never will
-            slot_free = (min(planned_end) if dry_run else now) if (dry_run or len(running) < parallel) else None
+class _Scheduler:
+    """One campaign session's programs in flight: started in plan order while a slot is free and their
+    estimate fits before the deadline (in a dry run, only planned), polled, and each attempt recorded as it
+    ends; a failed program that had made progress is resumed once more."""
+
+    def __init__(self, programs, results: Path, state: dict, queue: list[Program], session: dict, start: float,
+                 deadline: float, parallel: int, dry_run: bool, log, on_finished):
+        self.programs, self.results, self.state, self.queue, self.session = programs, results, state, queue, session
+        self.records = state["programs"]
+        self.deadline, self.parallel, self.dry_run, self.log, self.on_finished = (deadline, parallel, dry_run, log,
+                                                                                  on_finished)
+        self.running: list[Running] = []
+        self.planned_end = [start] * parallel  # dry run: when each slot would be free again
+        self.retried: set[str] = set()
+
+    def run(self, poll_s: float) -> None:
+        while self.queue or self.running:
+            self.start_what_fits(time.monotonic())
+            if not self.running:
+                continue
+            time.sleep(poll_s)
+            past = time.monotonic() >= self.deadline  # the reserve is reached: cut what still runs (last resort)
+            for r in list(self.running):
+                if past or r.proc.poll() is not None:
+                    self.running.remove(r)
+                    self.record(finish_program(r, cut=past and r.proc.poll() is None, log=self.log), r.program)
+
+    def start_what_fits(self, now: float) -> None:
+        """Start what fits while a slot is free; what does not fit now never will (it leaves the queue)."""
+        log, session = self.log, self.session
+        for p in list(self.queue):
+            free = self.dry_run or len(self.running) < self.parallel
+            slot_free = (min(self.planned_end) if self.dry_run else now) if free else None
             if slot_free is None:
                 break
-            need, left = estimate(p, records[p.name], progress(p, results)[0]), deadline - slot_free
-            queue.remove(p)
+            need = estimate(p, self.records[p.name], progress(p, self.results)[0])
+            left = self.deadline - slot_free
+            self.queue.remove(p)
             if need > left:
                 log(f"[campaign] {p.name}: not started (estimate {need:.0f} s, {max(left, 0):.0f} s left)")
                 session["skipped"].append(p.name)
                 continue
             session["ran"].append(p.name)
-            if dry_run:
+            if self.dry_run:
                 log(f"[campaign] {p.name}: would start (estimate {need:.0f} s, {left:.0f} s left)")
-                planned_end[planned_end.index(slot_free)] = slot_free + need
+                self.planned_end[self.planned_end.index(slot_free)] = slot_free + need
                 continue
             log(f"[campaign] {p.name}: starting (estimate {need:.0f} s, {left:.0f} s left)")
-            running.append(start_program(p, results, log=log))
-        if not running:
-            continue
-        time.sleep(poll_s)
-        past = time.monotonic() >= deadline  # the reserve is reached: cut what still runs (last resort)
-        for r in list(running):
-            if past or r.proc.poll() is not None:
-                running.remove(r)
-                record(finish_program(r, cut=past and r.proc.poll() is None, log=log), r.program)
-    state.setdefault("sessions", []).append({**session, "wall_s": round(time.monotonic() - start, 1)})
-    if not dry_run:
+            self.running.append(start_program(p, self.results, log=log))
+
+    def record(self, attempt: dict, program: Program) -> None:
+        results, state = self.results, self.state
+        rec = self.records[program.name]
+        rec["attempts"].append(attempt)
+        rec["status"] = attempt["status"]
+        if attempt["status"] == "finished":
+            rec.update(dir=attempt["dir"], wall_s=attempt["wall_s"])
         _save_state(results, state)
-        (results / "campaign.md").write_text(campaign_markdown(programs, state))
-    return state
+        (results / "campaign.md").write_text(campaign_markdown(self.programs, state))
+        if attempt["status"] == "finished" and self.on_finished is not None:
+            self.on_finished(program.name, [results / program.name, results / STATE, results / "campaign.md",
+                                            results / ".gitignore"])
+        elif attempt["status"] == "failed" and program.name not in self.retried and \
+                progress(program, results)[0] > 0:
+            self.retried.add(program.name)  # e.g. a host env's worker died: resume it once more from its checkpoints
+            self.log(f"[campaign] {program.name}: resuming it once more from its checkpoints")
+            self.queue.insert(0, program)
 
 
 def _save_state(results: Path, state: dict) -> None:
