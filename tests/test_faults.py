@@ -363,7 +363,8 @@ def test_sweep_resume_skips_the_finished_groups(tmp_path, capsys, monkeypatch):
 
     trained = []
 
-    def fake_run_sweep(cfg, hps, seeds, seed, chunks, on_chunk, stop):
+    def fake_run_sweep(cfg, hps, seeds, seed, chunks, on_chunk, stop, checked):
+        assert checked  # the command checked every point before its directory was made
         (hp,) = hps
         n, iters = cfg.num_evals + 1, cfg.num_iterations
         trained.append(float(hp.eps_b))

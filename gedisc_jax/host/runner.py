@@ -283,7 +283,8 @@ class NonFiniteError(RuntimeError):
 
 def run(cfg: TrainConfig, hp: Hyperparams, seeds: int = 1, seed: int = 0, chunks: int = 20,
         on_chunk: Callable | None = None, checkpoints=None, resume: bool = False,
-        eval_calls_min: int = EVAL_CALLS_MIN, stop: faults.StopSignals | None = None) -> RunResult:
+        eval_calls_min: int = EVAL_CALLS_MIN, stop: faults.StopSignals | None = None,
+        checked: bool = False) -> RunResult:
     """Train ``seeds`` seeds of ``cfg`` as one compiled program.
 
     ``on_chunk(done_evals, eval_steps, eval_returns [seeds, n], metrics {name: [seeds, iters]})``
@@ -293,18 +294,23 @@ def run(cfg: TrainConfig, hp: Hyperparams, seeds: int = 1, seed: int = 0, chunks
     host-stepped env's training envs are then reset afresh (``CompiledRun.fresh_envs``), so only JAX-native
     envs resume bit-identically. A NaN/Inf raises ``NonFiniteError`` after the chunk it appears in; the last
     checkpoint stays. ``eval_calls_min``: see ``eval_group_chunks``. ``stop``: the command's SIGINT/SIGTERM
-    flag, asked after each chunk (None: the run never stops early)."""
-    validate(cfg, hp)
+    flag, asked after each chunk (None: the run never stops early). The config is validated before anything
+    compiles, unless ``checked``: the caller has done so (the commands, before anything is written)."""
+    if not checked:
+        validate(cfg, hp)
     return _train(cfg, hp, seeds, seed, chunks, on_chunk, points=0, checkpoints=checkpoints, resume=resume,
                   eval_calls_min=eval_calls_min, stop=stop)
 
 
 def run_sweep(cfg: TrainConfig, hps: Sequence[Hyperparams], seeds: int = 1, seed: int = 0, chunks: int = 20,
-              on_chunk: Callable | None = None, stop: faults.StopSignals | None = None) -> RunResult:
+              on_chunk: Callable | None = None, stop: faults.StopSignals | None = None,
+              checked: bool = False) -> RunResult:
     """Train every hyperparameter set of ``hps`` on ``seeds`` seeds as one compiled program (one
-    compile for the whole grid). The result's run axis is point-major: ``len(hps) × seeds`` rows."""
-    for hp in hps:
-        validate(cfg, hp)
+    compile for the whole grid). The result's run axis is point-major: ``len(hps) × seeds`` rows. Each set is
+    validated first, unless ``checked`` (``sweep.sweep`` checks every point before the first group)."""
+    if not checked:
+        for hp in hps:
+            validate(cfg, hp)
     return _train(cfg, list(hps), seeds, seed, chunks, on_chunk, points=len(hps), stop=stop)
 
 

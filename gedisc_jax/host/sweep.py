@@ -148,7 +148,8 @@ class SweepResume:
 def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float]], seeds: int = 1, seed: int = 0,
           chunks: int = 20, memory_bytes: int | None = None, on_chunk: Callable | None = None,
           on_plan: Callable | None = print, value_clip_follows_eps1: bool = False,
-          resume: SweepResume = SweepResume(), stop: faults.StopSignals | None = None) -> SweepResult:
+          resume: SweepResume = SweepResume(), stop: faults.StopSignals | None = None,
+          checked: bool = False) -> SweepResult:
     """Train every point of ``grid`` (on top of ``base``) on ``seeds`` seeds; see the module docstring.
 
     ``on_chunk(group, done_evals, eval_steps, eval_returns [points_in_group·seeds, n], metrics)`` is
@@ -156,45 +157,25 @@ def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float
     ``value_clip_follows_eps1``: each point's value clip is its ε₁ (the GeDISC code's rule, what
     ``value_clip: null`` means in the config). ``resume``: the groups of an earlier attempt and the hooks that
     keep each new one (``SweepResume``). A SIGINT/SIGTERM (``stop``, the command's ``faults.StopSignals``)
-    stops after the chunk in flight."""
+    stops after the chunk in flight. Every point is validated before anything compiles, unless ``checked``: the
+    caller has done so (the sweep command, before its directory is made)."""
     import time
-
-    from .runner import run_sweep
 
     points = grid_points(grid)
     hps = [base.replace(**p) for p in points]
     if value_clip_follows_eps1:
         hps = [hp.replace(value_clip=hp.eps1) for hp in hps]
-    for hp in hps:
-        validate(cfg, hp)
+    if not checked:
+        for hp in hps:
+            validate(cfg, hp)
     plan = memory_plan(cfg, len(points), seeds, memory_bytes, resume.points_per_program)
     if on_plan:
         on_plan(plan.describe())
     if resume.on_start:
         resume.on_start(plan)
-    done_groups, on_group = resume.done_groups, resume.on_group
     t0 = time.perf_counter()
-    parts, compile_s = [], 0.0
-    k = plan.points_per_program
-    for g in range(plan.programs):
-        if done_groups and g in done_groups:
-            parts.append(done_groups[g])
-            continue
-        if (signum := faults.stop_requested(stop)) is not None:
-            interrupted = faults.Interrupted(signum, 0, None, f"interrupted before group {g + 1} of {plan.programs}")
-            interrupted.group = g
-            raise interrupted
-        callback = None if on_chunk is None else (lambda *a, g=g: on_chunk(g, *a))
-        try:
-            r = run_sweep(cfg, hps[g * k:(g + 1) * k], seeds=seeds, seed=seed, chunks=chunks, on_chunk=callback,
-                          stop=stop)
-        except faults.Interrupted as e:
-            e.group = g  # which group was in flight
-            raise
-        compile_s += r.compile_s
-        parts.append(r)
-        if on_group is not None:
-            on_group(g, r)
+    parts = _train_groups(cfg, hps, plan, resume, on_chunk, stop, seeds=seeds, seed=seed, chunks=chunks)
+    compile_s = sum(r.compile_s for g, r in enumerate(parts) if g not in resume.done_groups)
     shape = lambda x: x.reshape((len(points), seeds) + x.shape[1:])
     cat = lambda xs: shape(np.concatenate(xs, axis=0))
     return SweepResult(
@@ -204,6 +185,33 @@ def sweep(cfg: TrainConfig, base: Hyperparams, grid: Mapping[str, Sequence[float
         train_episodes={name: cat([r.train_episodes[name] for r in parts]) for name in parts[0].train_episodes},
         plan=plan, compile_s=compile_s, wall_s=time.perf_counter() - t0,
         train_s=sum(r.train_s for r in parts))
+
+
+def _train_groups(cfg: TrainConfig, hps: list[Hyperparams], plan, resume: SweepResume, on_chunk, stop,
+                  **run_args) -> list:
+    """Each group of ``plan.points_per_program`` points as one program (``runner.run_sweep``), in order; an earlier
+    attempt's groups (``resume.done_groups``) are taken as they are. The stop flag is asked before each group."""
+    from .runner import run_sweep
+
+    parts, k = [], plan.points_per_program
+    for g in range(plan.programs):
+        if resume.done_groups and g in resume.done_groups:
+            parts.append(resume.done_groups[g])
+            continue
+        if (signum := faults.stop_requested(stop)) is not None:
+            interrupted = faults.Interrupted(signum, 0, None, f"interrupted before group {g + 1} of {plan.programs}")
+            interrupted.group = g
+            raise interrupted
+        callback = None if on_chunk is None else (lambda *a, g=g: on_chunk(g, *a))
+        try:
+            r = run_sweep(cfg, hps[g * k:(g + 1) * k], on_chunk=callback, stop=stop, checked=True, **run_args)
+        except faults.Interrupted as e:
+            e.group = g  # which group was in flight
+            raise
+        parts.append(r)
+        if resume.on_group is not None:
+            resume.on_group(g, r)
+    return parts
 
 
 def point_label(point: Mapping[str, float]) -> str:

@@ -99,7 +99,7 @@ def sweep_into_directory(argv, grid, memory_gb, cfg, hp, run_opts, flat, sweep_d
     if not join_processes(run_opts):  # another host of a distributed sweep: its share; process 0 writes
         resumed = SweepResume() if manifest is None else SweepResume(
             manifest["points_per_program"], {g: load_group(sweep_dir, g) for g in manifest["done"]})
-        sweep(cfg, hp, grid, on_plan=None, resume=resumed, **sweep_args)  # the groups process 0 trains, no more
+        sweep(cfg, hp, grid, on_plan=None, resume=resumed, checked=True, **sweep_args)  # the groups process 0 trains, no more
         return []
     sweep_dir, manifest, save_manifest = open_sweep_dir(argv, grid, cfg, run_opts, flat, sweep_dir, manifest)
     resume_cmd = f"python -m experiments.sweep resume={sweep_dir}"
@@ -116,7 +116,7 @@ def sweep_into_directory(argv, grid, memory_gb, cfg, hp, run_opts, flat, sweep_d
         resume = SweepResume(manifest["points_per_program"], done, on_group=on_group,
                              on_start=lambda plan: _record_plan(manifest, plan, save_manifest))
         result = sweep(cfg, hp, grid, on_chunk=progress_printer(cfg, run_opts["progress"]),
-                       on_plan=lambda text: print(text, flush=True), resume=resume, **sweep_args)
+                       on_plan=lambda text: print(text, flush=True), resume=resume, checked=True, **sweep_args)
         rows = write_sweep(sweep_dir, result, run_opts, flat)
     except faults.Interrupted as e:
         raise faults.Interrupted(e.signum, e.iteration, None, interrupted_message(e, manifest, resume_cmd)) from None

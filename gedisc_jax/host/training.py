@@ -1,6 +1,8 @@
 """Training one validated config into a run directory (``train_and_write``): the directory, its checkpoints,
 progress and the closing table, and every fault of the run as one line that says how to continue; the notes a
-run prints before it compiles. Shared by every command that trains (run, compare, sweep's notes)."""
+run prints before it compiles. Shared by every command that trains (run, compare, sweep's notes). The config
+has passed ``config.validate`` already (the commands check it before anything is written), so the runner is
+told not to check it again (``checked=True``)."""
 from __future__ import annotations
 
 import os
@@ -58,7 +60,7 @@ def run_follower(cfg, hp, run_opts: dict, checkpoints=None, resume: bool = False
 
     try:
         result = run(cfg, hp, seeds=run_opts["seeds"], seed=run_opts["seed"], chunks=run_opts["chunks"],
-                     checkpoints=checkpoints, resume=resume, stop=stop)
+                     checkpoints=checkpoints, resume=resume, stop=stop, checked=True)
     finally:
         if checkpoints:
             checkpoints.close()
@@ -200,7 +202,7 @@ def train_logged(cfg, hp, run_opts: dict, run_dir, checkpoints, resuming: bool, 
     try:
         writer = RunWriter(run_dir, seeds, cfg.batch_size)
         result = run(cfg, hp, seeds=seeds, seed=run_opts["seed"], chunks=run_opts["chunks"], on_chunk=on_chunk,
-                     checkpoints=checkpoints, resume=resuming, stop=stop)
+                     checkpoints=checkpoints, resume=resuming, stop=stop, checked=True)
     finally:
         if progress:
             progress.close()
