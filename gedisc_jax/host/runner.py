@@ -174,19 +174,21 @@ class CompiledRun:
         self.hp_axis = 0 if points else None
         self.hp_sharding = sharding if points else replicated
         t0 = time.perf_counter()
-        lowered = self._lower()
         self.compile_times: dict[str, float] = {}
-        # XLA compiles outside the GIL: the programs (each with its own copy of the physics) compile
-        # in parallel, so compile time is the longest of them, not their sum.
-        with no_persistent_cache(one_device), concurrent.futures.ThreadPoolExecutor(len(lowered)) as pool:
-            self.init, self._evaluate, self.chunk = pool.map(lambda name: self._compile(name, lowered[name]), lowered)
+        # Tracing is single-threaded Python and XLA compiles outside the GIL: each program starts compiling as
+        # soon as it is lowered, while the next one is traced, and the programs (each with its own copy of the
+        # physics) compile in parallel, so compile time is about the first tracing and the longest compile.
+        with no_persistent_cache(one_device), concurrent.futures.ThreadPoolExecutor(3) as pool:
+            compiling = self._lower(lambda name, lowered: pool.submit(self._compile, name, lowered))
+            self.init, self._evaluate, self.chunk = (compiling[k].result() for k in ("init", "evaluate", "chunk"))
         self.one_device = one_device
         self.compile_s = time.perf_counter() - t0
         self._fresh_envs = None  # compiled at the first resume that needs it (host-stepped envs only)
 
-    def _lower(self) -> dict:
-        """The init, evaluate and chunk programs traced and lowered for this layout (tracing is single-threaded:
-        each program is traced once, before the parallel compile)."""
+    def _lower(self, start) -> dict:
+        """The init, chunk and evaluate programs traced and lowered for this layout, in that order (the chunk, the
+        slowest to compile, as early as it can be: it needs the state's shape from init's lowering); ``start(name,
+        lowered)`` is called as soon as each is lowered. Returns what each call returned, by name."""
         trainer, blocks, sharding, hp_sharding = self.trainer, self.blocks, self.sharding, self.hp_sharding
         leaf = jax.ShapeDtypeStruct((self.padded_runs,) if self.points else (), jnp.float32, sharding=hp_sharding)
         hp_shape = Hyperparams(**{k: leaf for k in HYPERPARAM_KEYS})
@@ -205,16 +207,18 @@ class CompiledRun:
         init = jax.jit(jax.vmap(init_fn, in_axes=(0, self.hp_axis)), in_shardings=(sharding, hp_sharding),
                        out_shardings=sharding)
         lowered_init = init.lower(self.keys, hp_shape)
+        started = {"init": start("init", lowered_init)}
         state_shape, points_shape = jax.tree_util.tree_map(
             lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), lowered_init.out_info)
         self.state_shape = state_shape  # what a checkpoint restores into
-        evaluate = jax.jit(evaluate_fn, in_shardings=(sharding,), out_shardings=sharding)
         # axis_name: the update picks one minibatch width for all runs (update.run_epochs)
         chunk = jax.jit(jax.vmap(lambda s, h: trainer.run_chunk(s, h, blocks), in_axes=(0, self.hp_axis),
                                  axis_name=trainer.run_axis),
                         in_shardings=(sharding, hp_sharding), out_shardings=sharding, donate_argnums=0)
-        return {"init": lowered_init, "evaluate": evaluate.lower((points_shape,) * self.eval_group),
-                "chunk": chunk.lower(state_shape, hp_shape)}
+        started["chunk"] = start("chunk", chunk.lower(state_shape, hp_shape))
+        evaluate = jax.jit(evaluate_fn, in_shardings=(sharding,), out_shardings=sharding)
+        started["evaluate"] = start("evaluate", evaluate.lower((points_shape,) * self.eval_group))
+        return started
 
     def _compile(self, name: str, lowered):
         t = time.perf_counter()
