@@ -5,8 +5,9 @@
     python -m experiments.run env=hopper algo=ppo total_steps=2000000 num_envs=32
     python -m experiments.run resume=runs/humanoid_gedisc_<timestamp>
 
-Arguments are key=value (no dashes; a list is key=[a,b]); every key has a default in gedisc_jax/conf
-(config.yaml, algo/<algo>.yaml, preset/<preset>.yaml). Writes a new directory <out>/<env>_<algo>_<timestamp>/
+Arguments are key=value (no dashes; a list is key=[a,b]); every key has a default: a train key's in
+gedisc_jax/core/config.py, the run keys' in gedisc_jax/conf/config.yaml, and the presets of gedisc_jax/conf
+(algo/<algo>.yaml, preset/<preset>.yaml) change them. Writes a new directory <out>/<env>_<algo>_<timestamp>/
 (config.yaml, eval.csv, metrics.csv, summary.json, curve.png, tb/); experiments.plot draws it again later.
 """
 from __future__ import annotations

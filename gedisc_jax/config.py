@@ -1,7 +1,7 @@
-"""Configuration above ``core``: composing a flat config from conf/*.yaml, presets and ``key=value`` overrides
-(``compose``), splitting it into the structures ``core`` runs on (``split_config``; ``TrainConfig`` and
-``Hyperparams`` are defined in ``core.config``), checking the whole config once before anything compiles
-(``validate``), and the run keys of the command line (``RUN_KEYS``).
+"""Configuration above ``core``: composing a flat config from the dataclasses' defaults (``train_defaults``),
+conf/*.yaml, presets and ``key=value`` overrides (``compose``), splitting it into the structures ``core`` runs
+on (``split_config``; ``TrainConfig`` and ``Hyperparams`` are defined in ``core.config``), checking the whole
+config once before anything compiles (``validate``), and the run keys of the command line (``RUN_KEYS``).
 """
 from __future__ import annotations
 
@@ -228,6 +228,44 @@ def _to_float(v):
 
 
 CONF_DIR = Path(__file__).parent / "conf"
+TRAIN_KEYS = tuple(f.name for f in dataclasses.fields(TrainConfig)) + HYPERPARAM_KEYS
+# The train keys that conf/config.yaml's base leaves to conf/algo/<name>.yaml: ``algo``, the keys each preset of
+# the clip family sets itself, and ACER's own (only algo/acer.yaml sets them). A composed config holds the keys
+# its algorithm's preset gives; ``split_config`` fills any other from its dataclass default.
+ALGO_KEYS = ("algo", "num_batches", "center", "is_penalty", "sampler", "eps1", "eps2", "eps_b", "value_clip",
+             "max_grad_norm",
+             "replay_size", "replay_start", "replay_max", "replay_frames_once", "trust_region", "rmsprop_decay",
+             "rmsprop_eps", "q_coef", "trunc_c", "trust_delta", "polyak", "replay_ratio")
+TRAIN_DEFAULTS = "train_defaults"  # the name conf/config.yaml's defaults list gives the base built from the dataclasses
+
+
+def train_defaults() -> dict[str, Any]:
+    """The base of every composed config: each train key's default from its dataclass field (``TrainConfig``,
+    ``Hyperparams``: the one place defaults are written), ``ALGO_KEYS`` left out, tuples as lists (YAML's)."""
+    fields = dataclasses.fields(TrainConfig) + dataclasses.fields(Hyperparams)
+    return {f.name: list(f.default) if isinstance(f.default, tuple) else f.default
+            for f in fields if f.name not in ALGO_KEYS}
+
+
+def register_train_defaults() -> None:
+    """``train_defaults()`` as the Hydra config that conf/config.yaml's defaults list names (``TRAIN_DEFAULTS``),
+    listed before ``_self_``: config.yaml's own keys (the run keys) and the presets go over it."""
+    from hydra.core.config_store import ConfigStore
+
+    ConfigStore.instance().store(name=TRAIN_DEFAULTS, node=train_defaults())
+
+
+def known_keys() -> list[str]:
+    """Every key a ``key=value`` override may set: the base's (``train_defaults``), conf/config.yaml's run keys,
+    ``preset`` and any algorithm's own (conf/algo/*.yaml)."""
+    from omegaconf import OmegaConf
+
+    keys = set(train_defaults()) | set(OmegaConf.load(CONF_DIR / "config.yaml").keys()) | {"preset"}
+    for path in sorted((CONF_DIR / "algo").glob("*.yaml")):
+        keys |= set(OmegaConf.load(path).keys())
+    return sorted(keys - {"defaults"})
+
+
 PRESETS = tuple(sorted(p.stem for p in (CONF_DIR / "preset").glob("*.yaml")))  # named budgets: preset=quick
 RUN_KEYS = ("seeds", "seed", "out", "progress", "chunks", "checkpoint_every", "keep_checkpoints",
             "resume", "distributed", "compile_cache", "preempt_checkpoint")  # keys of the CLI, not of the train config
@@ -276,12 +314,14 @@ def preset_overlay(preset: str | None, algo: str) -> dict[str, Any]:
 
 
 def compose(overrides: list[str]) -> dict[str, Any]:
-    """The one place a flat config is composed: conf/config.yaml, the algorithm's preset (``algo=``, from
+    """The one place a flat config is composed: the train keys' defaults (``train_defaults``, from the dataclasses)
+    and conf/config.yaml's run keys, the algorithm's preset (``algo=``, from
     conf/algo/), a named preset (``preset=``, from conf/preset/, with its per-algorithm part from
     conf/<preset>/<algo>.yaml where that folder exists), Hydra-style ``key=value`` overrides, and
     for an env of a suite such as Atari that suite's preset, which replaces the algorithm's defaults but
     never a key given in ``overrides``. Every override key is checked first; a bad one raises ConfigError
-    (one line). Run keys (``RUN_KEYS``) are included."""
+    (one line). Run keys (``RUN_KEYS``) are included, after the train keys, which are in the dataclasses' field
+    order (``TRAIN_KEYS``), so that the config.yaml saved with a run lists its keys in one order."""
     from hydra import compose as hydra_compose, initialize_config_dir
     from hydra.core.override_parser.overrides_parser import OverridesParser
     from omegaconf import OmegaConf
@@ -290,10 +330,7 @@ def compose(overrides: list[str]) -> dict[str, Any]:
         parsed = OverridesParser.create().parse_overrides(overrides)
     except Exception as e:  # Hydra's grammar errors are multi-line
         raise ConfigError(f"cannot parse overrides {' '.join(overrides)!r}: {str(e).splitlines()[0]}") from None
-    base = OmegaConf.load(CONF_DIR / "config.yaml")
-    known = (set(base.keys()) | {"preset"}) - {"defaults"}
-    for path in sorted((CONF_DIR / "algo").glob("*.yaml")):  # keys of one algorithm only (e.g. acer's) too
-        known |= set(OmegaConf.load(path).keys())
+    known = set(known_keys())
     for o in parsed:
         key = o.key_or_group
         if o.package or key.startswith(("+", "~")) or o.is_add() or o.is_delete():
@@ -307,6 +344,7 @@ def compose(overrides: list[str]) -> dict[str, Any]:
             raise ConfigError(f"preset={o.value()!r} is not valid; choose one of: {', '.join(PRESETS)}")
         if o.is_sweep_override():
             raise ConfigError(f"{o.input_line!r} is a sweep; use python -m experiments.sweep for grids")
+    register_train_defaults()
     with initialize_config_dir(config_dir=str(CONF_DIR), version_base=None):
         try:
             cfg = hydra_compose(config_name="config", overrides=overrides)
@@ -319,11 +357,11 @@ def compose(overrides: list[str]) -> dict[str, Any]:
     flat.update({k: v for k, v in preset_overlay(preset, flat["algo"]).items() if k not in given})
     # a suite preset (Table III for atari/<Game>) replaces the algo's defaults, not the user's overrides
     flat.update({k: v for k, v in suite_overlay(flat["algo"], flat["env"]).items() if k not in given})
-    return flat
+    return {**{k: flat[k] for k in TRAIN_KEYS if k in flat}, **{k: v for k, v in flat.items() if k not in TRAIN_KEYS}}
 
 
 def load_defaults(algo: str = "gedisc", env: str | None = None) -> dict[str, Any]:
-    """The flat default config for ``algo`` (``compose``: config.yaml, algo/<algo>.yaml and, for an env of
+    """The flat default config for ``algo`` (``compose``: the defaults, algo/<algo>.yaml and, for an env of
     a suite such as Atari, that suite's preset), run keys dropped."""
     check_choice("algo", algo, ALGOS)
     flat = compose([f"algo={algo}"] + ([f"env={env}"] if env is not None else []))

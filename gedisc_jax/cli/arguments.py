@@ -36,13 +36,8 @@ def unknown_value(what: str, shown: str, value, choices, listed: str) -> str:
 
 
 def known_keys() -> list[str]:
-    """Every key a ``key=value`` override may set: conf/config.yaml's, ``preset`` and any algorithm's own."""
-    from omegaconf import OmegaConf
-
-    keys = set(OmegaConf.load(config.CONF_DIR / "config.yaml").keys()) | {"preset"}
-    for path in (config.CONF_DIR / "algo").glob("*.yaml"):
-        keys |= set(OmegaConf.load(path).keys())
-    return sorted(keys - {"defaults"})
+    """Every key a ``key=value`` override may set (``config.known_keys``)."""
+    return config.known_keys()
 
 
 def parse_argument(arg: str):
@@ -121,7 +116,7 @@ def choices_text() -> str:
         wrap(f"Atari: atari/<Game>, {len(games)} games (envs=atari49 in experiments.compare)", games),
         wrap("algorithms (algo=NAME)", config.ALGOS, ""),
         wrap("presets (preset=NAME)", config.PRESETS, ""),
-        wrap("keys (key=value; defaults and comments in gedisc_jax/conf/config.yaml, conf/algo/<algo>.yaml)",
+        wrap("keys (key=value; defaults and comments in gedisc_jax/core/config.py, conf/algo/<algo>.yaml)",
              known_keys(), ""),
     ])
 

@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 from gedisc_jax import faults
-from gedisc_jax.config import ALGOS, CONF_DIR
+from gedisc_jax.config import ALGOS, train_defaults
 from gedisc_jax.core.algorithms import ALGORITHMS
 from gedisc_jax.envs.registry import ENV_LISTS, ENV_NAMES
 from gedisc_jax.faults import BadInput
@@ -45,8 +45,6 @@ def _one_of(own: dict, single: str, plural: str, valid) -> list[str] | None:
 def plan(argv: list[str]) -> Plan:
     """Parse the command line and resolve every program's config (one-line error, exit 2, on the first
     bad one). Compiles nothing and writes nothing."""
-    from omegaconf import OmegaConf
-
     parsed = check_overrides(argv, own=OWN_KEYS)  # each argument parsed, its key and names checked
     own, rest = {}, []
     for o in parsed:
@@ -59,7 +57,7 @@ def plan(argv: list[str]) -> Plan:
             own[key] = o.value()
         else:
             rest.append(o)
-    envs = _one_of(own, "env", "envs", list(ENV_NAMES)) or [OmegaConf.load(CONF_DIR / "config.yaml").env]
+    envs = _one_of(own, "env", "envs", list(ENV_NAMES)) or [train_defaults()["env"]]
 
     ablation = own.get("ablation")
     if ablation is None:

@@ -4,8 +4,10 @@ else of the project, so every layer may import it; composing a config from conf/
 config's validation live above core, in ``gedisc_jax.config``.
 
 Anything that changes array shapes or which functions are plugged in is static; every number a sweep may vary
-is a leaf of ``Hyperparams`` so that a grid is a ``vmap``, not a recompile. The defaults here are GeDISC's
-(Table II); conf/algo/<name>.yaml sets what another algorithm changes.
+is a leaf of ``Hyperparams`` so that a grid is a ``vmap``, not a recompile. The defaults here, and the comment
+beside each, are the one place a train key's default is written: ``gedisc_jax.config.compose`` builds the base
+of conf/config.yaml from these fields. They are GeDISC's (Table II); conf/algo/<name>.yaml sets what another
+algorithm changes (and the keys only an algorithm's preset sets: ``gedisc_jax.config.ALGO_KEYS``).
 """
 from __future__ import annotations
 
@@ -23,7 +25,7 @@ class ConfigError(ValueError):
 
 @struct.dataclass
 class Hyperparams:
-    """Traced hyperparameters (pytree leaves)."""
+    """Traced hyperparameters (pytree leaves, in this order: the layout of saved checkpoints)."""
 
     gamma: Any = 0.99
     lam: Any = 0.95
@@ -38,9 +40,10 @@ class Hyperparams:
     ent_coef: Any = 0.0
     value_clip: Any = None  # None: follow eps1, as the GeDISC code does (vf clip = ε1)
     max_grad_norm: Any = math.inf
-    lr_critic: Any = 3e-4  # critic learning rate when optimizer='split' (GePPO)
+    lr_critic: Any = 3e-4  # critic learning rate when optimizer=split (GePPO)
     lr_scale: Any = 1.0  # multiplies every learning rate (a sweep axis that keeps the schedule's shape)
-    reward_multiplier: Any = 1.0  # rewards × this after reward_scale (Brax's reward_scaling; 1 in the paper)
+    # rewards × this after reward_scale (Brax's reward_scaling; 1 in the paper, preset=fast: 0.1)
+    reward_multiplier: Any = 1.0
     # ACER only (core/acer.py, docs/ALGORITHMS.md §11)
     q_coef: Any = 0.5  # weight of the Q loss
     trunc_c: Any = 10.0  # importance-weight truncation c
@@ -62,22 +65,31 @@ class TrainConfig:
 
     env: str = "inverted_pendulum"
     algo: str = "gedisc"
-    num_envs: int = 64  # E; N = E × T
+    num_envs: int = 64  # E parallel envs; N = E × T (64 × 32 on a GPU; num_envs=1 is the paper's single stream)
     batch_size: int = 2048  # N samples per batch (per iteration)
     num_batches: int = 64  # M batches kept in the ring buffer
     epochs: int = 10
     minibatches: int = 32  # gradient steps per epoch
-    minibatch_buckets: int = 4  # static minibatch widths M, M/2, …: the epochs run at the smallest ≥ n_act (1: always M)
+    # static minibatch widths M, M/2, M/4, M/8 batches: each iteration's epochs run at the smallest that holds its
+    # n_act reused batches (same draws, same loss; 1: always the full width)
+    minibatch_buckets: int = 4
     total_steps: int = 1_000_000
-    lr_horizon_steps: int | None = None  # the lr schedule anneals over a run of this many steps (None: total_steps)
+    # the lr anneals over a run of this many steps (None: total_steps): a run cut short keeps the full run's lr
+    lr_horizon_steps: int | None = None
     eval_every: int = 4096
     eval_episodes: int = 5
-    eval_batch: int = 64  # evaluation points (per run) evaluated side by side in one call
-    eval_policy: str = "mode"  # 'mode': deterministic (the paper's MuJoCo protocol); 'sample': stochastic (Atari)
+    eval_batch: int = 64  # eval points per run evaluated side by side in one call (every few chunks, ≥ 4 calls a run)
+    eval_policy: str = "mode"  # mode: the mean / most likely action (the paper's MuJoCo protocol); sample (Atari)
     episode_length: int | None = None  # None: the env's own limit (MuJoCo 1000, CartPole 500, ...)
-    stagger_starts: bool = True  # env i's first episode starts at step ⌊i·L/E⌋ (its shortened return is not logged)
-    host_vector: str = "auto"  # host envs (gym/<id>): 'async' worker processes on every core, 'sync' one core, auto
-    atari_engine: str = "host"  # atari/<Game>: 'host' (jax.pure_callback, same-step reset) or 'ffi' (ale-py's XLA FFI)
+    # env i's first episode starts at step ⌊i·L/E⌋ (cut short, left out of the training-episode stats), so that
+    # the E envs do not hit the time limit together; False: all start at 0
+    stagger_starts: bool = True
+    # host envs (gym/<id>): async (one slice per CPU core: slice 0 in this process, the rest in worker processes),
+    # sync (one SyncVectorEnv in this process) or auto (async if > 1 core)
+    host_vector: str = "auto"
+    # atari/<Game>: host (ale-py stepped by a jax.pure_callback, same-step reset) or ffi (ale-py's XLA FFI custom
+    # calls, next-step reset modelled as masked transitions; docs/ALGORITHMS.md §1)
+    atari_engine: str = "host"
     truncation: str = "bootstrap"  # 'bootstrap': V(true final obs) at a time limit; 'terminal': the authors' code
     alpha_rule: str = "code"  # 'code': ×2/÷2 at 1.5·J_targ, clip [2^-10, 64]; 'paper': eq. (7)
     center: str = "behaviour"  # inner-clip centre ρ_k = π_k/μ ('behaviour') or 1 ('one', PPO)
@@ -86,16 +98,17 @@ class TrainConfig:
     batch_filter: str = "joint"  # 'joint' (GeDISC eq. 4), 'per_dim' (DISC), 'none'
     filter_inclusive: bool = True  # keep a batch at mean ρ' <= 1 + ε_b (the code); False: < (the paper)
     objective: str = "clip"  # 'clip' (double clip; PPO/GePPO special cases) or 'disc'
-    adv_norm: str = "truncated"  # advantage-normalisation weight: min(1, ρ_k), ρ_k, or ρ_k·w
+    # advantage-normalisation weight: truncated min(1, ρ_k) | untruncated ρ_k | weighted ρ_k·w
+    adv_norm: str = "truncated"
     optimizer: str = "joint"  # 'joint': one lr, global clip; 'split': actor lr + clip, critic lr_critic
     lr_rule: str = "anneal"  # 'anneal': max(lr_floor, lr_init·frac); 'tv': GePPO's adaptive actor lr
     sample_weights: str = "uniform"  # 'age': GePPO policy weights by batch age
     policy_weights: tuple = (0.1, 0.2, 0.3, 0.4)  # oldest → newest, for sample_weights='age'
     adam_eps: float = 1e-5
     hidden: tuple = (64, 64)  # the actor's layer widths (and the critic's unless critic_hidden is set)
-    critic_hidden: tuple | None = None  # None: as hidden (the paper); preset=fast: Brax's 5 × 256
+    critic_hidden: tuple | None = None  # None: as hidden (the paper); preset=fast: Brax's [256, 256, 256, 256, 256]
     activation: str = "tanh"  # hidden-layer activation of the MLPs: tanh (the paper) | swish (Brax) | relu
-    network: str = "auto"  # auto (from the observation shape) | mlp | nature_cnn | minatar_cnn
+    network: str = "auto"  # auto (vectors → mlp, 84×84 frames → nature_cnn) | mlp | nature_cnn | minatar_cnn
     policy_head_gain: float = 0.1  # shared-trunk policy head's orthogonal gain (√0.01, the GeDISC Atari code)
     obs_norm: bool = True  # running observation normalisation (off for pixels: the CNN scales by 1/255)
     reward_scale: bool = True  # divide rewards by the discounted-return std (off where the env clips rewards)
