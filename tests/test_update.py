@@ -73,6 +73,23 @@ def test_minibatch_widths_and_index():
         assert int(width_index(jnp.int32(n_act), widths)) == want, n_act
 
 
+def test_widths_a_run_cannot_reach_are_left_out_and_every_choice_is_the_same():
+    """A run of K iterations keeps at most K batches, so the widths above the smallest that holds K are never
+    chosen (not compiled); for every n_act ≤ K the cut list chooses the very width the full list chooses."""
+    assert minibatch_widths(64, 4, 24) == minibatch_widths(64, 4, 32) == (8, 16, 32)  # preset=quick, GEDISC_SMALL
+    assert minibatch_widths(64, 4, 33) == minibatch_widths(64, 4, 10**6) == (8, 16, 32, 64)
+    assert minibatch_widths(64, 4, 1) == minibatch_widths(64, 4, 8) == (8,)
+    assert minibatch_widths(64, 4, 9) == (8, 16)
+    assert minibatch_widths(4, 4, 128) == (1, 2, 4) and minibatch_widths(1, 4, 3) == (1,)
+    for m, buckets in ((64, 4), (64, 1), (4, 4), (1, 4), (48, 3)):
+        full = minibatch_widths(m, buckets)
+        for most in range(1, m + 2):
+            cut = minibatch_widths(m, buckets, most)
+            assert set(cut) <= set(full)
+            for n_act in range(1, min(most, m) + 1):
+                assert cut[int(width_index(jnp.int32(n_act), cut))] == full[int(width_index(jnp.int32(n_act), full))]
+
+
 def reference_diagnostics(params, networks, mb, mask, hp, cfg) -> list[float]:
     """Fig 3's statistics of one gradient step in NumPy, at the parameters its gradient is taken at:
     inner and outer clip fractions, approximate KL(π_k‖π_θ), max and min IS weight π_θ/μ (masked rows)."""

@@ -183,7 +183,8 @@ class Trainer:
         lr, critic_lr = self._learning_rates(state, hp, k)
         params, opt_state, step_metrics = run_epochs(
             k_upd, state.params, state.opt_state, pre.samples, pre.included, self.networks,
-            StepCoefficients(hp, state.alpha, lr, critic_lr), self.cfg, self.run_axis, self.parts)
+            StepCoefficients(hp, state.alpha, lr, critic_lr), self.cfg, self.run_axis, self.parts,
+            most_active=self.cfg.num_iterations)  # a run's k-th iteration keeps at most k batches
         alpha = self._adapt_alpha(state.alpha, step_metrics, hp)
         actor_lr, lr_metrics = self.parts.lr_rule.after_update(state.actor_lr, params, self.networks, pre, hp,
                                                                 self.cfg)

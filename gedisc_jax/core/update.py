@@ -20,12 +20,18 @@ from .parts import Parts, parts_of
 from .pre_update import Samples
 
 
-def minibatch_widths(num_batches: int, buckets: int) -> tuple[int, ...]:
+def minibatch_widths(num_batches: int, buckets: int, most_active: int | None = None) -> tuple[int, ...]:
     """The static minibatch widths, in batches of N/S rows: M, M/2, …, M/2^(buckets−1) (at least 1),
     ascending. Both samplers put their unmasked columns first, n_act·N/S of them, so an iteration
     that keeps n_act batches can run its epochs on the first ``w·N/S`` columns for the smallest
-    width w ≥ n_act: the same draws, the same loss (the cut columns are all masked), less work."""
-    return tuple(sorted({max(1, num_batches >> i) for i in range(buckets)}))
+    width w ≥ n_act: the same draws, the same loss (the cut columns are all masked), less work.
+    ``most_active``: the most batches an iteration can keep (a run of K iterations never has more than K
+    batches written); the widths above the smallest that holds it would never be chosen and are left out,
+    so their epochs are not compiled (each is ≈ 4 s of XLA:CPU; the same width is chosen every iteration)."""
+    widths = sorted({max(1, num_batches >> i) for i in range(buckets)})
+    if most_active is not None:
+        widths = [w for i, w in enumerate(widths) if i == 0 or widths[i - 1] < most_active]
+    return tuple(widths)
 
 
 def width_index(n_act, widths: tuple[int, ...]):
@@ -154,7 +160,8 @@ def flat_step_sizes(params, actor_lr, critic_lr, split: bool):
 
 
 def run_epochs(key, params, opt_state, samples: Samples, included, networks: Networks, coefficients: StepCoefficients,
-               cfg, run_axis: str | None = None, parts: Parts | None = None, diagnostics: bool = True):
+               cfg, run_axis: str | None = None, parts: Parts | None = None, diagnostics: bool = True,
+               most_active: int | None = None):
     """Epochs × minibatches gradient steps as nested ``lax.scan``s. ``cfg`` (a TrainConfig, static) sets the
     sizes and the optimiser split; ``parts`` (default ``parts_of(cfg)``, as the trainer looked them up)
     the sampler, objective and advantage normalisation. Returns
@@ -166,7 +173,7 @@ def run_epochs(key, params, opt_state, samples: Samples, included, networks: Net
     (one fused update), and the epochs run at the smallest static width that holds every unmasked
     column (``minibatch_widths``; ``lax.switch`` once per iteration). ``run_axis``: the name of a
     ``vmap`` axis over runs; the width then follows the largest n_act over the runs, so the switch is
-    not batched (a batched switch would run every branch)."""
+    not batched (a batched switch would run every branch). ``most_active``: see ``minibatch_widths``."""
     parts = parts_of(cfg) if parts is None else parts
     per_batch = cfg.batch_size // cfg.minibatches
     flat, unravel = ravel_pytree(params)
@@ -175,7 +182,7 @@ def run_epochs(key, params, opt_state, samples: Samples, included, networks: Net
     mu, _ = ravel_pytree(opt_state.mu)
     nu, _ = ravel_pytree(opt_state.nu)
     adam_state = optax.ScaleByAdamState(count=opt_state.count, mu=mu, nu=nu)
-    widths = minibatch_widths(included.shape[0], cfg.minibatch_buckets)
+    widths = minibatch_widths(included.shape[0], cfg.minibatch_buckets, most_active)
     n_act = included.sum()
     if run_axis is not None:
         n_act = jax.lax.pmax(n_act, run_axis)
