@@ -17,6 +17,7 @@ from gedisc_jax.core.config import (HYPERPARAM_KEYS, ConfigError, Hyperparams, T
                                     check_number, check_positive_int)
 from gedisc_jax.core.networks import ACTIVATIONS as _ACTIVATIONS, TRUNKS, choose_network
 from gedisc_jax.core.objectives import ADV_NORMS as _ADV_NORMS, OBJECTIVES as _OBJECTIVES
+from gedisc_jax.core.update import MINIBATCH_SPACINGS
 from gedisc_jax.envs.atari import ATARI_PREFIX, OBS_SHAPE as ATARI_OBS_SHAPE
 from gedisc_jax.envs.gymnax import GYMNAX_ENVS
 from gedisc_jax.envs.gymnasium import HOST_VECTOR_MODES
@@ -106,6 +107,7 @@ def _check_batching(cfg: TrainConfig) -> None:
 def _check_parts(cfg: TrainConfig) -> None:
     """Each pluggable part names an entry of its registry; GePPO's age weights fit the buffer."""
     check_choice("eval_policy", cfg.eval_policy, EVAL_POLICIES)
+    check_choice("minibatch_spacing", cfg.minibatch_spacing, MINIBATCH_SPACINGS)
     check_choice("truncation", cfg.truncation, TRUNCATION_MODES)
     check_choice("alpha_rule", cfg.alpha_rule, ALPHA_RULES)
     check_choice("center", cfg.center, CENTERS)

@@ -86,9 +86,11 @@ def test_fast_preset_is_brax_recipe_with_per_algorithm_parts():
     # without the preset nothing changes: the paper's networks and rewards
     paper, paper_hp, _ = config_from_overrides(["algo=gedisc"])
     assert (paper.critic_hidden, paper.activation, paper_hp.reward_multiplier) == (None, "tanh", 1.0)
+    assert (paper.minibatch_buckets, paper.minibatch_spacing) == (4, "halving")  # the widths 8, 16, 32, 64 batches
     with pytest.raises(ConfigError, match=r"preset=fast is not defined for algo=disc; choose algo among: gedisc, ppo"):
         config_from_overrides(["preset=fast", "algo=disc"])
     bad = [(["activation=gelu"], r"activation='gelu' is not valid; choose one of: tanh, swish, relu"),
+           (["minibatch_spacing=linear"], r"minibatch_spacing='linear' is not valid; choose one of: halving, even"),
            (["critic_hidden=[0]"], r"critic_hidden=\[0\] must be a non-empty list of positive integers or null"),
            (["reward_multiplier=0"], r"reward_multiplier=0 is out of range"),
            # a conv trunk is fixed: the MLP keys would be ignored, so they are refused

@@ -15,12 +15,13 @@ from gedisc_jax.core.config import Hyperparams, TrainConfig
 
 inf = math.inf
 
-# conf/config.yaml's train keys and values as they were written there
+# conf/config.yaml's train keys and values as they were written there (and minibatch_spacing, added since)
 BASE = {
     'env': 'inverted_pendulum', 'num_envs': 64, 'batch_size': 2048, 'epochs': 10, 'minibatches': 32,
-    'minibatch_buckets': 4, 'total_steps': 1000000, 'lr_horizon_steps': None, 'eval_every': 4096,
-    'eval_episodes': 5, 'eval_batch': 64, 'eval_policy': 'mode', 'episode_length': None, 'stagger_starts': True,
-    'host_vector': 'auto', 'atari_engine': 'host', 'truncation': 'bootstrap', 'alpha_rule': 'code',
+    'minibatch_buckets': 4, 'minibatch_spacing': 'halving', 'total_steps': 1000000, 'lr_horizon_steps': None,
+    'eval_every': 4096, 'eval_episodes': 5, 'eval_batch': 64, 'eval_policy': 'mode', 'episode_length': None,
+    'stagger_starts': True, 'host_vector': 'auto', 'atari_engine': 'host', 'truncation': 'bootstrap',
+    'alpha_rule': 'code',
     'hidden': [64, 64], 'critic_hidden': None, 'activation': 'tanh', 'network': 'auto', 'policy_head_gain': 0.1,
     'obs_norm': True, 'reward_scale': True, 'gamma': 0.99, 'lam': 0.95, 'lr_init': 0.0003, 'lr_floor': 0.0001,
     'j_target': 0.001, 'alpha_init': 1.0, 'vf_coef': 0.5, 'ent_coef': 0.0, 'lr_critic': 0.0003, 'lr_scale': 1.0,

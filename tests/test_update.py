@@ -68,6 +68,14 @@ def test_minibatch_widths_and_index():
     assert minibatch_widths(64, 1) == (64,)
     assert minibatch_widths(4, 4) == (1, 2, 4)
     assert minibatch_widths(1, 4) == (1,)
+    assert TrainConfig().minibatch_spacing == "halving"  # the default: the widths above
+    assert minibatch_widths(64, 8, spacing="even") == (8, 16, 24, 32, 40, 48, 56, 64)
+    assert minibatch_widths(64, 4, spacing="even") == (16, 32, 48, 64)
+    assert minibatch_widths(4, 8, spacing="even") == (1, 2, 3, 4)
+    assert minibatch_widths(1, 4, spacing="even") == (1,)
+    widths = minibatch_widths(64, 8, spacing="even")
+    for n_act, want in ((1, 0), (8, 0), (9, 1), (32, 3), (33, 4), (40, 4), (41, 5), (64, 7)):
+        assert int(width_index(jnp.int32(n_act), widths)) == want, n_act
     widths = (8, 16, 32, 64)
     for n_act, want in ((1, 0), (8, 0), (9, 1), (16, 1), (17, 2), (33, 3), (64, 3)):
         assert int(width_index(jnp.int32(n_act), widths)) == want, n_act
@@ -81,10 +89,11 @@ def test_widths_a_run_cannot_reach_are_left_out_and_every_choice_is_the_same():
     assert minibatch_widths(64, 4, 1) == minibatch_widths(64, 4, 8) == (8,)
     assert minibatch_widths(64, 4, 9) == (8, 16)
     assert minibatch_widths(4, 4, 128) == (1, 2, 4) and minibatch_widths(1, 4, 3) == (1,)
-    for m, buckets in ((64, 4), (64, 1), (4, 4), (1, 4), (48, 3)):
-        full = minibatch_widths(m, buckets)
+    for m, buckets, spacing in ((64, 4, "halving"), (64, 1, "halving"), (4, 4, "halving"), (1, 4, "halving"),
+                                (48, 3, "halving"), (64, 8, "even"), (10, 4, "even")):
+        full = minibatch_widths(m, buckets, spacing=spacing)
         for most in range(1, m + 2):
-            cut = minibatch_widths(m, buckets, most)
+            cut = minibatch_widths(m, buckets, most, spacing)
             assert set(cut) <= set(full)
             for n_act in range(1, min(most, m) + 1):
                 assert cut[int(width_index(jnp.int32(n_act), cut))] == full[int(width_index(jnp.int32(n_act), full))]
@@ -153,6 +162,9 @@ CASES = {
     # GeDISC: replacement sampler, 3 of 8 batches kept → width 4 of 8 (half the rows cut), no clipping
     "gedisc": (dict(sampler="replacement", num_batches=8), dict(max_grad_norm=np.inf),
                [True, False, False, True, False, False, False, True], {}),
+    # the same with evenly spaced widths (2, 4, 6, 8): 5 of 8 batches kept → width 6 (halving: 8, the full width)
+    "gedisc_even": (dict(sampler="replacement", num_batches=8, minibatch_spacing="even"), dict(max_grad_norm=np.inf),
+                    [True, False, True, True, False, True, False, True], {}),
     # DISC objective with per-dimension ratios, clipping that binds
     "disc": (dict(sampler="replacement", num_batches=8, objective="disc"), dict(max_grad_norm=0.05),
              [True, True, False, True, False, True, True, True], dict(per_dim=True)),
@@ -197,10 +209,13 @@ def test_run_epochs_equals_the_plain_loop(case):
     assert float(metrics["approx_kl"]) > 1e-6 and float(metrics["max_is_weight"]) > float(metrics["min_is_weight"])
     # the static width: the smallest of M, M/2, … batches that holds n_act
     n_act = int(np.sum(included))
-    width = min(w for w in minibatch_widths(cfg.num_batches, cfg.minibatch_buckets) if w >= n_act)
+    width = min(w for w in minibatch_widths(cfg.num_batches, cfg.minibatch_buckets, spacing=cfg.minibatch_spacing)
+                if w >= n_act)
     assert int(metrics["minibatch_rows"]) == width * (N // S)
     if case == "gedisc":
         assert width == 4  # the cut ran: 32 of 64 rows per step
+    if case == "gedisc_even":
+        assert width == 6  # 48 of 64 rows per step
     # the parameters moved (a no-op update would pass the comparisons only by accident)
     assert max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for a, b in
                zip(jax.tree_util.tree_leaves(got_params), jax.tree_util.tree_leaves(params))) > 1e-4
@@ -256,6 +271,33 @@ def test_width_follows_the_largest_n_act_over_a_named_run_axis():
         assert int(alone[2]["minibatch_rows"]) == (1 if r == 0 else 8) * (N // S)
         jax.tree_util.tree_map(lambda a, b: np.testing.assert_allclose(np.asarray(a)[r], np.asarray(b),
                                                                        rtol=2e-5, atol=1e-7), together[0], alone[0])
+
+
+def test_even_widths_change_only_the_rounding():
+    """minibatch_spacing='even' runs fewer masked rows (width 6 of 8 batches at n_act = 5, where halving runs
+    all 8): the same draws and the same loss, so params, Adam's moments and every logged mean agree with the
+    halving widths' to float32 rounding."""
+    cfg_kw, hp_kw, included, sample_kw = CASES["gedisc_even"]
+    hp = Hyperparams(**{**dict(eps1=0.2, eps2=0.8, value_clip=0.2, ent_coef=0.01), **hp_kw}).as_arrays()
+    networks = make_networks(ACT, (8, 8))
+    params = networks.init(jax.random.PRNGKey(2), OBS)
+    samples = make_samples(np.random.default_rng(1), 8, **sample_kw)
+    opt_state = optax.scale_by_adam(eps=1e-5).init(params)
+
+    def update(spacing):
+        cfg = TrainConfig(batch_size=N, minibatches=S, epochs=2, **{**cfg_kw, "minibatch_spacing": spacing})
+        coefficients = StepCoefficients(hp, jnp.float32(0.5), jnp.float32(3e-3), jnp.float32(3e-3))
+        return jax.jit(lambda p, o, smp: run_epochs(jax.random.PRNGKey(3), p, o, smp, jnp.asarray(included),
+                                                    networks, coefficients, cfg))(params, opt_state, samples)
+
+    even, halving = update("even"), update("halving")
+    assert (int(even[2]["minibatch_rows"]), int(halving[2]["minibatch_rows"])) == (6 * N // S, 8 * N // S)
+    for a, b in zip(jax.tree_util.tree_leaves(even[:2]), jax.tree_util.tree_leaves(halving[:2])):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=1e-7)
+    for k in STEP_METRICS + DIAGNOSTIC_METRICS:
+        np.testing.assert_allclose(float(even[2][k]), float(halving[2][k]), rtol=2e-5, atol=1e-7, err_msg=k)
+    assert max(float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) for a, b in
+               zip(jax.tree_util.tree_leaves(even[0]), jax.tree_util.tree_leaves(params))) > 1e-4
 
 
 def test_clip_by_global_norm():

@@ -73,6 +73,9 @@ class TrainConfig:
     # static minibatch widths M, M/2, M/4, M/8 batches: each iteration's epochs run at the smallest that holds its
     # n_act reused batches (same draws, same loss; 1: always the full width)
     minibatch_buckets: int = 4
+    # the spacing of those widths: halving (M, M/2, …) or even (M/buckets, 2M/buckets, …, M: fewer masked rows,
+    # each width one more compiled copy of the update)
+    minibatch_spacing: str = "halving"
     total_steps: int = 1_000_000
     # the lr anneals over a run of this many steps (None: total_steps): a run cut short keeps the full run's lr
     lr_horizon_steps: int | None = None

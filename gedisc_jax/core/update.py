@@ -20,15 +20,24 @@ from .parts import Parts, parts_of
 from .pre_update import Samples
 
 
-def minibatch_widths(num_batches: int, buckets: int, most_active: int | None = None) -> tuple[int, ...]:
-    """The static minibatch widths, in batches of N/S rows: M, M/2, …, M/2^(buckets−1) (at least 1),
-    ascending. Both samplers put their unmasked columns first, n_act·N/S of them, so an iteration
-    that keeps n_act batches can run its epochs on the first ``w·N/S`` columns for the smallest
-    width w ≥ n_act: the same draws, the same loss (the cut columns are all masked), less work.
+MINIBATCH_SPACINGS = ("halving", "even")  # minibatch_widths' spacing (config minibatch_spacing)
+
+
+def minibatch_widths(num_batches: int, buckets: int, most_active: int | None = None,
+                     spacing: str = "halving") -> tuple[int, ...]:
+    """The static minibatch widths, in batches of N/S rows, ascending: ``spacing='halving'`` M, M/2, …,
+    M/2^(buckets−1) (at least 1); 'even' ⌈j·M/buckets⌉ for j = 1, …, buckets (M = 64, 8 buckets: 8, 16, …,
+    64, so at most 7 masked batches run where halving runs up to 31 at n_act = 33). Both samplers put their
+    unmasked columns first, n_act·N/S of them, so an iteration that keeps n_act batches can run its epochs on
+    the first ``w·N/S`` columns for the smallest width w ≥ n_act: the same draws, the same loss (the cut columns
+    are all masked), less work; the sums over a minibatch's rows differ only by float rounding between widths.
     ``most_active``: the most batches an iteration can keep (a run of K iterations never has more than K
     batches written); the widths above the smallest that holds it would never be chosen and are left out,
     so their epochs are not compiled (each is ≈ 4 s of XLA:CPU; the same width is chosen every iteration)."""
-    widths = sorted({max(1, num_batches >> i) for i in range(buckets)})
+    if spacing == "even":
+        widths = sorted({max(1, -(-j * num_batches // buckets)) for j in range(1, buckets + 1)})
+    else:
+        widths = sorted({max(1, num_batches >> i) for i in range(buckets)})
     if most_active is not None:
         widths = [w for i, w in enumerate(widths) if i == 0 or widths[i - 1] < most_active]
     return tuple(widths)
@@ -182,7 +191,7 @@ def run_epochs(key, params, opt_state, samples: Samples, included, networks: Net
     mu, _ = ravel_pytree(opt_state.mu)
     nu, _ = ravel_pytree(opt_state.nu)
     adam_state = optax.ScaleByAdamState(count=opt_state.count, mu=mu, nu=nu)
-    widths = minibatch_widths(included.shape[0], cfg.minibatch_buckets, most_active)
+    widths = minibatch_widths(included.shape[0], cfg.minibatch_buckets, most_active, cfg.minibatch_spacing)
     n_act = included.sum()
     if run_axis is not None:
         n_act = jax.lax.pmax(n_act, run_axis)
