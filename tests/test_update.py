@@ -276,7 +276,8 @@ def test_width_follows_the_largest_n_act_over_a_named_run_axis():
 def test_even_widths_change_only_the_rounding():
     """minibatch_spacing='even' runs fewer masked rows (width 6 of 8 batches at n_act = 5, where halving runs
     all 8): the same draws and the same loss, so params, Adam's moments and every logged mean agree with the
-    halving widths' to float32 rounding."""
+    halving widths' to float32 rounding; where both choose the same width (n_act = 4: 4 of 8) they are
+    bit-identical."""
     cfg_kw, hp_kw, included, sample_kw = CASES["gedisc_even"]
     hp = Hyperparams(**{**dict(eps1=0.2, eps2=0.8, value_clip=0.2, ent_coef=0.01), **hp_kw}).as_arrays()
     networks = make_networks(ACT, (8, 8))
@@ -284,12 +285,17 @@ def test_even_widths_change_only_the_rounding():
     samples = make_samples(np.random.default_rng(1), 8, **sample_kw)
     opt_state = optax.scale_by_adam(eps=1e-5).init(params)
 
-    def update(spacing):
+    def update(spacing, included=included):
         cfg = TrainConfig(batch_size=N, minibatches=S, epochs=2, **{**cfg_kw, "minibatch_spacing": spacing})
         coefficients = StepCoefficients(hp, jnp.float32(0.5), jnp.float32(3e-3), jnp.float32(3e-3))
         return jax.jit(lambda p, o, smp: run_epochs(jax.random.PRNGKey(3), p, o, smp, jnp.asarray(included),
                                                     networks, coefficients, cfg))(params, opt_state, samples)
 
+    four = [True, False, False, True, False, True, False, True]
+    same = update("even", four), update("halving", four)
+    assert int(same[0][2]["minibatch_rows"]) == int(same[1][2]["minibatch_rows"]) == 4 * N // S
+    for a, b in zip(jax.tree_util.tree_leaves(same[0]), jax.tree_util.tree_leaves(same[1])):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     even, halving = update("even"), update("halving")
     assert (int(even[2]["minibatch_rows"]), int(halving[2]["minibatch_rows"])) == (6 * N // S, 8 * N // S)
     for a, b in zip(jax.tree_util.tree_leaves(even[:2]), jax.tree_util.tree_leaves(halving[:2])):
