@@ -89,14 +89,16 @@ def test_widths_a_run_cannot_reach_are_left_out_and_every_choice_is_the_same():
     assert minibatch_widths(64, 4, 1) == minibatch_widths(64, 4, 8) == (8,)
     assert minibatch_widths(64, 4, 9) == (8, 16)
     assert minibatch_widths(4, 4, 128) == (1, 2, 4) and minibatch_widths(1, 4, 3) == (1,)
+    index = jax.jit(width_index, static_argnums=1)  # one small program per list of widths
     for m, buckets, spacing in ((64, 4, "halving"), (64, 1, "halving"), (4, 4, "halving"), (1, 4, "halving"),
                                 (48, 3, "halving"), (64, 8, "even"), (10, 4, "even")):
         full = minibatch_widths(m, buckets, spacing=spacing)
+        by_full = [full[int(index(jnp.int32(n_act), full))] for n_act in range(1, m + 1)]
         for most in range(1, m + 2):
             cut = minibatch_widths(m, buckets, most, spacing)
             assert set(cut) <= set(full)
-            for n_act in range(1, min(most, m) + 1):
-                assert cut[int(width_index(jnp.int32(n_act), cut))] == full[int(width_index(jnp.int32(n_act), full))]
+            by_cut = [cut[int(index(jnp.int32(n_act), cut))] for n_act in range(1, min(most, m) + 1)]
+            assert by_cut == by_full[:len(by_cut)], (m, buckets, most)
 
 
 def reference_diagnostics(params, networks, mb, mask, hp, cfg) -> list[float]:
