@@ -120,3 +120,6 @@ def test_a_program_that_finished_while_no_campaign_watched_is_recorded_not_rerun
     assert state["programs"]["a"]["status"] == "finished"
     assert state["programs"]["a"]["attempts"][-1]["commit"] == "aaaa111"
     assert not (results / "a" / C.PID_FILE).exists()
+    # status: done, its wall time unknown (no campaign timed it)
+    assert C.status_lines([C.Program("a", "compare", ["algo=ppo"], 10.0)], results)[0].split() == \
+        ["a", "done", "?", "s", "a/compare_1"]

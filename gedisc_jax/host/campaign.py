@@ -577,10 +577,12 @@ def status_lines(programs: list[Program], results: Path) -> list[str]:
         rec = state.get("programs", {}).get(p.name, {})
         done = finished(results, p.name)
         if done is not None:
-            lines.append(f"{p.name:<{width}}  done          {done.get('wall_s', 0):>8.0f} s  {done.get('dir', '')}")
+            wall = done.get("wall_s")  # None: it finished while no campaign watched it
+            wall = f"{wall:>8.0f} s" if wall is not None else "       ? s"
+            lines.append(f"{p.name:<{width}}  done          {wall}  {done.get('dir', '')}")
             continue
         fraction, reached, planned = progress(p, results)
-        walls = [a.get("wall_s", 0.0) for a in rec.get("attempts", [])]
+        walls = [a.get("wall_s") or 0.0 for a in rec.get("attempts", [])]
         pid = running_pid(results / p.name)
         if fraction > 0 and sum(walls) > 0:
             left = sum(walls) * (1.0 - fraction) / fraction
