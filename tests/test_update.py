@@ -287,11 +287,15 @@ def test_even_widths_change_only_the_rounding():
     samples = make_samples(np.random.default_rng(1), 8, **sample_kw)
     opt_state = optax.scale_by_adam(eps=1e-5).init(params)
 
+    coefficients = StepCoefficients(hp, jnp.float32(0.5), jnp.float32(3e-3), jnp.float32(3e-3))
+    programs = {}  # one compiled update per spacing: the kept batches are an argument
+
     def update(spacing, included=included):
-        cfg = TrainConfig(batch_size=N, minibatches=S, epochs=2, **{**cfg_kw, "minibatch_spacing": spacing})
-        coefficients = StepCoefficients(hp, jnp.float32(0.5), jnp.float32(3e-3), jnp.float32(3e-3))
-        return jax.jit(lambda p, o, smp: run_epochs(jax.random.PRNGKey(3), p, o, smp, jnp.asarray(included),
-                                                    networks, coefficients, cfg))(params, opt_state, samples)
+        if spacing not in programs:
+            cfg = TrainConfig(batch_size=N, minibatches=S, epochs=2, **{**cfg_kw, "minibatch_spacing": spacing})
+            programs[spacing] = jax.jit(lambda p, o, smp, inc: run_epochs(jax.random.PRNGKey(3), p, o, smp, inc,
+                                                                          networks, coefficients, cfg))
+        return programs[spacing](params, opt_state, samples, jnp.asarray(included))
 
     four = [True, False, False, True, False, True, False, True]
     same = update("even", four), update("halving", four)
