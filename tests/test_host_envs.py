@@ -319,3 +319,24 @@ def test_a_worker_killed_mid_run_ends_it_with_one_line_and_the_resume_command(tm
                          cwd=tmp_path, env=env, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
     assert (run_dir / "summary.json").is_file()
+
+
+def test_workers_leave_the_runs_process_group():
+    """SIGTERM (a scheduler's preemption, `kill -- -PGID`) and Ctrl-C's SIGINT reach every process of the run's
+    group; the run stops after the chunk in flight and saves a checkpoint, so its host env workers, in a group
+    of their own, must not get them and keep stepping until it closes them."""
+    import functools
+    import os
+
+    from gedisc_jax.envs.gymnasium import _PoolVector
+
+    make = functools.partial(gym.make, "InvertedPendulum-v5")
+    pool = _PoolVector(make, 4, workers=2, env_id="gym/InvertedPendulum-v5")
+    try:
+        first = pool.reset([0, 1, 2, 3])
+        assert all(os.getpgid(proc.pid) == proc.pid != os.getpgid(0) for proc in pool.procs)
+        out = pool.step(np.zeros((4, 1), np.float32))
+        assert np.asarray(out[0]).shape == first.shape and np.isfinite(np.asarray(out[0])).all()
+    finally:
+        pool.close()
+    assert not any(proc.is_alive() for proc in pool.procs)

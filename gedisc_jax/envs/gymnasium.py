@@ -179,7 +179,10 @@ def _exit_text(code: int | None) -> str:
 
 def _pool_worker(conn, make, n: int) -> None:
     """A worker process of ``_PoolVector``: ``n`` instances in a ``_SyncVector``, driven by (command, arg)
-    messages; answers ('ok', result) or ('error', traceback)."""
+    messages; answers ('ok', result) or ('error', traceback). It leaves the run's process group: a stop signal
+    sent to the group (a scheduler's SIGTERM, ``kill -- -PGID``, Ctrl-C) is the run's to act on (SIGTERM: a
+    checkpoint after the chunk in flight), and the worker ends when the run closes it or goes away."""
+    os.setpgid(0, 0)
     try:
         vec = _SyncVector(make, n)
         conn.send(("ok", None))
