@@ -171,11 +171,18 @@ def main():
     args = ap.parse_args()
     rows = []
     for algo in args.algos.split(","):
-        row = profile(args.env, algo, args.seeds, args.stored, args.reps, args.overrides, args.widths_ab)
-        print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()}), flush=True)
-        rows.append(row)
-    if args.out:
-        with open(args.out, "w") as f:
+        record_row(rows, profile(args.env, algo, args.seeds, args.stored, args.reps, args.overrides, args.widths_ab),
+                   args.out)
+
+
+def record_row(rows: list, row: dict, out: str | None, hidden: tuple = ()) -> None:
+    """Print ``row`` as one JSON line (floats to 4 decimals, ``hidden`` keys left out), append it to ``rows`` and
+    rewrite ``out`` with all rows so far (a benchmark cut short keeps what it measured)."""
+    print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items() if k not in hidden}),
+          flush=True)
+    rows.append(row)
+    if out:
+        with open(out, "w") as f:
             json.dump(rows, f, indent=2)
 
 

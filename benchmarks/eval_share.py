@@ -52,6 +52,8 @@ _xla_flags(sys.argv)
 
 import numpy as np  # noqa: E402
 
+from cpu_profile import record_row  # noqa: E402  (benchmarks/ is on sys.path when run as a script)
+
 
 class EvalEpisodes:
     """Each eval (non-strict) host set's instances since its last reset: steps taken by the set (the call's
@@ -227,13 +229,7 @@ def main():
     log = EvalEpisodes()
     rows = []
     for run_dir in args.run_dirs:
-        row = measure(run_dir, args.step, args.reps, log)
-        print(json.dumps({k: (round(v, 4) if isinstance(v, float) else v) for k, v in row.items()
-                          if k != "times"}), flush=True)
-        rows.append(row)
-        if args.out:
-            with open(args.out, "w") as f:
-                json.dump(rows, f, indent=2)
+        record_row(rows, measure(run_dir, args.step, args.reps, log), args.out, hidden=("times",))
 
 
 if __name__ == "__main__":
