@@ -1,13 +1,20 @@
 # The paper's comparison (Fig 4 / Table II) on its own simulators, on the CPU: gymnasium MuJoCo v5 and Box2D,
-# 5 seeds x 1,003,520 env steps (490 iterations of N = 2048 = 64 envs x 32 steps), Table II presets, evaluation
-# every 4,096 steps (5 deterministic episodes), the same learning-rate horizon (the run's own) for all.
+# 5 seeds, Table II presets, 5 deterministic episodes an evaluation, the same learning-rate horizon (the run's own)
+# for all. Two protocols (docs/RESULTS.md, "The paper's comparison at 1M steps"):
+# - Hopper-v5: 1,003,520 env steps (490 iterations of N = 2048 = 64 envs x 32 steps), an evaluation every 4,096
+#   steps (the paper's), chunks=35 (14 iterations a chunk), checkpoint_every=28;
+# - the other six tasks: 1,007,616 steps (492 iterations), an evaluation every 8,192, chunks=41 (12 iterations and
+#   3 eval points a chunk), checkpoint_every=12. Evaluation measured at the trained 1M Hopper policies costs 54-56 %
+#   of PPO's run at 4,096 (docs/BENCHMARKS.md, "Evaluation at a trained policy"), over the quarter at which the
+#   protocol moves to 8,192; a host env's evaluation costs in proportion to its instances x host steps (the width of
+#   an evaluate call does not change the cost of an instance-step), so 8,192 halves it. Hopper keeps 4,096 so that
+#   its four algorithms (and the j_target and num_envs=1 points) share one protocol with the pair run first.
 # Run in the background, niced, resumable (docs/CAMPAIGNS.md):
 #   nice -n 19 python -m experiments.campaign experiments/plans/paper-cpu.yaml budget_s=86400 commit=true
 #   python -m experiments.campaign experiments/plans/paper-cpu.yaml status
-# chunks=35 (14 iterations a chunk) and checkpoint_every=28: a checkpoint every ~4 minutes of a GeDISC run
-# on 2 cores, so a stop loses at most that. estimate_s: wall seconds alone on the 2-core machine, from the
-# measured hopper 1M runs (GeDISC 4,283 s, PPO 1,884 s, shared); the other tasks scaled by guess; status
-# replaces them with each program's own rate once it has run.
+# A checkpoint every ~4-8 minutes of a GeDISC run on 2 cores, so a stop loses at most that. estimate_s: wall
+# seconds alone on the 2-core machine, from the measured hopper 1M runs (GeDISC 4,283 s, PPO 1,884 s, shared);
+# the other tasks scaled by guess; status replaces them with each program's own rate once it has run.
 # Order: hopper first (GeDISC trails there; the J_IS target is the lead): the Table II pair at this protocol
 # before the second j_target point, then GeDISC and PPO on the other
 # six, then DISC and GePPO on all seven. The j_target points are two compare programs, not one sweep: a
@@ -33,40 +40,40 @@ programs:
     args: [env=gym/Hopper-v5, algo=ppo, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28, num_envs=1]
     estimate_s: 7000
   - name: humanoid_gedisc
-    args: [env=gym/Humanoid-v5, algo=gedisc, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/Humanoid-v5, algo=gedisc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 7000
   - name: humanoid_ppo
-    args: [env=gym/Humanoid-v5, algo=ppo, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/Humanoid-v5, algo=ppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 4000
   - name: halfcheetah_gedisc
-    args: [env=gym/HalfCheetah-v5, algo=gedisc, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/HalfCheetah-v5, algo=gedisc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 4500
   - name: halfcheetah_ppo
-    args: [env=gym/HalfCheetah-v5, algo=ppo, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/HalfCheetah-v5, algo=ppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 2100
   - name: walker2d_gedisc
-    args: [env=gym/Walker2d-v5, algo=gedisc, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/Walker2d-v5, algo=gedisc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 4500
   - name: walker2d_ppo
-    args: [env=gym/Walker2d-v5, algo=ppo, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/Walker2d-v5, algo=ppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 2100
   - name: ant_gedisc
-    args: [env=gym/Ant-v5, algo=gedisc, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/Ant-v5, algo=gedisc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 5500
   - name: ant_ppo
-    args: [env=gym/Ant-v5, algo=ppo, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/Ant-v5, algo=ppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 2800
   - name: humanoidstandup_gedisc
-    args: [env=gym/HumanoidStandup-v5, algo=gedisc, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/HumanoidStandup-v5, algo=gedisc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 7000
   - name: humanoidstandup_ppo
-    args: [env=gym/HumanoidStandup-v5, algo=ppo, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/HumanoidStandup-v5, algo=ppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 4000
   - name: bipedalwalkerhardcore_gedisc
-    args: [env=gym/BipedalWalkerHardcore-v3, algo=gedisc, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/BipedalWalkerHardcore-v3, algo=gedisc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 5000
   - name: bipedalwalkerhardcore_ppo
-    args: [env=gym/BipedalWalkerHardcore-v3, algo=ppo, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/BipedalWalkerHardcore-v3, algo=ppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 2500
   - name: hopper_disc
     args: [env=gym/Hopper-v5, algo=disc, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
@@ -75,38 +82,38 @@ programs:
     args: [env=gym/Hopper-v5, algo=geppo, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
     estimate_s: 3300
   - name: humanoid_disc
-    args: [env=gym/Humanoid-v5, algo=disc, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/Humanoid-v5, algo=disc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 7000
   - name: humanoid_geppo
-    args: [env=gym/Humanoid-v5, algo=geppo, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/Humanoid-v5, algo=geppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 5500
   - name: halfcheetah_disc
-    args: [env=gym/HalfCheetah-v5, algo=disc, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/HalfCheetah-v5, algo=disc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 4500
   - name: halfcheetah_geppo
-    args: [env=gym/HalfCheetah-v5, algo=geppo, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/HalfCheetah-v5, algo=geppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 3300
   - name: walker2d_disc
-    args: [env=gym/Walker2d-v5, algo=disc, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/Walker2d-v5, algo=disc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 4500
   - name: walker2d_geppo
-    args: [env=gym/Walker2d-v5, algo=geppo, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/Walker2d-v5, algo=geppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 3300
   - name: ant_disc
-    args: [env=gym/Ant-v5, algo=disc, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/Ant-v5, algo=disc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 5500
   - name: ant_geppo
-    args: [env=gym/Ant-v5, algo=geppo, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/Ant-v5, algo=geppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 4150
   - name: humanoidstandup_disc
-    args: [env=gym/HumanoidStandup-v5, algo=disc, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/HumanoidStandup-v5, algo=disc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 7000
   - name: humanoidstandup_geppo
-    args: [env=gym/HumanoidStandup-v5, algo=geppo, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/HumanoidStandup-v5, algo=geppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 5500
   - name: bipedalwalkerhardcore_disc
-    args: [env=gym/BipedalWalkerHardcore-v3, algo=disc, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/BipedalWalkerHardcore-v3, algo=disc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 5000
   - name: bipedalwalkerhardcore_geppo
-    args: [env=gym/BipedalWalkerHardcore-v3, algo=geppo, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
+    args: [env=gym/BipedalWalkerHardcore-v3, algo=geppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 3750
