@@ -122,6 +122,44 @@ def test_matches_plain_gymnasium_loop(mode):
     assert saw_term and saw_trunc
 
 
+@pytest.mark.parametrize("mode", ["sync", "async"])
+def test_eval_instances_stop_at_the_end_of_their_episode(mode):
+    """The eval role (core/evaluation.py's episodes, one per instance after a reset) steps an instance only
+    until its episode ends: the returns are a plain gymnasium loop's, one episode per seed, and the host
+    steps the instances the episodes' lengths in total, not 'instances × longest episode'."""
+    from gedisc_jax.core.evaluation import _episode_returns
+
+    limit, n = 25, 6
+    env = HostEnv("gym/InvertedPendulum-v5", episode_length=limit, host_vector=mode)
+    # a PD push on the pole's angle and angular velocity: positive gains balance it, negative ones drop it
+    gain = np.array([1.0, -0.2, -1.0, 0.5, -3.0, 2.0], np.float32)[:, None]
+    act = lambda g, obs: g * 10.0 * obs[..., 1:2] + g * 2.0 * obs[..., 3:4]
+
+    def returns(key):
+        state = env.reset(key, n, with_pool=False)
+        return _episode_returns(env, state, lambda t, obs: act(jnp.asarray(gain), obs), n)
+
+    key = jax.random.PRNGKey(7)
+    host = env.host_set("eval", n)
+    before = host.instance_steps
+    got = np.asarray(jax.jit(returns)(key))
+    stepped = host.instance_steps - before
+    lengths, expect = [], []
+    for e, seed in enumerate(seeds_from_keys(np.asarray(instance_keys(key, n)))):
+        raw = gym.make("InvertedPendulum-v5", max_episode_steps=limit)
+        obs, _ = raw.reset(seed=seed)
+        ret, steps, done = np.float32(0.0), 0, False
+        while not done:
+            action = act(gain[e], np.asarray(obs, np.float32))
+            obs, r, term, trunc, _ = raw.step(np.clip(action, -3.0, 3.0))
+            ret, steps, done = ret + np.float32(r), steps + 1, term or trunc
+        lengths.append(steps)
+        expect.append(ret)
+    assert min(lengths) < max(lengths) == limit  # episodes of unequal length, the longest at the limit
+    np.testing.assert_allclose(got, expect, rtol=1e-6)
+    assert stepped == sum(lengths) < n * max(lengths)
+
+
 def test_async_equals_sync_with_staggered_starts():
     """gym/CartPole-v1 pushed left, right, …: no termination in 30 steps, so every episode ends at the
     12-step limit. Staggered starts set each instance's TimeLimit on the host: env i truncates at steps

@@ -17,7 +17,8 @@ Design:
   ``'auto'`` (default) is async when the process may use more than one core. Both give the same
   trajectories for the same seeds (every instance is seeded the same way, and each step waits for all
   workers). There are two roles, 'train' (``with_pool=True``) and 'eval' (``with_pool=False``), so
-  evaluation runs on separate instances. The init program (which resets)
+  evaluation runs on separate instances; an eval instance runs one episode after each reset and is not
+  stepped once it has ended (``HostSet.one_episode``). The init program (which resets)
   and the chunk program (which steps) find the same instances through this registry.
 - Call order is forced by data dependence: ``HostPhysics.tick`` counts each instance's host steps;
   every step consumes the ticks of the previous call and returns new ones, so XLA can neither reorder
@@ -150,6 +151,19 @@ class _SyncVector:
             final_obs[ended] = np.stack([np.asarray(o, np.float32) for o in info["final_obs"][ended]])
         return obs, final_obs, np.asarray(reward, np.float32), np.asarray(terminated, bool), np.asarray(truncated, bool)
 
+    def step_active(self, actions: list) -> list:
+        """Step only the instances whose action is not None, each on its own (no autoreset: an instance
+        whose episode ends here stays at its final state until the next ``reset``); returns per instance
+        None or (obs, reward, terminated, truncated), as ``step`` would have computed them."""
+        out = []
+        for env, action in zip(self.vec.envs, actions):
+            if action is None:
+                out.append(None)
+                continue
+            obs, reward, terminated, truncated, _ = env.step(action)
+            out.append((np.asarray(obs, np.float32), np.float32(reward), bool(terminated), bool(truncated)))
+        return out
+
     def set_time_limit_counters(self, offsets) -> None:
         _set_time_limit_counters(self.vec, offsets)
 
@@ -268,6 +282,9 @@ class _PoolVector:
         parts = self._call("step", np.asarray(actions))
         return tuple(np.concatenate([p[i] for p in parts]) for i in range(5))
 
+    def step_active(self, actions: list) -> list:
+        return [r for part in self._call("step_active", actions) for r in part]
+
     def set_time_limit_counters(self, offsets) -> None:
         self._call("set_time_limit_counters", list(offsets))
 
@@ -304,11 +321,20 @@ class HostSet:
 
     ``strict`` (train role) checks the ticks of every step against the host's counters. Evaluation
     is not strict: the ``vmap`` of its ``while_loop`` keeps stepping finished (seed, point) groups
-    and then discards their results, so their device ticks legitimately fall behind."""
+    and then discards their results, so their device ticks legitimately fall behind.
+
+    ``one_episode`` (eval role: each instance runs one episode after each reset, core/evaluation.py) steps
+    an instance only until its episode ends; later steps leave it at its final observation and answer
+    reward 0 and ``terminated``, which the evaluation discards, so a call costs the instance-steps of its
+    episodes, not its width × its longest episode (a host step's cost grows with the instances it steps)."""
 
     def __init__(self, env_id: str, max_steps: int | None, n: int, strict: bool, mode: str = "sync",
-                 workers: int | None = None):
+                 workers: int | None = None, one_episode: bool = False):
         self.env_id, self.max_steps, self.n, self.strict = env_id, max_steps, n, strict
+        self.one_episode = one_episode
+        self.ended: np.ndarray | None = None  # one_episode: the instances whose episode has ended
+        self._last_obs: np.ndarray | None = None
+        self.instance_steps = 0  # instances stepped, summed over calls, for tests and benchmarks
         self.mode = vector_mode(mode)
         self.workers = workers or usable_cores()
         self.lock = threading.Lock()
@@ -354,7 +380,22 @@ class HostSet:
                 obs = self._blank_obs
             self.ticks = np.zeros(self.n, np.int64)
             self.resets += 1
+            self.ended, self._last_obs = np.zeros(self.n, bool), obs
             return obs
+
+    def _step_one_episode(self, actions: np.ndarray):
+        """``step`` for ``one_episode``: the instances whose episode goes on step; the others keep their
+        final observation (as ``obs`` and ``final_obs``) with reward 0 and ``terminated``."""
+        active = np.flatnonzero(~self.ended)
+        results = self.vec.step_active([actions[i] if not self.ended[i] else None for i in range(self.n)])
+        obs = self._last_obs.copy()
+        reward, terminated, truncated = np.zeros(self.n, np.float32), self.ended.copy(), np.zeros(self.n, bool)
+        for i in active:
+            obs[i], reward[i], terminated[i], truncated[i] = results[i]
+        self.instance_steps += active.size
+        self.ended = self.ended | terminated | truncated
+        self._last_obs = obs
+        return obs, obs.copy(), reward, terminated, truncated
 
     def _fail(self, error: HostEnvError) -> None:
         self.failure = error  # the runner raises it after the chunk (HostEnv.failure)
@@ -372,14 +413,18 @@ class HostSet:
             return self.ticks.astype(np.int32)
 
     def step(self, ticks: np.ndarray, actions: np.ndarray):
-        """One step of every instance (same-step autoreset); returns (obs, final_obs, reward,
-        terminated, truncated, new ticks). Once a worker is lost: blanks (zeros, every episode
+        """One step of every instance (same-step autoreset; the eval role: see ``one_episode``); returns
+        (obs, final_obs, reward, terminated, truncated, new ticks). Once a worker is lost: blanks (zeros, every episode
         terminated), so the compiled chunk runs to its end and the runner stops there."""
         with self.lock:
             if self.failure is None:
                 self._check(ticks)
                 try:
-                    out = self.vec.step(actions)
+                    if self.one_episode:
+                        out = self._step_one_episode(actions)
+                    else:
+                        out = self.vec.step(actions)
+                        self.instance_steps += self.n
                 except HostEnvError as e:
                     self._fail(e)
             if self.failure is not None:
@@ -401,7 +446,8 @@ def host_set(env_id: str, max_steps: int | None, role: str, n: int, mode: str = 
     key = (env_id, max_steps, role, n, vector_mode(mode))
     with _SETS_LOCK:
         if key not in _SETS:
-            _SETS[key] = HostSet(env_id, max_steps, n, strict=(role == "train"), mode=key[-1])
+            _SETS[key] = HostSet(env_id, max_steps, n, strict=(role == "train"), mode=key[-1],
+                                 one_episode=(role == "eval"))
         return _SETS[key]
 
 
