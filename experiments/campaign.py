@@ -32,8 +32,8 @@ SIGKILL of every process:
   with one line: two processes never write one directory;
 - each attempt records the commit of the code it ran; ``commit=true`` commits each finished program's files
   (no checkpoints: RESULTS/.gitignore) as soon as it ends;
-- ``PLAN.yaml status`` prints per program: done / running / in progress (steps per seed) / not started, and
-  the time left estimated from each program's own rate;
+- ``PLAN.yaml status`` prints per program: done / running / in progress (steps per seed its checkpoints
+  hold) / not started, and the time left estimated from each program's own rate;
 - at the end RESULTS/campaign.json and campaign.md are written, the finished comparisons are reported
   together (RESULTS/report/, ``experiments.plot``; ``report=false`` skips it), and RESULTS is packed into one
   tarball without checkpoints: PACK/<results dir name>.tgz (``pack=``, default RESULTS' parent).

@@ -54,12 +54,13 @@ def test_commit_keeps_exactly_the_finished_programs_files(tmp_path):
 
 
 def _in_progress(out: Path, arg: str, eval_rows: str) -> Path:
-    """A comparison of one program started in ``out`` (total_steps 4,000) whose run has evaluated ``eval_rows``."""
+    """A comparison of one program started in ``out`` (total_steps 4,000 in 4 chunks of 2 evaluation periods)
+    whose run has evaluated ``eval_rows``."""
     run = out / "compare_1" / "run_b"
     run.mkdir(parents=True)
     (out / "compare_1" / "comparison.json").write_text(json.dumps(
         {"command": ["python", "-m", "experiments.compare", arg], "programs": [{}], "runs": [], "started": {"1": "run_b"}}))
-    (run / "config.yaml").write_text("total_steps: 4000\n")
+    (run / "config.yaml").write_text("total_steps: 4000\neval_every: 500\nchunks: 4\n")
     (run / "eval.csv").write_text("seed,env_steps,return\n" + eval_rows)
     return run
 
@@ -70,11 +71,17 @@ def test_status_reads_done_in_progress_and_not_started(tmp_path):
                 C.Program("c", "compare", ["algo=disc"], 500.0)]
     (results / "a").mkdir(parents=True)
     (results / "a" / C.DONE).write_text(json.dumps({"wall_s": 90.0, "dir": "a/compare_1"}))
-    run = _in_progress(results / "b", "algo=gedisc", "0,0,1\n0,1000,2\n1,1000,2\n")
+    run = _in_progress(results / "b", "algo=gedisc", "0,0,1\n0,1000,2\n1,1000,2\n0,1500,2\n1,1500,2\n")
+    assert C.progress(programs[1], results) == (0.0, 0, 4000)  # evaluated to 1,500 but nothing checkpointed
+    for chunk, complete in ((0, True), (1, False)):  # chunk 0's save completed, chunk 1's was cut
+        (run / "checkpoints" / str(chunk)).mkdir(parents=True)
+        if complete:
+            (run / "checkpoints" / str(chunk) / "SHA256SUMS").write_text("")
     (results / C.STATE).write_text(json.dumps({"programs": {"b": {"attempts": [{"status": "cut", "wall_s": 300.0}]}}}))
     lines = C.status_lines(programs, results)
     assert lines[0].split()[:2] == ["a", "done"]
-    assert "in progress" in lines[1] and "1,000/4,000 steps per seed" in lines[1] and "25 % done" in lines[1]
+    assert "in progress" in lines[1] and "1,000/4,000 steps per seed checkpointed" in lines[1]
+    assert "25 % done" in lines[1]
     assert "≈ 0.2 h left" in lines[1]  # its own rate: 300 s for a quarter, 900 s to go
     assert "not started" in lines[2] and "≈ 0.1 h left" in lines[2]  # the plan's 500 s
     assert lines[3].startswith("1/3 done; ≈ 0.4 h of programs left")

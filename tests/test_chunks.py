@@ -4,7 +4,7 @@ from __future__ import annotations
 import pytest
 
 from gedisc_jax.host.checkpoint import Checkpoints
-from gedisc_jax.host.runner import blocks_per_chunk
+from gedisc_jax.host.chunks import blocks_per_chunk
 
 
 def test_blocks_per_chunk_is_the_largest_divisor_within_the_target():

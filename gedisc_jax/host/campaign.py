@@ -19,6 +19,7 @@ import time
 from pathlib import Path
 
 from gedisc_jax.faults import BadInput
+from gedisc_jax.host.chunks import checkpointed_steps
 from gedisc_jax.reporting.campaign_report import campaign_markdown
 
 MODULES = ("compare", "sweep")
@@ -137,9 +138,9 @@ def _move_aside(results: Path, name: str) -> str | None:
 
 
 def progress(program: Program, results: Path) -> tuple[float, int, int]:
-    """(fraction done, env steps reached, env steps planned) of a program's unfinished directory, from its
-    manifest and the eval.csv of its runs (steps per seed; a sweep counts finished groups only: a group has
-    no checkpoint inside it). (0, 0, 0) when nothing of it exists yet."""
+    """(fraction done, env steps kept, env steps planned) of a program's unfinished directory, from its
+    manifest and its runs' newest complete checkpoints (steps per seed, what a resume continues from; a sweep
+    counts finished groups only: a group has no checkpoint inside it). (0, 0, 0) when nothing of it exists yet."""
     out = results / program.name
     sub = resumable_output(program.module, out) if out.is_dir() else None
     if sub is None:
@@ -167,23 +168,17 @@ def progress(program: Program, results: Path) -> tuple[float, int, int]:
 
 
 def _run_steps(run_dir: Path) -> tuple[int, int]:
-    """(total_steps, the last evaluated env step) of a run directory (per seed)."""
+    """(total_steps, the env steps its newest complete checkpoint holds) of a run directory (per seed): what a
+    resume keeps, not how far eval.csv got (a run stopped between checkpoints, or whose checkpoints are gone,
+    continues from less)."""
     import yaml
 
     try:
-        total = int(yaml.safe_load((run_dir / "config.yaml").read_text())["total_steps"])
-    except (OSError, ValueError, KeyError, TypeError, yaml.YAMLError):
+        cfg = yaml.safe_load((run_dir / "config.yaml").read_text())
+        total, eval_every, chunks = int(cfg["total_steps"]), int(cfg["eval_every"]), int(cfg.get("chunks") or 1)
+    except (OSError, ValueError, KeyError, TypeError, AttributeError, yaml.YAMLError):
         return 0, 0
-    last = 0
-    try:
-        with open(run_dir / "eval.csv") as f:
-            for line in f.readlines()[1:]:
-                parts = line.split(",")
-                if len(parts) >= 2 and parts[1].strip().isdigit():
-                    last = max(last, int(parts[1]))
-    except OSError:
-        pass
-    return total, last
+    return total, checkpointed_steps(run_dir, total, eval_every, chunks)
 
 
 def estimate(program: Program, record: dict, done: float = 0.0) -> float:
@@ -567,8 +562,8 @@ def pack(results: Path, dest: Path) -> Path:
 
 
 def status_lines(programs: list[Program], results: Path) -> list[str]:
-    """``PLAN.yaml status``: per program done / running / in progress (steps reached) / not started, and
-    the time the rest is estimated to take: for a program in progress, from its own rate so far (wall
+    """``PLAN.yaml status``: per program done / running / in progress (steps its checkpoints hold) / not
+    started, and the time the rest is estimated to take: for a program in progress, from its own rate so far (wall
     time of its attempts ÷ the fraction done), else the plan's estimate."""
     state = _load_state(results)
     lines, left_total = [], 0.0
@@ -590,7 +585,7 @@ def status_lines(programs: list[Program], results: Path) -> list[str]:
             left = estimate(p, rec, fraction)
         left_total += left
         what = "running" if pid is not None else ("in progress" if fraction > 0 else "not started")
-        steps = f"{reached:,}/{planned:,} steps per seed, " if planned else ""
+        steps = f"{reached:,}/{planned:,} steps per seed checkpointed, " if planned else ""
         lines.append(f"{p.name:<{width}}  {what:<12}  {steps}{100 * fraction:.0f} % done, ≈ {left / 3600:.1f} h left"
                      + (f" (last attempt {rec['attempts'][-1]['status']})" if rec.get("attempts") else ""))
     n_done = sum(finished(results, p.name) is not None for p in programs)

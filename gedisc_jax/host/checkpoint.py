@@ -42,6 +42,17 @@ class NoUsableCheckpoint(CheckpointError):
     exit_code = 2
 
 
+def step_numbers(directory: Path) -> list[int]:
+    """The steps (chunk numbers) of a run's checkpoints/ directory, newest first."""
+    return sorted((int(p.name) for p in directory.iterdir() if p.is_dir() and p.name.isdigit()),
+                  reverse=True) if directory.is_dir() else []
+
+
+def newest_complete(directory: Path) -> int | None:
+    """The newest step of a checkpoints/ directory whose save completed (it has its SHA256SUMS), else None."""
+    return next((s for s in step_numbers(directory) if (directory / str(s) / MANIFEST).is_file()), None)
+
+
 def _files(step_dir: Path) -> list[Path]:
     return sorted(p for p in step_dir.rglob("*") if p.is_file() and p.name != MANIFEST)
 
@@ -202,12 +213,11 @@ class Checkpoints:
 
     def steps(self) -> list[int]:
         """Every step on disk, newest first."""
-        return sorted((int(p.name) for p in self.directory.iterdir() if p.is_dir() and p.name.isdigit()),
-                      reverse=True) if self.directory.is_dir() else []
+        return step_numbers(self.directory)
 
     def latest(self) -> int | None:
         """The newest checkpoint whose save completed (it has its SHA256SUMS)."""
-        return next((s for s in self.steps() if (self.step_dir(s) / MANIFEST).is_file()), None)
+        return newest_complete(self.directory)
 
     def usable_steps(self) -> list[int]:
         """Steps whose files match their checksums, newest first; each other step is named once in a warning."""

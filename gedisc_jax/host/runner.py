@@ -18,6 +18,7 @@ from gedisc_jax import faults
 from gedisc_jax.config import FFI_ONE_PROCESS, HYPERPARAM_KEYS, ConfigError, Hyperparams, TrainConfig, validate
 from gedisc_jax.core.algorithms import make_train
 from gedisc_jax.core.train import Trainer
+from gedisc_jax.host.chunks import blocks_per_chunk
 
 
 def seed_keys(seed: int, seeds: int) -> jax.Array:
@@ -75,13 +76,6 @@ def to_host(tree):
             return np.asarray(x)
         return np.asarray(multihost_utils.process_allgather(x, tiled=True))
     return jax.tree_util.tree_map(one, tree)
-
-
-def blocks_per_chunk(num_evals: int, chunks: int) -> int:
-    """Largest divisor of num_evals not above ceil(num_evals / chunks), so every chunk has the same
-    shape and the chunk program compiles once."""
-    target = max(1, -(-num_evals // max(chunks, 1)))
-    return max(d for d in range(1, target + 1) if num_evals % d == 0)
 
 
 @dataclasses.dataclass

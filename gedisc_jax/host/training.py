@@ -84,7 +84,8 @@ def train_and_write(cfg, hp, run_opts: dict, flat_config: dict, *, name: str | N
     # Heavy imports only once the input is known to be good.
     from gedisc_jax.envs.gymnasium import HostEnvError
     from gedisc_jax.host.checkpoint import CheckpointError, NoUsableCheckpoint
-    from gedisc_jax.host.runner import NonFiniteError, blocks_per_chunk
+    from gedisc_jax.host.chunks import blocks_per_chunk
+    from gedisc_jax.host.runner import NonFiniteError
 
     lead = join_processes(run_opts)
     if resume_dir is None:
