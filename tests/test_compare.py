@@ -292,22 +292,33 @@ def test_curve_axis_names_each_envs_eval_protocol(tmp_path):
 
 def test_runs_of_one_label_are_told_apart_by_the_config_keys_they_differ_in(tmp_path):
     """Two one-algorithm comparisons of gedisc on one env, the second with j_target=0.003 (how a campaign
-    runs a variant beside the preset): plot's rows are 'gedisc (j_target=0.001)' and
-    'gedisc (j_target=0.003)'; runs whose configs are the same fall back to their directory names."""
+    runs a variant beside the preset): the preset keeps the label 'gedisc' (so it stays the reference of the
+    Welch tests), the variant is 'gedisc (j_target=0.003)'; a key missing from an older run's config.yaml
+    counts as its default, not as a difference; runs whose configs are the same get their directory names."""
     from pathlib import Path
 
-    from gedisc_jax.reporting.report import RunData, disambiguate_labels
+    from gedisc_jax.reporting.report import RunData, disambiguate_labels, result_rows
 
     def run(name, **config):
-        base = {"env": "hopper", "algo": "gedisc", "j_target": 0.001, "seeds": 5, "out": str(tmp_path)}
+        base = {"env": "hopper", "algo": "gedisc", "j_target": 0.001, "minibatch_spacing": "halving",
+                "seeds": 5, "out": str(tmp_path)}
+        returns = np.array([[1.0, 2.0, 3.0, 4.0, 5.0]]).T + np.arange(2)  # 5 seeds x 2 evals
         return RunData(dir=Path(tmp_path / name), env="hopper", algo="gedisc", label="gedisc",
-                       config={**base, **config}, eval_steps=np.zeros(1), eval_returns=np.zeros((1, 1)),
+                       config={k: v for k, v in {**base, **config}.items() if v is not None},
+                       eval_steps=np.array([0, 4096]), eval_returns=returns,
                        metric_steps=None, n_act=None, summary=None)
 
-    runs = [run("a"), run("b", j_target=0.003, out="/elsewhere"), run("c", algo="ppo")]
+    runs = [run("a"), run("b", j_target=0.003, out="/elsewhere", minibatch_spacing=None), run("c", algo="ppo")]
     runs[2].label = "ppo"
     disambiguate_labels(runs)
-    assert [r.label for r in runs] == ["gedisc (j_target=0.001)", "gedisc (j_target=0.003)", "ppo"]
+    assert [r.label for r in runs] == ["gedisc", "gedisc (j_target=0.003)", "ppo"]
+    rows = {r["label"]: r for r in result_rows(runs)}
+    assert rows["gedisc (j_target=0.003)"]["vs"] == "gedisc" and rows["ppo"]["vs"] == "gedisc"
+    assert rows["ppo"]["final_p"] == pytest.approx(1.0)  # the same returns: Welch's t is 0
+    # two variants and no preset: both named by every key they differ in
+    two = [run("d", j_target=0.003), run("e", j_target=0.01, eps1=0.3)]
+    disambiguate_labels(two)
+    assert [r.label for r in two] == ["gedisc (eps1=0.4, j_target=0.003)", "gedisc (eps1=0.3, j_target=0.01)"]
     same = [run("x"), run("y")]
     disambiguate_labels(same)
     assert [r.label for r in same] == ["gedisc (x)", "gedisc (y)"]

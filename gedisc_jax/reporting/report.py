@@ -185,8 +185,12 @@ def load_runs(paths) -> tuple[list[RunData], dict]:
 
 def disambiguate_labels(runs: list[RunData]) -> None:
     """Two runs of one env with the same label (e.g. the preset and a variant with j_target=0.003, each
-    an ``experiments.compare`` of one algorithm): each label gets the config keys its runs differ in
-    (``gedisc (j_target=0.003)``), or its directory's name where the configs are the same."""
+    an ``experiments.compare`` of one algorithm) are told apart by the config keys they differ in. The run
+    whose values of those keys are its algorithm's defaults (the preset) keeps its label, so it stays the
+    reference of the Welch tests (``result_rows``); each other run gets the keys where it leaves the
+    defaults (``gedisc (j_target=0.003)``). A key absent from an older run's config.yaml (added to the code
+    after it ran, with a default that keeps results unchanged) counts as its default, not as a difference.
+    Runs whose configs are the same get their directories' names."""
     from gedisc_jax.config import RUN_KEYS
 
     seen: dict = {}
@@ -195,11 +199,33 @@ def disambiguate_labels(runs: list[RunData]) -> None:
     for group in seen.values():
         if len(group) < 2:
             continue
+        defaults = _algo_defaults(group[0].algo, group[0].env)
         keys = sorted({k for r in group for k in r.config} - set(RUN_KEYS))
-        differ = [k for k in keys if len({repr(r.config.get(k)) for r in group}) > 1]
+
+        def value(r, k):
+            return repr(r.config.get(k, defaults.get(k)))
+
+        differ = [k for k in keys if len({value(r, k) for r in group}) > 1]
+        off_default = {id(r): [k for k in differ if k not in defaults or value(r, k) != repr(defaults[k])]
+                       for r in group}
+        presets = [r for r in group if differ and not off_default[id(r)]]
         for r in group:
-            tags = ", ".join(f"{k}={r.config.get(k)}" for k in differ)
+            shown = off_default[id(r)] if len(presets) == 1 else differ
+            if len(presets) == 1 and r is presets[0]:
+                continue
+            tags = ", ".join(f"{k}={r.config.get(k, defaults.get(k))}" for k in shown)
             r.label = f"{r.label} ({tags or r.dir.name})"
+
+
+def _algo_defaults(algo: str, env: str) -> dict:
+    """``algo``'s default config on ``env`` (config.load_defaults), or {} where it cannot be composed (an
+    algorithm or env this version does not know): then every differing key is shown."""
+    from gedisc_jax.config import load_defaults
+
+    try:
+        return load_defaults(algo, env)
+    except Exception:  # noqa: BLE001 - an old run's names must not stop a report
+        return {}
 
 
 # --- tables --------------------------------------------------------------------------------------
