@@ -14,12 +14,14 @@
 #   python -m experiments.campaign experiments/plans/paper-cpu.yaml status
 # A checkpoint every ~4-8 minutes of a GeDISC run on 2 cores, so a stop loses at most that. estimate_s: wall
 # seconds alone on the 2-core machine, from the measured hopper 1M runs (GeDISC 4,283 s, PPO 1,884 s, shared);
-# the other tasks scaled by guess; status replaces them with each program's own rate once it has run.
-# Order: hopper first (GeDISC trails there; the J_IS target is the lead): the Table II pair at this protocol,
-# then the HalfCheetah pair (a GeDISC and a PPO program fit one ~2.6 h stretch of the 2-core machine; the hopper
-# GeDISC programs, 9,272 s measured, need one alone), then the remaining hopper points, GeDISC and PPO on the
-# other five, then DISC and GePPO on all seven. Hopper estimates are the measured runs' wall times (shared). The j_target points are two compare programs, not one sweep: a
-# sweep keeps no checkpoint inside a group, and a 1M group on 2 cores runs for hours.
+# the other tasks scaled by guess (Walker2d and Ant from HalfCheetah's GeDISC rate, ≈ 40 min for 5 × 1M); status replaces them with each program's own rate once it has run.
+# Order: hopper first (GeDISC trails there; the J_IS target is the lead): the Table II pair at this protocol;
+# then the pairs of HalfCheetah, Walker2d and Ant, each of which fits one stretch of the machine with other work
+# beside it (checkpoints do not outlive the working tree, so a program must finish where it started); then the
+# remaining hopper points (a GeDISC hopper program took 9,272 s shared), GeDISC and PPO on the other three, then
+# DISC and GePPO on all seven. Hopper estimates are the measured runs' wall times (shared). The j_target points
+# are two compare programs, not one sweep: a sweep keeps no checkpoint inside a group, and a 1M group on 2 cores
+# runs for hours.
 results: docs/results/cpu-paper-1M
 programs:
   - name: hopper_gedisc_jtarget-3e-3
@@ -37,6 +39,18 @@ programs:
   - name: halfcheetah_ppo
     args: [env=gym/HalfCheetah-v5, algo=ppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 3000
+  - name: walker2d_gedisc
+    args: [env=gym/Walker2d-v5, algo=gedisc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
+    estimate_s: 3000
+  - name: walker2d_ppo
+    args: [env=gym/Walker2d-v5, algo=ppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
+    estimate_s: 1800
+  - name: ant_gedisc
+    args: [env=gym/Ant-v5, algo=gedisc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
+    estimate_s: 4000
+  - name: ant_ppo
+    args: [env=gym/Ant-v5, algo=ppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
+    estimate_s: 2400
   - name: hopper_gedisc_jtarget-1e-2
     args: [env=gym/Hopper-v5, algo=gedisc, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28, j_target=0.01]
     estimate_s: 9300
@@ -52,18 +66,6 @@ programs:
   - name: humanoid_ppo
     args: [env=gym/Humanoid-v5, algo=ppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 4000
-  - name: walker2d_gedisc
-    args: [env=gym/Walker2d-v5, algo=gedisc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
-    estimate_s: 4500
-  - name: walker2d_ppo
-    args: [env=gym/Walker2d-v5, algo=ppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
-    estimate_s: 2100
-  - name: ant_gedisc
-    args: [env=gym/Ant-v5, algo=gedisc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
-    estimate_s: 5500
-  - name: ant_ppo
-    args: [env=gym/Ant-v5, algo=ppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
-    estimate_s: 2800
   - name: humanoidstandup_gedisc
     args: [env=gym/HumanoidStandup-v5, algo=gedisc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 7000
