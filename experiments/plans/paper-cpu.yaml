@@ -9,6 +9,11 @@
 #   protocol moves to 8,192; a host env's evaluation costs in proportion to its instances x host steps (the width of
 #   an evaluate call does not change the cost of an instance-step), so 8,192 halves it. Hopper keeps 4,096 so that
 #   its four algorithms (and the j_target and num_envs=1 points) share one protocol with the pair run first.
+# The GeDISC, DISC and GePPO programs after the hopper and HalfCheetah ones run minibatch_spacing=even with
+# minibatch_buckets=8: the same draws and loss, minibatches padded to the next multiple of 8 batches instead of
+# the next power of two, which changes only the float rounding of the sums over a minibatch's rows
+# (tests/test_update.py) and makes the epochs of a 1M GeDISC Hopper-v5 run ≈ 27 % cheaper on 2 cores
+# (docs/BENCHMARKS.md, "The gradient step, and evenly spaced minibatch widths").
 # Run in the background, niced, resumable (docs/CAMPAIGNS.md):
 #   nice -n 19 python -m experiments.campaign experiments/plans/paper-cpu.yaml budget_s=86400 commit=true
 #   python -m experiments.campaign experiments/plans/paper-cpu.yaml status
@@ -40,13 +45,13 @@ programs:
     args: [env=gym/HalfCheetah-v5, algo=ppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 3000
   - name: walker2d_gedisc
-    args: [env=gym/Walker2d-v5, algo=gedisc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
+    args: [env=gym/Walker2d-v5, algo=gedisc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12, minibatch_spacing=even, minibatch_buckets=8]
     estimate_s: 3000
   - name: walker2d_ppo
     args: [env=gym/Walker2d-v5, algo=ppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 1800
   - name: ant_gedisc
-    args: [env=gym/Ant-v5, algo=gedisc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
+    args: [env=gym/Ant-v5, algo=gedisc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12, minibatch_spacing=even, minibatch_buckets=8]
     estimate_s: 4000
   - name: ant_ppo
     args: [env=gym/Ant-v5, algo=ppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
@@ -61,19 +66,19 @@ programs:
     args: [env=gym/Hopper-v5, algo=ppo, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28, num_envs=1]
     estimate_s: 7000
   - name: humanoid_gedisc
-    args: [env=gym/Humanoid-v5, algo=gedisc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
+    args: [env=gym/Humanoid-v5, algo=gedisc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12, minibatch_spacing=even, minibatch_buckets=8]
     estimate_s: 7000
   - name: humanoid_ppo
     args: [env=gym/Humanoid-v5, algo=ppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 4000
   - name: humanoidstandup_gedisc
-    args: [env=gym/HumanoidStandup-v5, algo=gedisc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
+    args: [env=gym/HumanoidStandup-v5, algo=gedisc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12, minibatch_spacing=even, minibatch_buckets=8]
     estimate_s: 7000
   - name: humanoidstandup_ppo
     args: [env=gym/HumanoidStandup-v5, algo=ppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 4000
   - name: bipedalwalkerhardcore_gedisc
-    args: [env=gym/BipedalWalkerHardcore-v3, algo=gedisc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
+    args: [env=gym/BipedalWalkerHardcore-v3, algo=gedisc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12, minibatch_spacing=even, minibatch_buckets=8]
     estimate_s: 5000
   - name: bipedalwalkerhardcore_ppo
     args: [env=gym/BipedalWalkerHardcore-v3, algo=ppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
@@ -85,10 +90,10 @@ programs:
     args: [env=gym/Hopper-v5, algo=geppo, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28]
     estimate_s: 3300
   - name: humanoid_disc
-    args: [env=gym/Humanoid-v5, algo=disc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
+    args: [env=gym/Humanoid-v5, algo=disc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12, minibatch_spacing=even, minibatch_buckets=8]
     estimate_s: 7000
   - name: humanoid_geppo
-    args: [env=gym/Humanoid-v5, algo=geppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
+    args: [env=gym/Humanoid-v5, algo=geppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12, minibatch_spacing=even, minibatch_buckets=8]
     estimate_s: 5500
   - name: halfcheetah_disc
     args: [env=gym/HalfCheetah-v5, algo=disc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
@@ -97,26 +102,26 @@ programs:
     args: [env=gym/HalfCheetah-v5, algo=geppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
     estimate_s: 3300
   - name: walker2d_disc
-    args: [env=gym/Walker2d-v5, algo=disc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
+    args: [env=gym/Walker2d-v5, algo=disc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12, minibatch_spacing=even, minibatch_buckets=8]
     estimate_s: 4500
   - name: walker2d_geppo
-    args: [env=gym/Walker2d-v5, algo=geppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
+    args: [env=gym/Walker2d-v5, algo=geppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12, minibatch_spacing=even, minibatch_buckets=8]
     estimate_s: 3300
   - name: ant_disc
-    args: [env=gym/Ant-v5, algo=disc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
+    args: [env=gym/Ant-v5, algo=disc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12, minibatch_spacing=even, minibatch_buckets=8]
     estimate_s: 5500
   - name: ant_geppo
-    args: [env=gym/Ant-v5, algo=geppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
+    args: [env=gym/Ant-v5, algo=geppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12, minibatch_spacing=even, minibatch_buckets=8]
     estimate_s: 4150
   - name: humanoidstandup_disc
-    args: [env=gym/HumanoidStandup-v5, algo=disc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
+    args: [env=gym/HumanoidStandup-v5, algo=disc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12, minibatch_spacing=even, minibatch_buckets=8]
     estimate_s: 7000
   - name: humanoidstandup_geppo
-    args: [env=gym/HumanoidStandup-v5, algo=geppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
+    args: [env=gym/HumanoidStandup-v5, algo=geppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12, minibatch_spacing=even, minibatch_buckets=8]
     estimate_s: 5500
   - name: bipedalwalkerhardcore_disc
-    args: [env=gym/BipedalWalkerHardcore-v3, algo=disc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
+    args: [env=gym/BipedalWalkerHardcore-v3, algo=disc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12, minibatch_spacing=even, minibatch_buckets=8]
     estimate_s: 5000
   - name: bipedalwalkerhardcore_geppo
-    args: [env=gym/BipedalWalkerHardcore-v3, algo=geppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
+    args: [env=gym/BipedalWalkerHardcore-v3, algo=geppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12, minibatch_spacing=even, minibatch_buckets=8]
     estimate_s: 3750
