@@ -19,7 +19,8 @@
 #   python -m experiments.campaign experiments/plans/paper-cpu.yaml status
 # A checkpoint every ~4-8 minutes of a GeDISC run on 2 cores, so a stop loses at most that. estimate_s: wall
 # seconds alone on the 2-core machine, from the measured hopper 1M runs (GeDISC 4,283 s, PPO 1,884 s, shared);
-# the other tasks scaled by guess (Walker2d and Ant from HalfCheetah's GeDISC rate, ≈ 40 min for 5 × 1M); status replaces them with each program's own rate once it has run.
+# num_envs=1 from a short run (PPO on Hopper-v5, 5 seeds: 1,642 env steps/s, shared, 2026-12-23); the other
+# tasks scaled by guess (Walker2d and Ant from HalfCheetah's GeDISC rate, ≈ 40 min for 5 × 1M); status replaces them with each program's own rate once it has run.
 # Order: hopper first (GeDISC trails there; the J_IS target is the lead): the Table II pair at this protocol;
 # then the pairs of HalfCheetah, Walker2d and Ant, each of which fits one stretch of the machine with other work
 # beside it (checkpoints do not outlive the working tree, so a program must finish where it started); then the
@@ -61,10 +62,10 @@ programs:
     estimate_s: 9300
   - name: hopper_gedisc_envs1
     args: [env=gym/Hopper-v5, algo=gedisc, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28, num_envs=1]
-    estimate_s: 9000
+    estimate_s: 8000
   - name: hopper_ppo_envs1
     args: [env=gym/Hopper-v5, algo=ppo, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28, num_envs=1]
-    estimate_s: 7000
+    estimate_s: 5000
   - name: humanoid_gedisc
     args: [env=gym/Humanoid-v5, algo=gedisc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12, minibatch_spacing=even, minibatch_buckets=8]
     estimate_s: 7000
