@@ -190,11 +190,11 @@ def test_continuous_env_is_one_line_exit_2(tmp_path):
     assert not any(tmp_path.iterdir()), "nothing may be written for bad input"
 
 
-# ACER solving CartPole: 8 envs × 20 steps, the small-task replay defaults (5,000-step buffer, replay from 1,000
-# steps per env: 50 segments) and a constant lr (lr_floor = lr_init, as baselines' Atari schedule: annealed to 0
-# over 160k steps the runs stall near 220); a checkpoint after each of the 4 chunks (250 iterations), 2 kept.
+# ACER solving CartPole with its defaults: 8 envs × 20 steps, the small-task replay (5,000-step buffer, replay from
+# 1,000 steps per env: 50 segments) and the constant lr (lr_floor = lr_init, as baselines' Atari schedule: annealed
+# to 0 over 160k steps the runs stall near 220); a checkpoint after each of the 4 chunks (250 iterations), 2 kept.
 # Seen (2 seeds, CPU): 500 from 144k steps on; with Atari's replay ACER reaches 265 in 300k steps.
-ACER_CARTPOLE = ["algo=acer", "env=cartpole", "total_steps=160000", "eval_every=8000", "lr_floor=7e-4",
+ACER_CARTPOLE = ["algo=acer", "env=cartpole", "total_steps=160000", "eval_every=8000",
                  "eval_episodes=5", "seeds=2", "chunks=4", "checkpoint_every=250", "progress=false"]
 SOLVED = 475.0  # CartPole-v1's threshold: every seed's last two evaluations (the maximum is 500)
 

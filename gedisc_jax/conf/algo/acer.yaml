@@ -10,7 +10,8 @@ policy_head_gain: 0.01 # baselines acer/policies.py: pi init_scale 0.01
 obs_norm: false        # baselines' ACER normalises neither observations nor rewards
 reward_scale: false
 lr_init: 7.0e-4
-lr_floor: 0.0          # baselines' learn() default lrschedule='linear' (annealed to 0); Atari: constant
+lr_floor: 7.0e-4       # constant, as baselines' Atari schedule; its learn() default lrschedule='linear' is lr_floor=0
+                       # (annealed to 0 over so short a run as CartPole's 160k steps, the seeds stall near 220)
 ent_coef: 0.01
 max_grad_norm: 10.0
 gamma: 0.99
