@@ -209,10 +209,11 @@ def disambiguate_labels(runs: list[RunData]) -> None:
         off_default = {id(r): [k for k in differ if k not in defaults or value(r, k) != repr(defaults[k])]
                        for r in group}
         presets = [r for r in group if differ and not off_default[id(r)]]
+        preset = presets[0] if len(presets) == 1 else None  # several or none: every run named in full
         for r in group:
-            shown = off_default[id(r)] if len(presets) == 1 else differ
-            if len(presets) == 1 and r is presets[0]:
+            if r is preset:
                 continue
+            shown = off_default[id(r)] if preset is not None else differ
             tags = ", ".join(f"{k}={r.config.get(k, defaults.get(k))}" for k in shown)
             r.label = f"{r.label} ({tags or r.dir.name})"
 
