@@ -23,7 +23,19 @@ import tempfile
 import time
 from pathlib import Path
 
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_enable_concurrency_optimized_scheduler=false")
+def _device_count_from_argv() -> int:
+    """--devices N must reach XLA before jax is imported: the host platform's device count is fixed then."""
+    argv = sys.argv[1:]
+    for i, a in enumerate(argv):
+        if a.startswith("--devices="):
+            return int(a.split("=", 1)[1])
+        if a == "--devices" and i + 1 < len(argv):
+            return int(argv[i + 1])
+    return 1
+
+
+os.environ.setdefault("XLA_FLAGS", f"--xla_force_host_platform_device_count={_device_count_from_argv()} "
+                                   "--xla_cpu_enable_concurrency_optimized_scheduler=false")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 SEEDS, N, S, EPOCHS, OBS, ACT = 5, 2048, 32, 10, 11, 3  # Table II; Hopper-v5's obs and action sizes
@@ -79,7 +91,10 @@ def thunk_times(xplane: bytes) -> collections.Counter:
     return total
 
 
-def epochs_program(width: int, buckets: int = 1, spacing: str = "halving", n_act: int | None = None):
+def epochs_program(width: int, buckets: int = 1, spacing: str = "halving", n_act: int | None = None,
+                   devices: int = 1):
+    """The jitted epochs and their arguments; with ``devices`` > 1 the seed axis is padded to a multiple of it
+    and sharded over that many host devices, as the runner lays out a run (host/runner.py, padded_runs)."""
     import jax
     import jax.numpy as jnp
     import numpy as np
@@ -91,11 +106,12 @@ def epochs_program(width: int, buckets: int = 1, spacing: str = "halving", n_act
 
     rng = np.random.default_rng(0)
     rows = width * N
+    runs = -(-SEEDS // devices) * devices
 
     def normal(*shape, loc=0.0, scale=1.0):
-        return jnp.asarray(rng.normal(loc, scale, (SEEDS,) + shape).astype(np.float32))
+        return jnp.asarray(rng.normal(loc, scale, (runs,) + shape).astype(np.float32))
 
-    on_policy = np.zeros((SEEDS, rows), np.float32)
+    on_policy = np.zeros((runs, rows), np.float32)
     on_policy[:, -N:] = 1.0
     samples = Samples(obs=normal(rows, OBS), action=normal(rows, ACT),
                       behaviour_log_prob=normal(rows, loc=-3, scale=0.3), log_rho=normal(rows, scale=0.1),
@@ -106,28 +122,35 @@ def epochs_program(width: int, buckets: int = 1, spacing: str = "halving", n_act
                       minibatch_spacing=spacing, sampler="replacement")
     hp = Hyperparams(eps1=0.4, eps2=0.8, value_clip=0.4).as_arrays()
     networks = make_networks(ACT, (64, 64))
-    params = jax.vmap(lambda k: networks.init(k, OBS))(jax.random.split(jax.random.PRNGKey(0), SEEDS))
+    params = jax.vmap(lambda k: networks.init(k, OBS))(jax.random.split(jax.random.PRNGKey(0), runs))
     opt_state = jax.vmap(optax.scale_by_adam(eps=cfg.adam_eps).init)(params)
-    included = jnp.asarray(np.arange(width) >= width - (n_act or width))[None].repeat(SEEDS, 0)
-    keys = jax.random.split(jax.random.PRNGKey(1), SEEDS)
+    included = jnp.asarray(np.arange(width) >= width - (n_act or width))[None].repeat(runs, 0)
+    keys = jax.random.split(jax.random.PRNGKey(1), runs)
     coefficients = StepCoefficients(hp, jnp.float32(0.5), jnp.float32(3e-4), jnp.float32(3e-4))
-    fn = jax.jit(jax.vmap(lambda p, o, s, i, k: run_epochs(k, p, o, s, i, networks, coefficients, cfg, "runs"),
-                          axis_name="runs"))
+    epochs = jax.vmap(lambda p, o, s, i, k: run_epochs(k, p, o, s, i, networks, coefficients, cfg, "runs"),
+                      axis_name="runs")
     args = (params, opt_state, samples, included, keys)
-    return fn, args
+    if devices == 1:
+        return jax.jit(epochs), args
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    sharding = NamedSharding(Mesh(np.array(jax.devices()[:devices]), ("seeds",)), PartitionSpec("seeds"))
+    args = jax.device_put(args, sharding)
+    return jax.jit(epochs, in_shardings=sharding, out_shardings=sharding), args
 
 
-def time_width(width: int, reps: int) -> dict:
+def time_width(width: int, reps: int, devices: int = 1) -> dict:
     import jax
 
-    fn, args = epochs_program(width)
+    fn, args = epochs_program(width, devices=devices)
     jax.block_until_ready(fn(*args))
     times = []
     for _ in range(reps):
         t = time.perf_counter()
         jax.block_until_ready(fn(*args))
         times.append(1e3 * (time.perf_counter() - t) / S)
-    return {"width_batches": width, "rows": width * N // S, "ms_per_step_min": min(times),
+    return {"width_batches": width, "rows": width * N // S, "devices": devices,
+            "runs": -(-SEEDS // devices) * devices, "ms_per_step_min": min(times),
             "ms_per_step_median": statistics.median(times)}
 
 
@@ -179,14 +202,21 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--widths", default="8,16,24,32,40,48,56,64", help="minibatch widths in batches of N/S rows")
     ap.add_argument("--reps", type=int, default=6)
+    ap.add_argument("--devices", type=int, default=1,
+                    help="host devices the 5 seeds are sharded over (padded to a multiple, as a run is)")
     ap.add_argument("--ops", type=int, default=0, help="also the per-op split at this width (0: none)")
     ap.add_argument("--compile", action="store_true", help="also the compile time of halving ×4 and even ×8")
     ap.add_argument("--metrics", default=None, help="a GeDISC run's metrics.csv: the epochs' cost over its widths")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
+    import jax
+
+    if jax.device_count() < args.devices:
+        sys.exit(f"cpu_step.py: --devices {args.devices} but XLA_FLAGS gives {jax.device_count()} host devices "
+                 "(unset XLA_FLAGS, or set --xla_force_host_platform_device_count to at least that)")
     result = {"steps": []}
     for w in (int(x) for x in args.widths.split(",")):
-        row = time_width(w, args.reps)
+        row = time_width(w, args.reps, args.devices)
         print(json.dumps({k: round(v, 2) if isinstance(v, float) else v for k, v in row.items()}), flush=True)
         result["steps"].append(row)
     if args.ops:

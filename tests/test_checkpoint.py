@@ -74,3 +74,36 @@ def test_nan_stops_the_run_naming_iteration_and_seed(checkpoint_reference):
     with pytest.raises(NonFiniteError, match=r"NaN/Inf in params, loss or gradients at iteration \d+ of seed [01]"):
         run(cfg, hp.replace(lr_init=1e38, lr_floor=1e38), seeds=opts["seeds"], seed=opts["seed"],
             chunks=opts["chunks"])
+
+
+def test_a_checkpoint_saved_on_another_device_count_is_padded_anew(tmp_path):
+    """3 runs saved on 2 devices (padded to 4 rows: seed 0 repeated) restore into 1 device's 3 rows and into
+    a 6-row layout (rows 0, 1, 2, 0, 1, 2), the runs' values unchanged; the logs come back as saved."""
+    import jax
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    from gedisc_jax.host.checkpoint import Checkpoints
+
+    def layout(rows, devices):
+        return NamedSharding(Mesh(np.array(jax.devices()[:devices]), ("seeds",)), PartitionSpec("seeds"))
+
+    runs = 3
+    params = np.arange(runs * 5, dtype=np.float32).reshape(runs, 5) * 1.5
+    step = np.array([7, 8, 9], np.int32)
+    padded = np.arange(4) % runs
+    saved = {"params": jax.device_put(params[padded], layout(4, 2)), "step": jax.device_put(step[padded], layout(4, 2))}
+    evals = [np.array([[1.0], [2.0], [3.0]])]
+    metrics = [{"value_loss": np.array([[0.5], [0.25], [0.125]])}]
+    Checkpoints(tmp_path, every_iterations=1, iterations_per_chunk=1).save(0, saved, evals, metrics)
+
+    for rows, devices in ((3, 1), (6, 2), (4, 2)):
+        abstract = {k: jax.ShapeDtypeStruct((rows,) + v.shape[1:], v.dtype, sharding=layout(rows, devices))
+                    for k, v in saved.items()}
+        chunk, state, got_evals, got_metrics = Checkpoints(tmp_path, 1, 1).restore(abstract)
+        again = np.arange(rows) % runs
+        assert chunk == 0
+        np.testing.assert_array_equal(np.asarray(state["params"]), params[again])
+        np.testing.assert_array_equal(np.asarray(state["step"]), step[again])
+        assert state["params"].sharding == abstract["params"].sharding
+        np.testing.assert_array_equal(got_evals, evals[0])
+        np.testing.assert_array_equal(got_metrics["value_loss"], metrics[0]["value_loss"])

@@ -14,7 +14,10 @@
 # the next power of two, which changes only the float rounding of the sums over a minibatch's rows
 # (tests/test_update.py) and makes the epochs of a 1M GeDISC Hopper-v5 run ≈ 27 % cheaper on 2 cores
 # (docs/BENCHMARKS.md, "The gradient step, and evenly spaced minibatch widths").
+# Host devices: the first seven programs (hopper x3, HalfCheetah, Walker2d) ran with 2 XLA host devices (5 seeds
+# padded to 6), the rest with 5 (one a seed; 19 % less training time, float rounding only: docs/BENCHMARKS.md).
 # Run in the background, niced, resumable (docs/CAMPAIGNS.md):
+#   export XLA_FLAGS="--xla_force_host_platform_device_count=5 --xla_cpu_enable_concurrency_optimized_scheduler=false"
 #   nice -n 19 python -m experiments.campaign experiments/plans/paper-cpu.yaml budget_s=86400 commit=true
 #   python -m experiments.campaign experiments/plans/paper-cpu.yaml status
 # A checkpoint every ~4-8 minutes of a GeDISC run on 2 cores, so a stop loses at most that. estimate_s: wall

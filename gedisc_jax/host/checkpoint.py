@@ -11,6 +11,8 @@ envs afresh (``runner.CompiledRun.fresh_envs``), so that run goes on but is not 
 Once orbax has finished a save, the SHA256 of every file of the step is written to its SHA256SUMS; a
 step without it, or whose files no longer match it (a truncated or bit-flipped file), or that orbax
 cannot read back is skipped on resume with a one-line warning, and the newest good one is restored.
+The state's run axis is padded to a multiple of the device count (runner.padded_runs); a checkpoint saved
+with another device count is read whole and padded anew, so a run resumes on any number of devices.
 """
 from __future__ import annotations
 
@@ -143,6 +145,28 @@ def _rebuild(abstract, saved: dict):
     return jax.tree_util.tree_unflatten(treedef, out)
 
 
+def _replicated(abstract, rows: int):
+    """``abstract`` with ``rows`` on its run axis, whole on every device of its mesh (a checkpoint saved at
+    another padding is read this way, then laid out by ``_repadded``)."""
+    import jax
+    from jax.sharding import NamedSharding, PartitionSpec
+
+    sharding = getattr(abstract, "sharding", None)
+    whole = NamedSharding(sharding.mesh, PartitionSpec()) if isinstance(sharding, NamedSharding) else sharding
+    return jax.ShapeDtypeStruct((rows,) + tuple(abstract.shape[1:]), abstract.dtype, sharding=whole)
+
+
+def _repadded(saved, abstract, runs: int):
+    """A saved leaf [saved padding, ...] → ``abstract``'s padding and sharding. Padding rows repeat the real
+    runs cyclically (runner.CompiledRun.pad), so the first ``runs`` rows are the runs, whatever the padding."""
+    import jax
+
+    whole = saved.addressable_data(0) if hasattr(saved, "addressable_data") else saved  # each device holds it all
+    rows = np.asarray(whole)[:runs]
+    rows = rows[np.arange(abstract.shape[0]) % runs]
+    return jax.make_array_from_callback(rows.shape, abstract.sharding, lambda index: rows[index])
+
+
 class Checkpoints:
     """``run_dir/checkpoints/<chunk>``: one step per saved chunk (0-based index of the last chunk done).
 
@@ -248,9 +272,18 @@ class Checkpoints:
         for step in candidates:
             try:
                 with _quiet_orbax():
+                    saved_rows = self._saved_rows(step)
+                    target = _nonempty_leaves(abstract_state)
+                    rows = next(iter(target.values())).shape[0] if target else saved_rows
+                    if saved_rows != rows:  # saved on another device count: read whole, then lay out anew
+                        target = {k: _replicated(a, saved_rows) for k, a in target.items()}
                     restored = self._manager.restore(step, args=ocp.args.Composite(
-                        state=ocp.args.StandardRestore(_nonempty_leaves(abstract_state)),
-                        logs=ocp.args.StandardRestore()))
+                        state=ocp.args.StandardRestore(target), logs=ocp.args.StandardRestore()))
+                    saved_state = restored["state"]
+                    if saved_rows != rows:
+                        runs = np.asarray(restored["logs"]["evals"]).shape[0]
+                        saved_state = {k: _repadded(saved_state[k], a, runs)
+                                       for k, a in _nonempty_leaves(abstract_state).items()}
             except Exception as e:
                 if not _io_error(e) and not isinstance(e, (ValueError, KeyError)):
                     raise
@@ -259,9 +292,19 @@ class Checkpoints:
                 continue
             self._set_aside(newer_than=step)
             logs = restored["logs"]
-            state = _rebuild(abstract_state, restored["state"])
+            state = _rebuild(abstract_state, saved_state)
             return step, state, np.asarray(logs["evals"]), {k: np.asarray(v) for k, v in logs["metrics"].items()}
         raise self._none_usable()
+
+    def _saved_rows(self, step: int) -> int | None:
+        """The run axis of step ``step``'s state as saved (padded to that process's device count)."""
+        import jax
+        import orbax.checkpoint as ocp
+
+        # the manager knows an item's metadata only once it has saved or restored it: read the step's own
+        tree = ocp.StandardCheckpointHandler().metadata(self.step_dir(step) / "state").tree
+        shapes = [m.shape for m in jax.tree_util.tree_leaves(tree, is_leaf=lambda m: hasattr(m, "shape")) if m.shape]
+        return shapes[0][0] if shapes else None
 
     def _set_aside(self, newer_than: int) -> None:
         import jax
