@@ -15,6 +15,10 @@ Rows, all with E × seeds instances and gymnasium's same-step autoreset:
   drawn on the device (the adapter alone);
 - ``rollout``: the pipeline's own ``collect_rollout`` (policy network, sampling, normaliser updates)
   under ``vmap`` over seeds, as the training programs run it.
+and, for a MuJoCo task, the split of one instance's step on one core (``--physics``): microseconds of
+MuJoCo's own stepping (``do_simulation``: ``mj_step`` × frame_skip, the C engine), of the unwrapped env's
+step (that plus observation, reward and termination in Python) and of the ``gym.make`` env's step (plus its
+wrappers), along one random-action trajectory with resets: the floor of any host path is the first.
 """
 from __future__ import annotations
 
@@ -49,6 +53,47 @@ def python_loop_sps(env_id: str, n: int, steps: int, seed: int = 0, mode: str = 
     dt = time.perf_counter() - t
     vec.close()
     return n * steps / dt
+
+
+def physics_split(env_id: str, steps: int, seed: int = 0, reps: int = 3) -> dict | None:
+    """µs a step of one ``env_id`` instance on this core: MuJoCo's stepping alone, the unwrapped env's step,
+    the ``gym.make`` env's step (random actions, reset when an episode ends). None for a non-MuJoCo env."""
+    import gymnasium as gym
+    import numpy as np
+
+    env = gym.make(env_id)
+    raw = env.unwrapped
+    if not hasattr(raw, "do_simulation"):
+        env.close()
+        return None
+    physics = [0.0]
+    simulate = raw.do_simulation
+
+    def timed_simulation(*a, **k):  # the engine's share of the same steps
+        t0 = time.perf_counter()
+        simulate(*a, **k)
+        physics[0] += time.perf_counter() - t0
+
+    env.action_space.seed(seed)
+    actions = [env.action_space.sample() for _ in range(steps)]
+    out = {}
+    for _ in range(reps):  # alternating passes over the same trajectory; the least of each (a shared machine)
+        for name, stepper in (("gym_make", env), ("unwrapped", raw)):
+            stepper.reset(seed=seed)
+            raw.do_simulation = timed_simulation
+            physics[0] = 0.0
+            t = time.perf_counter()
+            for a in actions:
+                _, _, terminated, truncated, _ = stepper.step(a)
+                if terminated or truncated:
+                    stepper.reset()
+            step_us, physics_us = 1e6 * (time.perf_counter() - t) / steps, 1e6 * physics[0] / steps
+            raw.do_simulation = simulate
+            if step_us < out.get(f"{name}_step_us", float("inf")):
+                out.update({f"{name}_step_us": step_us, f"{name}_physics_us": physics_us,
+                            f"{name}_physics_share": physics_us / step_us})
+    env.close()
+    return out
 
 
 def _timed(fn, *args) -> float:
@@ -110,6 +155,8 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=2)
     parser.add_argument("--steps", type=int, default=500, help="steps per instance per timed call")
     parser.add_argument("--modes", default="sync", help="comma-separated host_vector modes: sync, async")
+    parser.add_argument("--physics", action="store_true",
+                        help="only the per-step split (MuJoCo's stepping / unwrapped env / gym.make) of each env")
     parser.add_argument("--out", default=None)
     args = parser.parse_args()
 
@@ -120,7 +167,13 @@ def main() -> None:
 
     rows = []
     modes = args.modes.split(",")
-    for spec in args.envs.split(","):
+    if args.physics:
+        for name in dict.fromkeys(spec.rsplit(":", 1)[0] for spec in args.envs.split(",")):
+            split = physics_split(gym_id(name), args.steps)
+            rows.append({"env": name, "steps": args.steps, **(split or {"physics": "not a MuJoCo env"})})
+            print(json.dumps({k: round(v, 3) if isinstance(v, float) else v for k, v in rows[-1].items()}), flush=True)
+        modes = []
+    for spec in args.envs.split(",") if modes else []:
         name, e = spec.rsplit(":", 1)
         num_envs = int(e)
         n = num_envs * args.seeds
