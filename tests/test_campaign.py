@@ -88,6 +88,17 @@ def test_skip_finish_cut_and_pack(fake, capsys):
     assert len(json.loads((results / "campaign.json").read_text())["sessions"]) == 2
 
 
+def test_the_log_records_the_xla_flags_a_program_ran_with(fake, monkeypatch):
+    """The host device count (XLA_FLAGS) lays out a CPU run, hence its float rounding: the log's second line."""
+    monkeypatch.setenv("XLA_FLAGS", "--xla_force_host_platform_device_count=5")
+    results = fake / "results" / "2027-01-01-tiny"
+    main([str(_plan(fake, [{"name": "a", "args": ["sleep=0"], "estimate_s": 1}])), "budget_s=60", "reserve_s=5", "report=false",
+          f"pack={fake / 'OUT'}"])
+    first, second = (results / "a" / "log.txt").read_text().splitlines()[:2]
+    assert first.startswith("# ") and " commit " in first
+    assert second == "# XLA_FLAGS=--xla_force_host_platform_device_count=5"
+
+
 def test_a_program_that_overruns_is_cut_at_the_reserve_and_rerun_from_scratch(fake):
     results = fake / "results" / "2027-01-01-tiny"
     plan = _plan(fake, [{"name": "slow", "args": ["sleep=60"], "estimate_s": 1}])

@@ -254,6 +254,8 @@ def start_program(program: Program, results: Path, log=print) -> Running:
     logf = open(out / "log.txt", mode)
     commit = source_commit()
     logf.write(f"# {time.strftime('%Y-%m-%dT%H:%M:%S')} commit {commit}: {' '.join(argv[1:])}\n")
+    if os.environ.get("XLA_FLAGS"):  # the host device count sets a CPU run's layout, hence its float rounding
+        logf.write(f"# XLA_FLAGS={os.environ['XLA_FLAGS']}\n")
     logf.flush()
     proc = subprocess.Popen(argv, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                             start_new_session=True)  # its own process group: a cut ends its children too
