@@ -5,6 +5,7 @@
     python -m experiments.campaign experiments/plans/paper-cpu.yaml status
     python -m experiments.campaign PLAN.yaml budget_s=540 results=runs/my-campaign pack=/tmp/packs
     python -m experiments.campaign PLAN.yaml dry_run=true          # what would run, nothing started
+    python -m experiments.campaign PLAN.yaml budget_s=5400 only=[ant_ppo,hopper_geppo]   # just these now
 
 A plan is a YAML file: a list of programs, or a mapping with ``results:`` (the default results directory)
 and ``programs:`` (that list). Each program is one ``experiments.compare`` or ``experiments.sweep``

@@ -153,6 +153,28 @@ def test_bad_plans_are_one_line_exit_2(tmp_path, capsys, entries, message):
     assert len(err) == 1 and message in err[0]
 
 
+def test_only_starts_the_named_programs_and_leaves_the_rest_recorded(fake):
+    """only=[c]: c runs; a (before it in the plan) is neither started nor dropped from the records and the
+    campaign's table; a name not in the plan is one line naming the closest, exit 2, before anything runs."""
+    results = fake / "results" / "2027-01-01-tiny"
+    plan = _plan(fake, [{"name": "a", "args": ["sleep=0"], "estimate_s": 1},
+                        {"name": "c", "args": ["sleep=0"], "estimate_s": 1}])
+    main([str(plan), "budget_s=60", "reserve_s=5", "report=false", f"pack={fake / 'OUT'}", "only=[c]"])
+    assert _status(results) == {"a": ("pending", 0), "c": ("finished", 1)}
+    assert not (results / "a").exists()
+    assert "| a | compare | `sleep=0` | pending |" in (results / "campaign.md").read_text()
+
+
+def test_only_with_a_name_not_in_the_plan_is_one_line_exit_2(fake, capsys):
+    plan = _plan(fake, [{"name": "ant_ppo", "args": ["sleep=0"], "estimate_s": 1}])
+    with pytest.raises(SystemExit) as e:
+        main([str(plan), "budget_s=60", "only=[ant_pop]"])
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["error: only: 'ant_pop' is not a program of the plan (closest: 'ant_ppo'); its programs: ant_ppo"]
+    assert not (fake / "results").exists()
+
+
 def test_the_paper_plan_resolves():
     """experiments/plans/paper-1M.yaml: 6 MJX tasks × 4 algorithms × 5 seeds × 1M, each a valid compare program."""
     from pathlib import Path

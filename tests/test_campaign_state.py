@@ -104,6 +104,12 @@ def test_a_program_in_progress_resumes_only_from_the_commit_it_started_with(tmp_
     with pytest.raises(C.CampaignBusy, match="program b was started at commit aaaa111 and this checkout is "
                                              "cccc333: resume it from a checkout of that commit"):
         C.check_same_commit([program], results, "cccc333")
+    # a campaign told to run only other programs leaves b as it is: newer code may run those
+    other = C.Program("d", "compare", ["algo=ppo"], 1e9)  # never fits: nothing starts
+    with pytest.raises(C.CampaignBusy, match="program b was started at commit aaaa111"):
+        C.campaign([program, other], results, budget_s=5, reserve_s=1, log=lambda line: None)
+    state = C.campaign([program, other], results, budget_s=5, reserve_s=1, log=lambda line: None, only=["d"])
+    assert (state["programs"]["b"]["status"], state["programs"]["d"]["status"]) == ("pending", "pending")
     (results / "b" / C.DONE).write_text("{}")  # finished: the next program may use newer code
     C.check_same_commit([program], results, "cccc333")
 

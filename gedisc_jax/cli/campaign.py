@@ -12,14 +12,15 @@ from gedisc_jax.host.campaign import (RESERVE_S, CampaignBusy, campaign, git_com
 from .process import exit_with_help, exits_on_bad_input
 
 USAGE = ("usage: python -m experiments.campaign PLAN.yaml [status] [budget_s=540] [results=DIR] [pack=DIR] "
-         "[reserve_s=30] [parallel=1] [dry_run=false] [report=true] [commit=false] [same_commit=true]")
+         "[reserve_s=30] [parallel=1] [dry_run=false] [report=true] [commit=false] [same_commit=true] "
+         "[only=[name,name]]")
 
 
 def _parse(argv: list[str]) -> tuple[str, dict]:
     if not argv or "=" in argv[0]:
         raise BadInput("give the plan file first. " + USAGE)
     opts = {"budget_s": 540.0, "results": None, "pack": None, "reserve_s": RESERVE_S, "dry_run": False, "report": True,
-            "parallel": 1, "commit": False, "status": False, "same_commit": True}
+            "parallel": 1, "commit": False, "status": False, "same_commit": True, "only": None}
     rest = argv[1:]
     if rest and rest[0] == "status":
         opts["status"], rest = True, rest[1:]
@@ -42,9 +43,26 @@ def _parse(argv: list[str]) -> tuple[str, dict]:
             if value.lower() not in ("true", "false"):
                 raise BadInput(f"{key}={value!r} must be true or false")
             opts[key] = value.lower() == "true"
+        elif key == "only":
+            names = [n.strip() for n in value.strip().removeprefix("[").removesuffix("]").split(",") if n.strip()]
+            if not names:
+                raise BadInput(f"only={value!r} names no program; give only=[name,name]")
+            opts[key] = names
         else:
             opts[key] = value
     return argv[0], opts
+
+
+def _check_only(names: list[str] | None, programs) -> None:
+    """Every name of ``only=`` is a program of the plan (else one line naming it, the closest and the choices)."""
+    import difflib
+
+    known = [p.name for p in programs]
+    for name in names or []:
+        if name not in known:
+            close = difflib.get_close_matches(name, known, n=1)
+            raise BadInput(f"only: {name!r} is not a program of the plan" + (f" (closest: {close[0]!r})" if close else "")
+                           + f"; its programs: {', '.join(known)}")
 
 
 def campaign_main(argv: list[str], doc: str = "") -> dict:
@@ -64,6 +82,7 @@ def _campaign_main(argv: list[str]) -> dict:
     if not results:
         raise BadInput("no results directory: give results=DIR or set results: in the plan")
     results = Path(results)
+    _check_only(opts["only"], programs)
     if opts["status"]:
         for line in status_lines(programs, results):
             print(line, flush=True)
@@ -73,7 +92,7 @@ def _campaign_main(argv: list[str]) -> dict:
     on_finished = git_committer(f"campaign {Path(plan_path).stem}") if opts["commit"] else None
     try:
         state = campaign(programs, results, budget, opts["reserve_s"], opts["dry_run"], opts["parallel"],
-                         on_finished=on_finished, same_commit=opts["same_commit"])
+                         on_finished=on_finished, same_commit=opts["same_commit"], only=opts["only"])
     except CampaignBusy as e:
         raise BadInput(str(e)) from None
     out = {"results": str(results), "state": state}

@@ -384,24 +384,26 @@ RESULTS_GITIGNORE = "checkpoints/\ncheckpoints_damaged/\n" + PID_FILE + "\n_unfi
 
 def campaign(programs: list[Program], results: Path, budget_s: float, reserve_s: float = RESERVE_S,
              dry_run: bool = False, parallel: int = 1, log=print, poll_s: float = 0.2,
-             on_finished=None, same_commit: bool = True) -> dict:
+             on_finished=None, same_commit: bool = True, only: list[str] | None = None) -> dict:
     """Run the unfinished programs that fit into ``budget_s`` (from now, ``reserve_s`` kept for packing), at
     most ``parallel`` at a time, in plan order, each resumed from its checkpoints where it has them; returns
     the state written to RESULTS/campaign.json. ``on_finished(name, paths)`` is called after each program
     that finished, with the files to keep (e.g. to commit them). ``same_commit``: a program in progress is
-    resumed only from the commit it started with (``check_same_commit``)."""
+    resumed only from the commit it started with (``check_same_commit``). ``only``: the names of the programs
+    this call may start or resume (the others are left as they are, in progress or not; all stay recorded)."""
     start = time.monotonic()
+    chosen = programs if only is None else [p for p in programs if p.name in set(only)]
     refuse_if_running(programs, results)
     unwatched = [] if dry_run else mark_unwatched_finishes(programs, results)
     if same_commit:
-        check_same_commit(programs, results, source_commit())
+        check_same_commit(chosen, results, source_commit())
     results.mkdir(parents=True, exist_ok=True)
     if not dry_run and not (results / ".gitignore").exists():  # checkpoints and partial attempts stay out of git
         (results / ".gitignore").write_text(RESULTS_GITIGNORE)
     state = _load_state(results)
     session = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "budget_s": budget_s, "parallel": parallel,
                "ran": [], "skipped": []}
-    queue = _unfinished(programs, results, state.setdefault("programs", {}))
+    queue = [p for p in _unfinished(programs, results, state.setdefault("programs", {})) if p in chosen]
     _record_unwatched(unwatched, results, state, log, on_finished)
     _Scheduler(programs, results, state, queue, session, start, start + budget_s - reserve_s, parallel, dry_run,
                log, on_finished).run(poll_s)
