@@ -23,7 +23,9 @@
 # A checkpoint every ~4-8 minutes of a GeDISC run on 2 cores, so a stop loses at most that. estimate_s: wall
 # seconds alone on the 2-core machine, from the measured hopper 1M runs (GeDISC 4,283 s, PPO 1,884 s, shared);
 # num_envs=1 from a short run (PPO on Hopper-v5, 5 seeds: 1,642 env steps/s, shared, 2026-12-23); the other
-# tasks scaled by guess (Walker2d and Ant from HalfCheetah's rates: GeDISC 2,881 s, PPO 631 s for 5 × 1M); status replaces them with each program's own rate once it has run.
+# tasks scaled by guess (Walker2d from HalfCheetah's rates: GeDISC 2,881 s, PPO 631 s for 5 × 1M); Ant from a late
+# chunk of its GeDISC run (≈ 220 s for 12 iterations on 5 devices, docs/BENCHMARKS.md) and PPO as Walker2d's 1,090 s
+# scaled by Ant's 2.2 × dearer host step; status replaces them with each program's own rate once it has run.
 # Order: hopper first (GeDISC trails there; the J_IS target is the lead): the Table II pair at this protocol;
 # then the pairs of HalfCheetah, Walker2d and Ant, each of which fits one stretch of the machine with other work
 # beside it (checkpoints do not outlive the working tree, so a program must finish where it started); then the
@@ -56,10 +58,10 @@ programs:
     estimate_s: 900
   - name: ant_gedisc
     args: [env=gym/Ant-v5, algo=gedisc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12, minibatch_spacing=even, minibatch_buckets=8]
-    estimate_s: 4000
+    estimate_s: 10000
   - name: ant_ppo
     args: [env=gym/Ant-v5, algo=ppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12]
-    estimate_s: 1200
+    estimate_s: 2400
   - name: hopper_gedisc_jtarget-1e-2
     args: [env=gym/Hopper-v5, algo=gedisc, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28, j_target=0.01]
     estimate_s: 9300
@@ -113,10 +115,10 @@ programs:
     estimate_s: 3300
   - name: ant_disc
     args: [env=gym/Ant-v5, algo=disc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12, minibatch_spacing=even, minibatch_buckets=8]
-    estimate_s: 5500
+    estimate_s: 10000
   - name: ant_geppo
     args: [env=gym/Ant-v5, algo=geppo, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12, minibatch_spacing=even, minibatch_buckets=8]
-    estimate_s: 4150
+    estimate_s: 7000
   - name: humanoidstandup_disc
     args: [env=gym/HumanoidStandup-v5, algo=disc, seeds=5, total_steps=1007616, eval_every=8192, chunks=41, checkpoint_every=12, minibatch_spacing=even, minibatch_buckets=8]
     estimate_s: 7000
