@@ -59,7 +59,6 @@ def physics_split(env_id: str, steps: int, seed: int = 0, reps: int = 3) -> dict
     """µs a step of one ``env_id`` instance on this core: MuJoCo's stepping alone, the unwrapped env's step,
     the ``gym.make`` env's step (random actions, reset when an episode ends). None for a non-MuJoCo env."""
     import gymnasium as gym
-    import numpy as np
 
     env = gym.make(env_id)
     raw = env.unwrapped
