@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from gedisc_jax.envs.registry import ENV_NAMES, make_env
+from gedisc_jax.envs import gymnasium as gymnasium_envs
 from gedisc_jax.envs.gymnasium import HostEnv, instance_keys, seeds_from_keys
 from helpers import config_from_overrides
 
@@ -76,16 +77,44 @@ def test_each_instance_steps_once_per_step_in_order():
     assert not res.termination.any()
 
 
-def test_stale_state_is_rejected():
-    """A train-role step with tokens the host has already consumed fails instead of silently
-    stepping the wrong episode."""
+def test_repeated_call_gets_the_same_answer_and_steps_nothing():
+    """XLA may run a pure_callback again: the same ticks with the same actions get the first answer back,
+    and no instance takes another step; the next step goes on from there."""
     env = HostEnv("gym/GedsicTest/Counter-v0", host_vector="sync")
     reset = jax.jit(lambda k: env.reset(k, 5))
     step = jax.jit(env.step)
+    state = reset(jax.random.PRNGKey(2))
+    actions = jnp.arange(5.0)[:, None]
+    first_state, first = jax.device_get(step(state, actions))
+    calls = len(CALLS)
+    again_state, again = jax.device_get(step(state, actions))  # the call, repeated
+    assert len(CALLS) == calls  # nothing stepped
+    host = env.host_set("train", 5)
+    assert host.repeats == 1 and env.failure() is None
+    np.testing.assert_array_equal(again.obs, first.obs)
+    np.testing.assert_array_equal(again.reward, [0.0, 1.0, 2.0, 3.0, 4.0])
+    np.testing.assert_array_equal(again_state.physics.tick, [1] * 5)
+    _, nxt = jax.device_get(step(first_state, actions))
+    np.testing.assert_array_equal(nxt.obs[:, 0], [2.0] * 5)  # step 2 of every episode
+    assert len(CALLS) == calls + 5
+
+
+def test_stale_state_with_other_actions_is_rejected_in_one_line():
+    """A train-role step with tokens the host has already consumed, and other actions, does not step the
+    wrong episode: the set records one line (raised by the runner after the chunk) and answers blanks."""
+    env = HostEnv("gym/GedsicTest/Counter-v0", host_vector="sync")
+    reset = jax.jit(lambda k: env.reset(k, 4))
+    step = jax.jit(env.step)
     state = reset(jax.random.PRNGKey(1))
-    step(state, jnp.zeros((5, 1)))
-    with pytest.raises(Exception, match="was handed tick 0 but has taken 1 steps"):
-        jax.block_until_ready(step(state, jnp.zeros((5, 1))))
+    step(state, jnp.zeros((4, 1)))
+    calls = len(CALLS)
+    _, res = jax.device_get(step(state, jnp.ones((4, 1))))
+    assert len(CALLS) == calls
+    error = env.failure()
+    assert error is not None and "\n" not in str(error)
+    assert "instance 0 was handed tick 0 but has taken 1 steps" in str(error)
+    assert res.termination.all() and not res.reward.any()
+    gymnasium_envs._SETS.pop(("GedsicTest/Counter-v0", None, "train", 4, "sync"))  # no other test sees it failed
 
 
 @pytest.mark.parametrize("mode", ["sync", "async"])

@@ -22,8 +22,11 @@ Design:
   and the chunk program (which steps) find the same instances through this registry.
 - Call order is forced by data dependence: ``HostPhysics.tick`` counts each instance's host steps;
   every step consumes the ticks of the previous call and returns new ones, so XLA can neither reorder
-  nor merge two steps. The train role also checks the ticks against the host's own counters and
-  raises on any mismatch (a step skipped, repeated or out of order).
+  nor merge two steps. A call XLA runs again with the same ticks and actions (a ``pure_callback`` may be
+  executed more than once; seen on a GPU) gets the answer it got the first time, without stepping
+  (``HostSet.repeats``). The train role also checks the ticks against the host's own counters; any
+  other mismatch (a step skipped, repeated with other actions or out of order) is recorded as the
+  set's failure, answered with blanks, and raised by the runner after the chunk as one line.
 - Termination, truncation (gymnasium's TimeLimit) and the true final observation come from
   gymnasium's same-step autoreset contract (``info['final_obs']``); ``refresh_reset_pool`` is a no-op
   since gymnasium resets ended instances itself.
@@ -34,6 +37,7 @@ Design:
 """
 from __future__ import annotations
 
+import collections
 import functools
 import math
 import multiprocessing
@@ -98,6 +102,9 @@ def _make_gym(env_id, max_steps: int | None):
 
 
 HOST_VECTOR_MODES = ("auto", "sync", "async")
+# steps whose answers a set keeps for a call XLA runs again (HostSet.step); a repeat seen so far came
+# right after the call it repeats
+ANSWERS_KEPT = 4
 
 
 def usable_cores() -> int:
@@ -172,8 +179,8 @@ class _SyncVector:
 
 
 class HostEnvError(RuntimeError):
-    """A host env's worker process died (killed by the kernel, a crashed simulator) or raised; one-line
-    message. Never raised inside a callback (on several devices the others would wait at their next
+    """A host env's worker process died (killed by the kernel, a crashed simulator) or raised, or a train
+    step's ticks did not match the host's counters (``HostSet._check``); one-line message. Never raised inside a callback (on several devices the others would wait at their next
     collective until XLA aborts the process): the set records it and answers blanks until the runner,
     after the chunk, raises it (``HostEnv.failure``)."""
 
@@ -344,6 +351,9 @@ class HostSet:
         self.steps = 0
         self.failure: HostEnvError | None = None  # set once a worker is lost; the set then answers blanks
         self._blank_obs: np.ndarray | None = None
+        # the last few steps' (ticks, actions, answer), so that a call XLA repeats gets the same answer
+        self._answers: collections.deque = collections.deque(maxlen=ANSWERS_KEPT)
+        self.repeats = 0  # calls answered from ``_answers``, for tests and diagnosis
 
     def _vector_env(self):
         if self.vec is None:
@@ -356,14 +366,26 @@ class HostSet:
                         else _SyncVector(make, self.n))
         return self.vec
 
-    def _check(self, ticks: np.ndarray) -> None:
+    def _check(self, ticks: np.ndarray) -> bool:
+        """Whether the ticks handed over match the host's counters (always, for a set that is not strict);
+        a mismatch is recorded as the set's failure (raising inside a callback would leave the other
+        devices of a sharded run waiting at their next collective)."""
         if self.ticks is None:
             raise RuntimeError(f"host env {self.env_id}: stepped before any reset")
         if self.strict and not np.array_equal(ticks, self.ticks):
             bad = int(np.flatnonzero(ticks != self.ticks)[0])
-            raise RuntimeError(f"host env {self.env_id}: instance {bad} was handed tick {int(ticks[bad])} but "
-                               f"has taken {int(self.ticks[bad])} steps (a step was skipped, repeated or "
-                               f"reordered, or another run reset these instances)")
+            self._fail(HostEnvError(f"host env {self.env_id}: instance {bad} was handed tick {int(ticks[bad])} but "
+                                    f"has taken {int(self.ticks[bad])} steps (a step was skipped, repeated with "
+                                    f"other actions or reordered, or another run reset these instances)"))
+            return False
+        return True
+
+    def _answered(self, ticks: np.ndarray, actions: np.ndarray):
+        """The answer given earlier to this very call (same ticks, same actions), or None."""
+        for old_ticks, old_actions, answer in self._answers:
+            if np.array_equal(old_ticks, ticks) and np.array_equal(old_actions, actions):
+                return answer
+        return None
 
     def reset(self, key_data: np.ndarray) -> np.ndarray:
         """Reset every instance with its own seed; returns obs [n, ...] float32."""
@@ -379,6 +401,7 @@ class HostSet:
                     raise self.failure
                 obs = self._blank_obs
             self.ticks = np.zeros(self.n, np.int64)
+            self._answers.clear()  # ticks restart at 0: an old answer to tick 0 is not this episode's
             self.resets += 1
             self.ended, self._last_obs = np.zeros(self.n, bool), obs
             return obs
@@ -404,12 +427,12 @@ class HostSet:
         """Start the current episodes at step ``offsets`` [n] of their TimeLimit (staggered starts); takes
         and returns the step tokens like a step, so it runs after the reset and before the first step."""
         with self.lock:
-            if self.failure is None:
-                self._check(ticks)
+            if self.failure is None and self._check(ticks):
                 try:
                     self.vec.set_time_limit_counters([int(o) for o in offsets])
                 except HostEnvError as e:
                     self._fail(e)
+                self._answers.clear()
             return self.ticks.astype(np.int32)
 
     def step(self, ticks: np.ndarray, actions: np.ndarray):
@@ -417,8 +440,10 @@ class HostSet:
         (obs, final_obs, reward, terminated, truncated, new ticks). Once a worker is lost: blanks (zeros, every episode
         terminated), so the compiled chunk runs to its end and the runner stops there."""
         with self.lock:
-            if self.failure is None:
-                self._check(ticks)
+            if self.failure is None and (answer := self._answered(ticks, actions)) is not None:
+                self.repeats += 1
+                return answer
+            if self.failure is None and self._check(ticks):
                 try:
                     if self.one_episode:
                         out = self._step_one_episode(actions)
@@ -430,9 +455,14 @@ class HostSet:
             if self.failure is not None:
                 zeros = np.zeros(self.n, bool)
                 out = (self._blank_obs, self._blank_obs, np.zeros(self.n, np.float32), ~zeros, zeros)
+                self._answers.clear()
+            handed = ticks.copy()
             self.ticks = self.ticks + 1
             self.steps += 1
-            return (*out, self.ticks.astype(np.int32))
+            answer = tuple(np.array(x) for x in (*out, self.ticks.astype(np.int32)))  # copies: vectors reuse buffers
+            if self.failure is None:
+                self._answers.append((handed, np.array(actions), answer))
+            return answer
 
 
 _SETS: dict[tuple, HostSet] = {}
