@@ -213,3 +213,43 @@ def test_pack_defaults_beside_the_results_even_with_out_set(fake, monkeypatch):
     monkeypatch.setenv("OUT", str(fake / "elsewhere"))
     out = main([str(plan), "budget_s=60", "reserve_s=5", "report=false"])
     assert out["tarball"] == str(results.parent / "2027-01-01-tiny.tgz")
+
+
+def test_pack_checkpoints_keeps_the_newest_complete_checkpoint_of_unfinished_programs_only(fake):
+    """pack_checkpoints=true: an unfinished program's runs travel with their newest complete checkpoint (the
+    one a resume continues from) and nothing older, newer-but-incomplete or damaged; a finished program's
+    checkpoints stay behind; so the tarball unpacked elsewhere resumes there."""
+    results = fake / "results" / "2027-01-01-tiny"
+    plan = _plan(fake, [{"name": "a", "args": ["sleep=0"], "estimate_s": 1},
+                        {"name": "cut", "args": ["rc=1"], "estimate_s": 1}])
+    main([str(plan), "budget_s=60", "reserve_s=5", "report=false", f"pack={fake / 'OUT'}"])
+    run = results / "cut" / "compare_20270101-000000" / "run"
+    for n, complete in ((3, True), (5, True), (7, False)):  # 7: a save cut short (no manifest)
+        (run / "checkpoints" / str(n)).mkdir(parents=True, exist_ok=True)
+        (run / "checkpoints" / str(n) / "state").write_text(f"state {n}")
+        if complete:
+            (run / "checkpoints" / str(n) / "SHA256SUMS").write_text("sums\n")
+    (run / "checkpoints_damaged" / "9").mkdir(parents=True)
+    (run / "checkpoints_damaged" / "9" / "state").write_text("bad")
+    (results / "a" / "compare_20270101-000000" / "run" / "checkpoints" / "3" / "SHA256SUMS").write_text("sums\n")
+    out = main([str(plan), "budget_s=1", "reserve_s=0", "report=false", "dry_run=false", "only=[a]",
+                f"pack={fake / 'OUT'}", "pack_checkpoints=true"])
+    with tarfile.open(out["tarball"]) as tar:
+        names = set(tar.getnames())
+    base = "2027-01-01-tiny/cut/compare_20270101-000000/run"
+    assert {f"{base}/checkpoints/5/state", f"{base}/checkpoints/5/SHA256SUMS", f"{base}/eval.csv"} <= names
+    assert not [n for n in names if "checkpoints/3" in n and "/cut/" in n]
+    assert not [n for n in names if "checkpoints/7" in n or "checkpoints_damaged" in n]
+    assert not [n for n in names if "/a/" in n and "checkpoints" in n]  # finished: its checkpoints stay behind
+    # without the option, no checkpoint at all
+    out = main([str(plan), "budget_s=1", "reserve_s=0", "report=false", "only=[a]", f"pack={fake / 'OUT'}"])
+    with tarfile.open(out["tarball"]) as tar:
+        assert not [n for n in tar.getnames() if "checkpoints" in n]
+
+
+def test_pack_checkpoints_must_be_true_or_false(fake, capsys):
+    plan = _plan(fake, [{"name": "a", "args": ["sleep=0"], "estimate_s": 1}])
+    with pytest.raises(SystemExit) as exit_info:
+        main([str(plan), "pack_checkpoints=newest"])
+    assert exit_info.value.code == 2
+    assert "pack_checkpoints='newest' must be true or false" in capsys.readouterr().err

@@ -13,14 +13,15 @@ from .process import exit_with_help, exits_on_bad_input
 
 USAGE = ("usage: python -m experiments.campaign PLAN.yaml [status] [budget_s=540] [results=DIR] [pack=DIR] "
          "[reserve_s=30] [parallel=1] [dry_run=false] [report=true] [commit=false] [same_commit=true] "
-         "[only=[name,name]]")
+         "[only=[name,name]] [pack_checkpoints=false]")
 
 
 def _parse(argv: list[str]) -> tuple[str, dict]:
     if not argv or "=" in argv[0]:
         raise BadInput("give the plan file first. " + USAGE)
     opts = {"budget_s": 540.0, "results": None, "pack": None, "reserve_s": RESERVE_S, "dry_run": False, "report": True,
-            "parallel": 1, "commit": False, "status": False, "same_commit": True, "only": None}
+            "parallel": 1, "commit": False, "status": False, "same_commit": True, "only": None,
+            "pack_checkpoints": False}
     rest = argv[1:]
     if rest and rest[0] == "status":
         opts["status"], rest = True, rest[1:]
@@ -39,7 +40,7 @@ def _parse(argv: list[str]) -> tuple[str, dict]:
             if not value.isdigit() or int(value) < 1:
                 raise BadInput(f"parallel={value!r} must be a positive integer")
             opts[key] = int(value)
-        elif key in ("dry_run", "report", "commit", "same_commit"):
+        elif key in ("dry_run", "report", "commit", "same_commit", "pack_checkpoints"):
             if value.lower() not in ("true", "false"):
                 raise BadInput(f"{key}={value!r} must be true or false")
             opts[key] = value.lower() == "true"
@@ -102,7 +103,7 @@ def _campaign_main(argv: list[str]) -> dict:
         left = opts["budget_s"] - (time.monotonic() - t0) - 10.0
         out["report"] = str(report(results, programs, left) or "")
     dest = Path(opts["pack"] or results.parent)
-    out["tarball"] = str(pack(results, dest))
+    out["tarball"] = str(pack(results, dest, checkpoints=opts["pack_checkpoints"]))
     recs = state["programs"]
     done = [p.name for p in programs if recs[p.name].get("status") == "finished"]
     print(f"[campaign] {len(done)}/{len(programs)} finished; results {results}; tarball {out['tarball']}; "

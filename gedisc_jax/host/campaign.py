@@ -550,17 +550,44 @@ def _tail_text(text: str) -> str:
     return " | ".join(text.strip().splitlines()[-3:])
 
 
-def pack(results: Path, dest: Path) -> Path:
-    """RESULTS as one tarball without checkpoints: DEST/<results dir name>.tgz."""
+def newest_complete_checkpoints(results: Path) -> set[Path]:
+    """Per run directory of every program without a finished result, its newest complete checkpoint
+    (checkpoints/<n>/ with its manifest): what a resume continues from."""
+    from gedisc_jax.host.checkpoint import CHECKPOINT_DIR, MANIFEST
+
+    keep = set()
+    for program in (d for d in results.iterdir()
+                    if d.is_dir() and not d.name.startswith("_") and not (d / DONE).is_file()):
+        for ckpt_dir in program.glob(f"*_*/*/{CHECKPOINT_DIR}"):
+            complete = [int(c.name) for c in ckpt_dir.iterdir() if c.name.isdigit() and (c / MANIFEST).is_file()]
+            if complete:
+                keep.add(ckpt_dir / str(max(complete)))
+    return keep
+
+
+def pack(results: Path, dest: Path, checkpoints: bool = False) -> Path:
+    """RESULTS as one tarball: DEST/<results dir name>.tgz. Without checkpoints, or (``checkpoints``) with
+    the newest complete checkpoint of each unfinished program's runs, so that unpacked on another machine
+    (``tar xzf`` into RESULTS' parent) the next campaign there resumes them (docs/CAMPAIGNS.md)."""
     dest.mkdir(parents=True, exist_ok=True)
     path = dest / f"{results.name}.tgz"
+    keep = {Path(results.name) / c.relative_to(results) for c in newest_complete_checkpoints(results)} if checkpoints else set()
 
-    def no_checkpoints(info: tarfile.TarInfo):
-        return None if "checkpoints" in Path(info.name).parts else info
+    def filtered(info: tarfile.TarInfo):
+        name = Path(info.name)
+        if "checkpoints_damaged" in name.parts:  # set aside by a resume: never needed again
+            return None
+        if "checkpoints" not in name.parts:
+            return info
+        parts = name.parts
+        at = parts.index("checkpoints")
+        if at + 1 == len(parts):  # the checkpoints directory itself: kept if a checkpoint in it is
+            return info if any(name == k.parent for k in keep) else None
+        return info if Path(*parts[:at + 2]) in keep else None
 
     tmp = path.with_suffix(".tgz.tmp")
     with tarfile.open(tmp, "w:gz") as tar:
-        tar.add(results, arcname=results.name, filter=no_checkpoints)
+        tar.add(results, arcname=results.name, filter=filtered)
     tmp.replace(path)
     return path
 
