@@ -180,9 +180,10 @@ class _SyncVector:
 
 class HostEnvError(RuntimeError):
     """A host env's worker process died (killed by the kernel, a crashed simulator) or raised, or a train
-    step's ticks did not match the host's counters (``HostSet._check``); one-line message. Never raised inside a callback (on several devices the others would wait at their next
-    collective until XLA aborts the process): the set records it and answers blanks until the runner,
-    after the chunk, raises it (``HostEnv.failure``)."""
+    step's ticks did not match the host's counters (``HostSet._check``); one-line message. Never raised
+    inside a callback (on several devices the others would wait at their next collective until XLA aborts
+    the process): the set records it and answers blanks until the runner, after the chunk, raises it
+    (``HostEnv.failure``)."""
 
 
 def _exit_text(code: int | None) -> str:

@@ -569,18 +569,21 @@ def pack(results: Path, dest: Path, checkpoints: bool = False) -> Path:
     """RESULTS as one tarball: DEST/<results dir name>.tgz. Without checkpoints, or (``checkpoints``) with
     the newest complete checkpoint of each unfinished program's runs, so that unpacked on another machine
     (``tar xzf`` into RESULTS' parent) the next campaign there resumes them (docs/CAMPAIGNS.md)."""
+    from gedisc_jax.host.checkpoint import CHECKPOINT_DIR, DAMAGED_DIR
+
     dest.mkdir(parents=True, exist_ok=True)
     path = dest / f"{results.name}.tgz"
-    keep = {Path(results.name) / c.relative_to(results) for c in newest_complete_checkpoints(results)} if checkpoints else set()
+    keep = ({Path(results.name) / c.relative_to(results) for c in newest_complete_checkpoints(results)}
+            if checkpoints else set())
 
     def filtered(info: tarfile.TarInfo):
         name = Path(info.name)
-        if "checkpoints_damaged" in name.parts:  # set aside by a resume: never needed again
-            return None
-        if "checkpoints" not in name.parts:
-            return info
         parts = name.parts
-        at = parts.index("checkpoints")
+        if DAMAGED_DIR in parts:  # set aside by a resume: never needed again
+            return None
+        if CHECKPOINT_DIR not in parts:
+            return info
+        at = parts.index(CHECKPOINT_DIR)
         if at + 1 == len(parts):  # the checkpoints directory itself: kept if a checkpoint in it is
             return info if any(name == k.parent for k in keep) else None
         return info if Path(*parts[:at + 2]) in keep else None
