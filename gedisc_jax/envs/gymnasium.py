@@ -456,7 +456,6 @@ class HostSet:
             if self.failure is not None:
                 zeros = np.zeros(self.n, bool)
                 out = (self._blank_obs, self._blank_obs, np.zeros(self.n, np.float32), ~zeros, zeros)
-                self._answers.clear()
             handed = ticks.copy()
             self.ticks = self.ticks + 1
             self.steps += 1
