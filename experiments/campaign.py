@@ -29,6 +29,9 @@ SIGKILL of every process:
 - programs run in plan order, ``parallel`` at a time; one whose estimate (what is left of it) does not fit
   the time left (minus ``reserve_s``) is not started, later shorter ones may be; a running program is cut
   (SIGTERM, which saves a checkpoint after the chunk in flight; SIGKILL 10 s later) only at the reserve;
+- SIGTERM or SIGINT to the campaign stops it: each running program saves a checkpoint after its chunk in
+  flight and ends, its attempt is recorded as cut, and one line says how to continue (exit 143 / 130); a
+  second signal stops the programs at once;
 - a program still running from an earlier, killed campaign (RESULTS/<name>/RUNNING.pid) stops the campaign
   with one line: two processes never write one directory;
 - each attempt records the commit of the code it ran; ``commit=true`` commits each finished program's files

@@ -2,7 +2,9 @@
 process, as when work stops at a time limit — inside a program, during a checkpoint write and between
 programs, then started again, finishes every program, never re-runs a finished one, resumes the unfinished
 one from its newest good checkpoint (not from zero), and, JAX-native env, ends with eval.csv and
-metrics.csv byte-identical to an uninterrupted campaign's."""
+metrics.csv byte-identical to an uninterrupted campaign's. A SIGTERM to the campaign alone stops it as a
+user would: its program saves a checkpoint after the chunk in flight, the attempt is recorded as a cut, one
+line says how to continue, and the program's DONE.json adds up its recorded attempts."""
 from __future__ import annotations
 
 import json
@@ -114,7 +116,27 @@ def test_sigkill_at_several_points_then_resume_equals_an_uninterrupted_campaign(
     # ... from the newest good checkpoint: the damaged one was set aside, not restored
     assert (_run_dir(results, "p1") / "checkpoints_damaged" / newest.name).is_dir()
     assert int(newest.name) > resumed_from
-    # 4. the last start finishes what is left and runs nothing twice
+    # 4. SIGTERM to the campaign process alone, inside program 2 once it has saved a checkpoint of this start
+    before = len(_complete_checkpoints(results, "p2"))
+    proc = _start(plan)
+    _wait_for(lambda: True if len(_complete_checkpoints(results, "p2")) > before else None, proc)
+    program_group = int((results / "p2" / "RUNNING.pid").read_text())
+    os.kill(proc.pid, signal.SIGTERM)
+    out, _ = proc.communicate(timeout=300)
+    assert proc.returncode == 143, out[-3000:]
+    lines = out.strip().splitlines()
+    assert "[campaign] SIGTERM: stopping; each running program stops after its chunk in flight" in out, out[-3000:]
+    assert lines[-1] == (f"[campaign] stopped by SIGTERM: 1/2 finished; p2 saved a checkpoint and will resume; "
+                         f"continue with: python -m experiments.campaign {plan} budget_s=600 report=false "
+                         f"pack={plan.parent / 'packs'}"), lines[-3:]
+    assert not (results / "p2" / "RUNNING.pid").exists() and not (results / "p2" / "DONE.json").exists()
+    with pytest.raises(ProcessLookupError):  # the program's process group is gone
+        os.killpg(program_group, 0)
+    last = json.loads((results / "campaign.json").read_text())["programs"]["p2"]["attempts"][-1]
+    assert last["status"] == "cut" and last["stopped_by"] == "SIGTERM" and last["rc"] == 143, last
+    newest = int(_complete_checkpoints(results, "p2")[-1].name)  # saved after the chunk in flight: nothing lost
+    assert f"interrupted at iteration {(newest + 1) * 16}; continue with" in (results / "p2" / "log.txt").read_text()
+    # 5. the last start finishes what is left and runs nothing twice
     proc = _start(plan)
     out, _ = proc.communicate(timeout=600)
     assert proc.returncode == 0, out[-3000:]
@@ -123,3 +145,7 @@ def test_sigkill_at_several_points_then_resume_equals_an_uninterrupted_campaign(
     assert "p1: starting" not in out  # finished: never started again
     assert not (results / "_unfinished" / "p1_1").exists()  # program 1 was never thrown away and restarted
     assert _logs(results) == expected
+    # program 2's wall time is the sum of its two recorded attempts (the stopped one and the last)
+    done = json.loads((results / "p2" / "DONE.json").read_text())
+    walls = [a["wall_s"] for a in state["programs"]["p2"]["attempts"][-2:]]
+    assert done["attempts"] == 2 and done["attempt_wall_s"] == walls and done["wall_s"] == round(sum(walls), 1)

@@ -2,14 +2,15 @@
 (budget_s, results, pack, …). The work is ``host.campaign``'s."""
 from __future__ import annotations
 
+import signal
 import time
 from pathlib import Path
 
-from gedisc_jax.faults import BadInput
+from gedisc_jax.faults import BadInput, Interrupted
 from gedisc_jax.host.campaign import (RESERVE_S, CampaignBusy, campaign, git_committer, load_plan, pack, report,
                                       status_lines)
 
-from .process import exit_with_help, exits_on_bad_input
+from .process import exit_with_help, exits_on_faults
 
 USAGE = ("usage: python -m experiments.campaign PLAN.yaml [status] [budget_s=540] [results=DIR] [pack=DIR] "
          "[reserve_s=30] [parallel=1] [dry_run=false] [report=true] [commit=false] [same_commit=true] "
@@ -71,7 +72,7 @@ def campaign_main(argv: list[str], doc: str = "") -> dict:
     the finished comparisons and pack the results directory (not on a dry run)."""
     if any(a in ("-h", "--help") for a in argv):
         exit_with_help(doc + "\n" + USAGE)
-    with exits_on_bad_input():
+    with exits_on_faults(only=(BadInput, Interrupted)):
         return _campaign_main(argv)
 
 
@@ -99,13 +100,20 @@ def _campaign_main(argv: list[str]) -> dict:
     out = {"results": str(results), "state": state}
     if opts["dry_run"]:
         return out
-    if opts["report"]:  # within the reserve, leaving 10 s of it for the tarball
+    stopped = state["sessions"][-1].get("stopped")
+    if opts["report"] and not stopped:  # within the reserve, leaving 10 s of it for the tarball
         left = opts["budget_s"] - (time.monotonic() - t0) - 10.0
         out["report"] = str(report(results, programs, left) or "")
     dest = Path(opts["pack"] or results.parent)
     out["tarball"] = str(pack(results, dest, checkpoints=opts["pack_checkpoints"]))
     recs = state["programs"]
     done = [p.name for p in programs if recs[p.name].get("status") == "finished"]
+    if stopped:  # one line, exit 128 + the signal's number (130, 143)
+        left = state["sessions"][-1].get("stopped_programs", [])
+        signum = signal.SIGINT if stopped == "SIGINT" else signal.SIGTERM
+        raise Interrupted(signum, 0, None, f"[campaign] stopped by {stopped}: {len(done)}/{len(programs)} finished"
+                          + (f"; {', '.join(left)} saved a checkpoint and will resume" if left else "")
+                          + f"; continue with: python -m experiments.campaign {' '.join(argv)}")
     print(f"[campaign] {len(done)}/{len(programs)} finished; results {results}; tarball {out['tarball']}; "
           f"{time.monotonic() - t0:.0f} s of {opts['budget_s']:.0f}", flush=True)
     return out

@@ -275,8 +275,10 @@ def source_commit() -> str:
     return head + ("+dirty" if dirty else "")
 
 
-def finish_program(r: Running, cut: bool, log=print) -> dict:
-    """The attempt record of a program that ended (or, ``cut``, is to be ended now): finished | failed | cut."""
+def finish_program(r: Running, cut: bool, log=print, stopped: str | None = None) -> dict:
+    """The attempt record of a program that ended (or, ``cut``, is to be ended now): finished | failed | cut.
+    ``stopped``: the signal the campaign forwarded to it (``StopForwarding``); unless it finished anyway, the
+    program stopped after its chunk in flight with a checkpoint, and its attempt is a cut, not a failure."""
     if cut:
         _end_group(r.proc)
     rc = r.proc.wait()
@@ -288,8 +290,10 @@ def finish_program(r: Running, cut: bool, log=print) -> dict:
                "wall_s": round(wall, 1), "rc": rc, "command": r.argv[1:], "commit": r.commit,
                "moved_aside": r.moved}
     output = None if cut else complete_output(program.module, r.out)
-    if cut:
+    if cut or (stopped and not (rc == 0 and output)):
         attempt["status"] = "cut"
+        if stopped and not cut:
+            attempt["stopped_by"] = stopped
     elif rc == 0 and output:
         attempt["status"] = "finished"
         attempt["dir"] = f"{program.name}/{output}"
@@ -390,7 +394,9 @@ def campaign(programs: list[Program], results: Path, budget_s: float, reserve_s:
     the state written to RESULTS/campaign.json. ``on_finished(name, paths)`` is called after each program
     that finished, with the files to keep (e.g. to commit them). ``same_commit``: a program in progress is
     resumed only from the commit it started with (``check_same_commit``). ``only``: the names of the programs
-    this call may start or resume (the others are left as they are, in progress or not; all stay recorded)."""
+    this call may start or resume (the others are left as they are, in progress or not; all stay recorded).
+    SIGINT / SIGTERM stop it (``StopForwarding``): the running programs save a checkpoint and end, their attempts
+    are recorded as cuts, and the session's record holds ``stopped`` (the signal's name)."""
     start = time.monotonic()
     chosen = programs if only is None else [p for p in programs if p.name in set(only)]
     refuse_if_running(programs, results)
@@ -405,8 +411,11 @@ def campaign(programs: list[Program], results: Path, budget_s: float, reserve_s:
                "ran": [], "skipped": []}
     queue = [p for p in _unfinished(programs, results, state.setdefault("programs", {})) if p in chosen]
     _record_unwatched(unwatched, results, state, log, on_finished)
-    _Scheduler(programs, results, state, queue, session, start, start + budget_s - reserve_s, parallel, dry_run,
-               log, on_finished).run(poll_s)
+    scheduler = _Scheduler(programs, results, state, queue, session, start, start + budget_s - reserve_s, parallel,
+                           dry_run, log, on_finished)
+    scheduler.run(poll_s)
+    if scheduler.stopped:
+        session["stopped"] = scheduler.stopped
     state.setdefault("sessions", []).append({**session, "wall_s": round(time.monotonic() - start, 1)})
     if not dry_run:
         _save_state(results, state)
@@ -453,6 +462,53 @@ def _record_unwatched(unwatched: list[Program], results: Path, state: dict, log,
             on_finished(p.name, [results / p.name, results / STATE, results / ".gitignore"])
 
 
+class StopForwarding:
+    """While active (``with StopForwarding(running, log): ...``, main thread only), SIGINT and SIGTERM stop the
+    campaign: the first starts nothing more and sends SIGTERM to each running program's main process, which
+    stops after its chunk in flight and saves a checkpoint (``faults.StopSignals``; its host-env workers are
+    left to it); a second sends SIGTERM again, which stops the programs at once. The campaign waits for them,
+    records each attempt (a cut, resumable) and ends. ``running``: the scheduler's list of ``Running``."""
+
+    def __init__(self, running: list, log=print):
+        self.running, self.log = running, log
+        self.signal: str | None = None  # the first signal's name
+        self.count = 0  # signals received
+        self.sent: dict[int, int] = {}  # program pid -> SIGTERMs sent to it
+        self._old: dict = {}
+
+    def _handle(self, signum, frame) -> None:
+        name = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}[signum]
+        self.count += 1
+        if self.signal is None:
+            self.signal = name
+            self.log(f"[campaign] {name}: stopping; each running program stops after its chunk in flight and "
+                     f"saves a checkpoint, nothing more starts (a second {name} stops them at once)")
+        self.forward()
+
+    def forward(self) -> None:
+        """As many SIGTERMs to each running program as signals came (also to one started as the first came)."""
+        for r in list(self.running):
+            while self.sent.get(r.proc.pid, 0) < self.count:
+                self.sent[r.proc.pid] = self.sent.get(r.proc.pid, 0) + 1
+                try:
+                    os.kill(r.proc.pid, signal.SIGTERM)
+                except ProcessLookupError:
+                    break
+
+    def __enter__(self) -> "StopForwarding":
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for s in (signal.SIGINT, signal.SIGTERM):
+                self._old[s] = signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, old in self._old.items():
+            signal.signal(s, old)
+        self._old.clear()
+
+
 class _Scheduler:
     """One campaign session's programs in flight: started in plan order while a slot is free and their
     estimate fits before the deadline (in a dry run, only planned), polled, and each attempt recorded as it
@@ -467,18 +523,24 @@ class _Scheduler:
         self.running: list[Running] = []
         self.planned_end = [start] * parallel  # dry run: when each slot would be free again
         self.retried: set[str] = set()
+        self.stopped: str | None = None  # the signal that stopped this session (StopForwarding)
 
     def run(self, poll_s: float) -> None:
-        while self.queue or self.running:
-            self.start_what_fits(time.monotonic())
-            if not self.running:
-                continue
-            time.sleep(poll_s)
-            past = time.monotonic() >= self.deadline  # the reserve is reached: cut what still runs (last resort)
-            for r in list(self.running):
-                if past or r.proc.poll() is not None:
-                    self.running.remove(r)
-                    self.record(finish_program(r, cut=past and r.proc.poll() is None, log=self.log), r.program)
+        with StopForwarding(self.running, self.log) as stop:
+            while (self.queue and stop.signal is None) or self.running:
+                if stop.signal is None:
+                    self.start_what_fits(time.monotonic())
+                stop.forward()
+                if not self.running:
+                    continue
+                time.sleep(poll_s)
+                past = time.monotonic() >= self.deadline  # the reserve is reached: cut what still runs (last resort)
+                for r in list(self.running):
+                    if past or r.proc.poll() is not None:
+                        self.running.remove(r)
+                        self.record(finish_program(r, cut=past and r.proc.poll() is None, log=self.log,
+                                                   stopped=stop.signal), r.program)
+            self.stopped = stop.signal
 
     def start_what_fits(self, now: float) -> None:
         """Start what fits while a slot is free; what does not fit now never will (it leaves the queue)."""
@@ -508,8 +570,15 @@ class _Scheduler:
         rec = self.records[program.name]
         rec["attempts"].append(attempt)
         rec["status"] = attempt["status"]
+        if attempt.get("stopped_by"):
+            self.session.setdefault("stopped_programs", []).append(program.name)
         if attempt["status"] == "finished":
-            rec.update(dir=attempt["dir"], wall_s=attempt["wall_s"])
+            walls = attempt_walls(rec["attempts"])
+            rec.update(dir=attempt["dir"], wall_s=round(sum(walls), 1))
+            if len(walls) > 1:  # DONE.json tells the program's whole wall time over its recorded attempts
+                done = finished(results, program.name) or {}
+                done.update(wall_s=rec["wall_s"], attempts=len(walls), attempt_wall_s=walls)
+                (results / program.name / DONE).write_text(json.dumps(done, indent=2) + "\n")
         _save_state(results, state)
         (results / "campaign.md").write_text(campaign_markdown(self.programs, state))
         if attempt["status"] == "finished" and self.on_finished is not None:
@@ -520,6 +589,18 @@ class _Scheduler:
             self.retried.add(program.name)  # e.g. a host env's worker died: resume it once more from its checkpoints
             self.log(f"[campaign] {program.name}: resuming it once more from its checkpoints")
             self.queue.insert(0, program)
+
+
+def attempt_walls(attempts: list[dict]) -> list[float]:
+    """The wall times of the recorded attempts that made a program's result: from its last fresh start (an
+    attempt whose command has no ``resume=``) on; attempts of a killed campaign were never recorded."""
+    walls: list[float] = []
+    for a in attempts:
+        if a.get("command") and not any(str(c).startswith("resume=") for c in a["command"]):
+            walls = []
+        if a.get("wall_s") is not None:
+            walls.append(a["wall_s"])
+    return walls
 
 
 def _save_state(results: Path, state: dict) -> None:
