@@ -30,8 +30,8 @@ SIGKILL of every process:
   the time left (minus ``reserve_s``) is not started, later shorter ones may be; a running program is cut
   (SIGTERM, which saves a checkpoint after the chunk in flight; SIGKILL 10 s later) only at the reserve;
 - SIGTERM or SIGINT to the campaign stops it: each running program saves a checkpoint after its chunk in
-  flight and ends, its attempt is recorded as cut, and one line says how to continue (exit 143 / 130); a
-  second signal stops the programs at once;
+  flight and ends, its attempt is recorded as cut, RESULTS is packed (no report) and one line says how to
+  continue (exit 143 / 130); a second signal stops the programs at once;
 - a program still running from an earlier, killed campaign (RESULTS/<name>/RUNNING.pid) stops the campaign
   with one line: two processes never write one directory;
 - each attempt records the commit of the code it ran; ``commit=true`` commits each finished program's files
@@ -47,6 +47,7 @@ from __future__ import annotations
 import sys
 
 from gedisc_jax.cli.campaign import campaign_main
+from gedisc_jax.cli.process import run_command
 
 
 def main(argv: list[str] | None = None) -> dict:
@@ -54,4 +55,4 @@ def main(argv: list[str] | None = None) -> dict:
 
 
 if __name__ == "__main__":
-    main()
+    run_command(main)

@@ -34,7 +34,8 @@ def _plan(tmp_path: Path, results: Path) -> Path:
 
 
 def _start(plan: Path) -> subprocess.Popen:
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONUNBUFFERED"}  # the CLI must order its lines itself
+    env["PYTHONPATH"] = str(ROOT)
     cmd = [sys.executable, "-m", "experiments.campaign", str(plan), "budget_s=600", "report=false",
            f"pack={plan.parent / 'packs'}"]
     return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
@@ -117,9 +118,12 @@ def test_sigkill_at_several_points_then_resume_equals_an_uninterrupted_campaign(
     assert (_run_dir(results, "p1") / "checkpoints_damaged" / newest.name).is_dir()
     assert int(newest.name) > resumed_from
     # 4. SIGTERM to the campaign process alone, inside program 2 once it has saved a checkpoint of this start
-    before = len(_complete_checkpoints(results, "p2"))
+    def newest_p2() -> int:
+        return max([int(c.name) for c in _complete_checkpoints(results, "p2")], default=-1)
+
+    before = newest_p2()
     proc = _start(plan)
-    _wait_for(lambda: True if len(_complete_checkpoints(results, "p2")) > before else None, proc)
+    _wait_for(lambda: True if newest_p2() > before else None, proc)
     program_group = int((results / "p2" / "RUNNING.pid").read_text())
     os.kill(proc.pid, signal.SIGTERM)
     out, _ = proc.communicate(timeout=300)

@@ -136,3 +136,27 @@ def test_a_program_that_finished_while_no_campaign_watched_is_recorded_not_rerun
     # status: done, its wall time unknown (no campaign timed it)
     assert C.status_lines([C.Program("a", "compare", ["algo=ppo"], 10.0)], results)[0].split() == \
         ["a", "done", "?", "s", "a/compare_1"]
+
+
+def test_attempt_walls_sum_the_attempts_of_the_programs_directory():
+    """A program's wall time: the recorded attempts from its last fresh start on (a command without resume=),
+    leaving out attempts started more than a minute before its directory was; incomplete when the first one
+    counted is a resume (its fresh start was never recorded: the campaign was killed)."""
+    fresh = ["-m", "experiments.compare", "env=cartpole", "out=r/p"]
+    resume = ["-m", "experiments.compare", "resume=r/p/compare_20261224-100000"]
+    a = lambda started, wall, cmd: {"started": started, "wall_s": wall, "command": cmd}  # noqa: E731
+    # fresh, cut, resumed twice: all three
+    attempts = [a("2026-12-24T09:59:58", 100.0, fresh), a("2026-12-24T11:00:00", 50.5, resume),
+                a("2026-12-24T12:00:00", 7.0, resume)]
+    assert C.attempt_walls(attempts, "2026-12-24T10:00:00") == ([100.0, 50.5, 7.0], True)
+    # an older directory's attempts (moved aside: started before this one) and an unwatched finish (no wall)
+    older = [a("2026-12-23T08:00:00", 900.0, fresh), a("2026-12-23T09:00:00", 300.0, resume)]
+    unwatched = {"status": "finished", "note": "finished while no campaign watched it", "commit": "x", "dir": "p/d"}
+    assert C.attempt_walls(older + attempts + [unwatched], "2026-12-24T10:00:00") == ([100.0, 50.5, 7.0], True)
+    # without the directory's time a fresh start still resets the sum
+    assert C.attempt_walls(older + attempts, None) == ([100.0, 50.5, 7.0], True)
+    # the fresh start unrecorded: only resumes, so a lower bound
+    assert C.attempt_walls(attempts[1:], "2026-12-24T10:00:00") == ([50.5, 7.0], False)
+    assert C.attempt_walls([], None) == ([], False)
+    assert C._dir_started("p/compare_20261224-100000") == "2026-12-24T10:00:00"
+    assert C._dir_started("p/somewhere") is None

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import signal
+import sys
 import time
 from pathlib import Path
 
@@ -108,7 +109,8 @@ def _campaign_main(argv: list[str]) -> dict:
     out["tarball"] = str(pack(results, dest, checkpoints=opts["pack_checkpoints"]))
     recs = state["programs"]
     done = [p.name for p in programs if recs[p.name].get("status") == "finished"]
-    if stopped:  # one line, exit 128 + the signal's number (130, 143)
+    if stopped:  # one line, the last, exit 128 + the signal's number (130, 143)
+        sys.stdout.flush()
         left = state["sessions"][-1].get("stopped_programs", [])
         signum = signal.SIGINT if stopped == "SIGINT" else signal.SIGTERM
         raise Interrupted(signum, 0, None, f"[campaign] stopped by {stopped}: {len(done)}/{len(programs)} finished"

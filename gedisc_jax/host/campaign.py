@@ -277,8 +277,10 @@ def source_commit() -> str:
 
 def finish_program(r: Running, cut: bool, log=print, stopped: str | None = None) -> dict:
     """The attempt record of a program that ended (or, ``cut``, is to be ended now): finished | failed | cut.
-    ``stopped``: the signal the campaign forwarded to it (``StopForwarding``); unless it finished anyway, the
-    program stopped after its chunk in flight with a checkpoint, and its attempt is a cut, not a failure."""
+    ``stopped``: the signal the campaign forwarded to it (``StopForwarding``). Unless it finished anyway, a
+    program that then exits 143 / 130 stopped after its chunk in flight with a checkpoint (``stopped_by``); one
+    killed by the signal before its handlers were installed is a cut too (nothing of it to lose); any other
+    exit is a failure."""
     if cut:
         _end_group(r.proc)
     rc = r.proc.wait()
@@ -290,9 +292,10 @@ def finish_program(r: Running, cut: bool, log=print, stopped: str | None = None)
                "wall_s": round(wall, 1), "rc": rc, "command": r.argv[1:], "commit": r.commit,
                "moved_aside": r.moved}
     output = None if cut else complete_output(program.module, r.out)
-    if cut or (stopped and not (rc == 0 and output)):
+    clean_stop = stopped is not None and rc in (128 + signal.SIGTERM, 128 + signal.SIGINT)
+    if cut or (stopped is not None and not (rc == 0 and output) and (clean_stop or rc < 0)):
         attempt["status"] = "cut"
-        if stopped and not cut:
+        if clean_stop and not cut:
             attempt["stopped_by"] = stopped
     elif rc == 0 and output:
         attempt["status"] = "finished"
@@ -479,16 +482,22 @@ class StopForwarding:
     def _handle(self, signum, frame) -> None:
         name = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}[signum]
         self.count += 1
-        if self.signal is None:
+        first = self.signal is None
+        if first:
             self.signal = name
-            self.log(f"[campaign] {name}: stopping; each running program stops after its chunk in flight and "
-                     f"saves a checkpoint, nothing more starts (a second {name} stops them at once)")
         self.forward()
+        if first:
+            line = (f"[campaign] {name}: stopping; each running program stops after its chunk in flight and saves a "
+                    f"checkpoint, nothing more starts (a second {name} stops them at once)")
+            try:
+                self.log(line)
+            except RuntimeError:  # the signal came in the middle of another write to stdout
+                os.write(1, (line + "\n").encode())
 
     def forward(self) -> None:
         """As many SIGTERMs to each running program as signals came (also to one started as the first came)."""
         for r in list(self.running):
-            while self.sent.get(r.proc.pid, 0) < self.count:
+            while r.proc.returncode is None and self.sent.get(r.proc.pid, 0) < self.count:
                 self.sent[r.proc.pid] = self.sent.get(r.proc.pid, 0) + 1
                 try:
                     os.kill(r.proc.pid, signal.SIGTERM)
@@ -524,9 +533,11 @@ class _Scheduler:
         self.planned_end = [start] * parallel  # dry run: when each slot would be free again
         self.retried: set[str] = set()
         self.stopped: str | None = None  # the signal that stopped this session (StopForwarding)
+        self.stop: StopForwarding | None = None
 
     def run(self, poll_s: float) -> None:
         with StopForwarding(self.running, self.log) as stop:
+            self.stop = stop
             while (self.queue and stop.signal is None) or self.running:
                 if stop.signal is None:
                     self.start_what_fits(time.monotonic())
@@ -534,7 +545,8 @@ class _Scheduler:
                 if not self.running:
                     continue
                 time.sleep(poll_s)
-                past = time.monotonic() >= self.deadline  # the reserve is reached: cut what still runs (last resort)
+                # the reserve is reached: cut what still runs (last resort), unless it is already stopping
+                past = time.monotonic() >= self.deadline and stop.signal is None
                 for r in list(self.running):
                     if past or r.proc.poll() is not None:
                         self.running.remove(r)
@@ -546,6 +558,8 @@ class _Scheduler:
         """Start what fits while a slot is free; what does not fit now never will (it leaves the queue)."""
         log, session = self.log, self.session
         for p in list(self.queue):
+            if self.stop is not None and self.stop.signal is not None:
+                break  # a stop came while starting the one before
             free = self.dry_run or len(self.running) < self.parallel
             slot_free = (min(self.planned_end) if self.dry_run else now) if free else None
             if slot_free is None:
@@ -573,12 +587,17 @@ class _Scheduler:
         if attempt.get("stopped_by"):
             self.session.setdefault("stopped_programs", []).append(program.name)
         if attempt["status"] == "finished":
-            walls = attempt_walls(rec["attempts"])
+            walls, complete = attempt_walls(rec["attempts"], _dir_started(attempt["dir"]))
             rec.update(dir=attempt["dir"], wall_s=round(sum(walls), 1))
-            if len(walls) > 1:  # DONE.json tells the program's whole wall time over its recorded attempts
+            if len(walls) > 1 or not complete:  # DONE.json: the wall time over the recorded attempts
                 done = finished(results, program.name) or {}
                 done.update(wall_s=rec["wall_s"], attempts=len(walls), attempt_wall_s=walls)
-                (results / program.name / DONE).write_text(json.dumps(done, indent=2) + "\n")
+                if not complete:
+                    done["wall_s_note"] = ("a lower bound: the attempt that started this directory was not "
+                                           "recorded (its campaign was killed)")
+                tmp = results / program.name / (DONE + ".tmp")
+                tmp.write_text(json.dumps(done, indent=2) + "\n")
+                tmp.replace(results / program.name / DONE)
         _save_state(results, state)
         (results / "campaign.md").write_text(campaign_markdown(self.programs, state))
         if attempt["status"] == "finished" and self.on_finished is not None:
@@ -591,16 +610,35 @@ class _Scheduler:
             self.queue.insert(0, program)
 
 
-def attempt_walls(attempts: list[dict]) -> list[float]:
-    """The wall times of the recorded attempts that made a program's result: from its last fresh start (an
-    attempt whose command has no ``resume=``) on; attempts of a killed campaign were never recorded."""
+def _dir_started(rel: str | None) -> str | None:
+    """When a comparison or sweep directory (``name/compare_YYYYMMDD-HHMMSS``) was started, as the attempts'
+    ``started`` format; None if its name carries no time."""
+    m = re.search(r"_(\d{8})-(\d{6})$", rel or "")
+    if not m:
+        return None
+    d, t = m.groups()
+    return f"{d[:4]}-{d[4:6]}-{d[6:]}T{t[:2]}:{t[2:4]}:{t[4:]}"
+
+
+def attempt_walls(attempts: list[dict], dir_started: str | None = None) -> tuple[list[float], bool]:
+    """The wall times of the recorded attempts that made a program's result, and whether they are all of
+    them: from the last attempt that started it afresh (a command without ``resume=``) on, leaving out those
+    started before its directory was (``dir_started``, less a minute for the start-up before the directory is
+    made: they belong to a directory moved aside). Incomplete when the first counted attempt is a resume: the
+    fresh start before it was not recorded (a killed campaign records no attempt)."""
     walls: list[float] = []
+    complete = False
+    earliest = None
+    if dir_started is not None:
+        earliest = time.strftime("%Y-%m-%dT%H:%M:%S",
+                                 time.localtime(time.mktime(time.strptime(dir_started, "%Y-%m-%dT%H:%M:%S")) - 60))
     for a in attempts:
+        if a.get("wall_s") is None or (earliest is not None and a.get("started", "") < earliest):
+            continue
         if a.get("command") and not any(str(c).startswith("resume=") for c in a["command"]):
-            walls = []
-        if a.get("wall_s") is not None:
-            walls.append(a["wall_s"])
-    return walls
+            walls, complete = [], True
+        walls.append(a["wall_s"])
+    return walls, complete
 
 
 def _save_state(results: Path, state: dict) -> None:
@@ -692,7 +730,7 @@ def status_lines(programs: list[Program], results: Path) -> list[str]:
             lines.append(f"{p.name:<{width}}  done          {wall}  {done.get('dir', '')}")
             continue
         fraction, reached, planned = progress(p, results)
-        walls = [a.get("wall_s") or 0.0 for a in rec.get("attempts", [])]
+        walls = attempt_walls(rec.get("attempts", []), _dir_started(rec.get("dir")))[0]
         pid = running_pid(results / p.name)
         if fraction > 0 and sum(walls) > 0:
             left = sum(walls) * (1.0 - fraction) / fraction
@@ -718,11 +756,13 @@ def git_committer(message_prefix: str, log=print, tries: int = 5):
         repo = paths[0].parent
         rel = [str(p) for p in paths]
         for i in range(tries):
-            add = subprocess.run(["git", "-C", str(repo), "add", "--", *rel], capture_output=True, text=True)
+            # git in a session of its own: a Ctrl-C at the terminal (the campaign's stop) must not kill a commit
+            add = subprocess.run(["git", "-C", str(repo), "add", "--", *rel], capture_output=True, text=True,
+                                 start_new_session=True)
             if add.returncode == 0:
                 msg = f"{message_prefix}: {name} finished"
                 c = subprocess.run(["git", "-C", str(repo), "commit", "-q", "-m", msg, "--", *rel],
-                                   capture_output=True, text=True)
+                                   capture_output=True, text=True, start_new_session=True)
                 if c.returncode == 0:
                     log(f"[campaign] {name}: committed")
                     return

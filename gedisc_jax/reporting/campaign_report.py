@@ -1,5 +1,5 @@
-"""A campaign's table: campaign.md, a row per program of the plan (module, args, status, wall time of its
-finished or last attempt, attempts, estimate), from the state ``host.campaign`` keeps in campaign.json."""
+"""A campaign's table: campaign.md, a row per program of the plan (module, args, status, wall time: of its
+recorded attempts when finished, else of its last, attempts, estimate), from the state ``host.campaign`` keeps in campaign.json."""
 from __future__ import annotations
 
 
