@@ -162,7 +162,24 @@ class AppendFile:
 
 # --- SIGINT / SIGTERM ---------------------------------------------------------------------------------
 
-class StopSignals:
+class SignalHandlers:
+    """``with`` a subclass: its ``_handle(signum, frame)`` is the handler of SIGINT and SIGTERM while active
+    (main thread only: elsewhere nothing is installed), the previous handlers restored after."""
+
+    def __enter__(self):
+        self._old = {}
+        if threading.current_thread() is threading.main_thread():
+            for s in SIGNAL_NAMES:
+                self._old[s] = signal.signal(s, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for s, old in self._old.items():
+            signal.signal(s, old)
+        self._old.clear()
+
+
+class StopSignals(SignalHandlers):
     """While active (``with StopSignals(): ...``, main thread only), the first SIGINT or SIGTERM asks the
     run to stop after the chunk in flight (``requested()``); it prints one line and restores the
     default actions, so that a second signal stops the process at once."""
@@ -171,7 +188,6 @@ class StopSignals:
         self.preempt_checkpoint = preempt_checkpoint
         self.signum: int | None = None
         self.checkpoint_factory = None  # () -> Checkpoints, for a SIGTERM save in a run without checkpoints
-        self._old: dict = {}
 
     def _handle(self, signum, frame) -> None:
         if self.signum is None:
@@ -184,17 +200,6 @@ class StopSignals:
                 print(line, file=sys.stderr, flush=True)
             except RuntimeError:  # the signal came in the middle of another write to stderr
                 os.write(2, (line + "\n").encode())
-
-    def __enter__(self) -> "StopSignals":
-        if threading.current_thread() is threading.main_thread():
-            for s in SIGNAL_NAMES:
-                self._old[s] = signal.signal(s, self._handle)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for s, old in self._old.items():
-            signal.signal(s, old)
-        self._old.clear()
 
     def requested(self) -> int | None:
         """The signal received, agreed by every process of a distributed run (a collective: all processes

@@ -18,7 +18,7 @@ import tarfile
 import time
 from pathlib import Path
 
-from gedisc_jax.faults import BadInput
+from gedisc_jax.faults import SIGNAL_NAMES, BadInput, SignalHandlers
 from gedisc_jax.host.chunks import checkpointed_steps
 from gedisc_jax.reporting.campaign_report import campaign_markdown
 
@@ -465,7 +465,7 @@ def _record_unwatched(unwatched: list[Program], results: Path, state: dict, log,
             on_finished(p.name, [results / p.name, results / STATE, results / ".gitignore"])
 
 
-class StopForwarding:
+class StopForwarding(SignalHandlers):
     """While active (``with StopForwarding(running, log): ...``, main thread only), SIGINT and SIGTERM stop the
     campaign: the first starts nothing more and sends SIGTERM to each running program's main process, which
     stops after its chunk in flight and saves a checkpoint (``faults.StopSignals``; its host-env workers are
@@ -477,10 +477,9 @@ class StopForwarding:
         self.signal: str | None = None  # the first signal's name
         self.count = 0  # signals received
         self.sent: dict[int, int] = {}  # program pid -> SIGTERMs sent to it
-        self._old: dict = {}
 
     def _handle(self, signum, frame) -> None:
-        name = {signal.SIGINT: "SIGINT", signal.SIGTERM: "SIGTERM"}[signum]
+        name = SIGNAL_NAMES[signum]
         self.count += 1
         first = self.signal is None
         if first:
@@ -503,19 +502,6 @@ class StopForwarding:
                     os.kill(r.proc.pid, signal.SIGTERM)
                 except ProcessLookupError:
                     break
-
-    def __enter__(self) -> "StopForwarding":
-        import threading
-
-        if threading.current_thread() is threading.main_thread():
-            for s in (signal.SIGINT, signal.SIGTERM):
-                self._old[s] = signal.signal(s, self._handle)
-        return self
-
-    def __exit__(self, *exc) -> None:
-        for s, old in self._old.items():
-            signal.signal(s, old)
-        self._old.clear()
 
 
 class _Scheduler:
