@@ -1,5 +1,6 @@
 """A campaign's table: campaign.md, a row per program of the plan (module, args, status, wall time: of its
-recorded attempts when finished, else of its last, attempts, estimate), from the state ``host.campaign`` keeps in campaign.json."""
+recorded attempts when finished, else of its last, attempts, estimate), from the state ``host.campaign``
+keeps in campaign.json."""
 from __future__ import annotations
 
 
