@@ -109,7 +109,9 @@ def test_a_program_that_overruns_is_cut_at_the_reserve_and_rerun_from_scratch(fa
     assert not (results / "slow" / "DONE.json").exists()
     assert "started" in (results / "slow" / "log.txt").read_text().splitlines()  # the partial output is kept
     # the next estimate is ≥ 1.25 × the time it ran: with 2.5 s left it is not started again
-    assert C.estimate(C.Program("slow", "compare", [], 1.0), state["programs"]["slow"]) >= 1.25 * 2.0
+    assert (attempt["progress_from"], attempt["progress_to"]) == (0.0, 0.0)  # no checkpoint: no measured rate
+    slow = C.Program("slow", "compare", [], 1.0)
+    assert C.time_left(slow, state["programs"]["slow"]) == C.estimate(slow, state["programs"]["slow"]) >= 1.25 * 2.0
     main([str(plan), "budget_s=4", "reserve_s=1.5", "report=false", f"pack={fake / 'OUT'}"])
     assert _status(results)["slow"] == ("cut", 1)
     # once it is quick (a changed plan, the same name), it runs from scratch; the cut attempt is moved aside

@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from gedisc_jax.host import campaign as C
 from tests.helpers import CHECKPOINT_ARGS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -138,6 +139,10 @@ def test_sigkill_at_several_points_then_resume_equals_an_uninterrupted_campaign(
         os.killpg(program_group, 0)
     last = json.loads((results / "campaign.json").read_text())["programs"]["p2"]["attempts"][-1]
     assert last["status"] == "cut" and last["stopped_by"] == "SIGTERM" and last["rc"] == 143, last
+    # how far the attempt took program 2 (its checkpoints), which is what its measured rate is made of
+    assert last["progress_from"] < last["progress_to"] < 1.0, last
+    p2 = {q.name: q for q in C.load_plan(plan)[0]}["p2"]
+    assert last["progress_to"] == round(C.progress(p2, results)[0], 6), last
     newest = int(_complete_checkpoints(results, "p2")[-1].name)  # saved after the chunk in flight: nothing lost
     assert f"interrupted at iteration {(newest + 1) * 16}; continue with" in (results / "p2" / "log.txt").read_text()
     # 5. the last start finishes what is left and runs nothing twice
@@ -153,3 +158,5 @@ def test_sigkill_at_several_points_then_resume_equals_an_uninterrupted_campaign(
     done = json.loads((results / "p2" / "DONE.json").read_text())
     walls = [a["wall_s"] for a in state["programs"]["p2"]["attempts"][-2:]]
     assert done["attempts"] == 2 and done["attempt_wall_s"] == walls and done["wall_s"] == round(sum(walls), 1)
+    final = state["programs"]["p2"]["attempts"][-1]
+    assert (final["progress_from"], final["progress_to"]) == (last["progress_to"], 1.0), final

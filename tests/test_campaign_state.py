@@ -9,6 +9,8 @@ import threading
 import time
 from pathlib import Path
 
+import pytest
+
 from gedisc_jax.host import campaign as C
 
 
@@ -77,14 +79,15 @@ def test_status_reads_done_in_progress_and_not_started(tmp_path):
         (run / "checkpoints" / str(chunk)).mkdir(parents=True)
         if complete:
             (run / "checkpoints" / str(chunk) / "SHA256SUMS").write_text("")
-    (results / C.STATE).write_text(json.dumps({"programs": {"b": {"attempts": [{"status": "cut", "wall_s": 300.0}]}}}))
+    attempt = {"status": "cut", "wall_s": 720.0, "progress_from": 0.0, "progress_to": 0.25}
+    (results / C.STATE).write_text(json.dumps({"programs": {"b": {"attempts": [attempt]}}}))
     lines = C.status_lines(programs, results)
     assert lines[0].split()[:2] == ["a", "done"]
     assert "in progress" in lines[1] and "1,000/4,000 steps per seed checkpointed" in lines[1]
     assert "25 % done" in lines[1]
-    assert "≈ 0.2 h left" in lines[1]  # its own rate: 300 s for a quarter, 900 s to go
+    assert "≈ 0.6 h left" in lines[1]  # its own rate: 720 s for a quarter, 2,160 s to go (the plan's: 770 s)
     assert "not started" in lines[2] and "≈ 0.1 h left" in lines[2]  # the plan's 500 s
-    assert lines[3].startswith("1/3 done; ≈ 0.4 h of programs left")
+    assert lines[3].startswith("1/3 done; ≈ 0.7 h of programs left")
     assert C.progress(programs[1], results) == (0.25, 1000, 4000)
 
 
@@ -160,3 +163,18 @@ def test_attempt_walls_sum_the_attempts_of_the_programs_directory():
     assert C.attempt_walls([], None) == ([], False)
     assert C._dir_started("p/compare_20261224-100000") == "2026-12-24T10:00:00"
     assert C._dir_started("p/somewhere") is None
+
+
+def test_time_left_is_the_measured_rate_over_the_attempts_else_the_plans_estimate():
+    """A program's time left: wall ÷ the fraction of it the attempts' checkpoints gained, summed over every
+    attempt that recorded both ends (one that gained nothing, e.g. stopped before its first checkpoint, still
+    counts its wall); without such a record, the plan's estimate for what is left."""
+    p = C.Program("b", "compare", ["algo=gedisc"], 1000.0)
+    a = lambda wall, lo, hi: {"status": "cut", "wall_s": wall, "progress_from": lo, "progress_to": hi}  # noqa: E731
+    # an unrecorded first attempt took it to 0.4; then 600 s for 0.4 -> 0.6 and 100 s lost at a stop
+    rec = {"attempts": [{"status": "cut", "wall_s": 50.0}, a(600.0, 0.4, 0.6), a(100.0, 0.6, 0.6)]}
+    assert C.time_left(p, rec, 0.6) == pytest.approx(700.0 / 0.2 * 0.4)
+    # nothing gained yet: the plan's estimate (at least 1.25 x the longest cut attempt)
+    assert C.time_left(p, {"attempts": [a(100.0, 0.0, 0.0)]}, 0.0) == C.estimate(p, {"attempts": [a(100.0, 0, 0)]})
+    assert C.time_left(p, {"attempts": [a(2000.0, 0.0, 0.0)]}, 0.0) == 2500.0
+    assert C.time_left(p, {}, 0.5) == pytest.approx(1000.0 * 0.5 + 20.0)  # plan's: what is left + 2 % compile

@@ -25,7 +25,8 @@
 # num_envs=1 from a short run (PPO on Hopper-v5, 5 seeds: 1,642 env steps/s, shared, 2026-12-23); the other
 # tasks scaled by guess (Walker2d from HalfCheetah's rates: GeDISC 2,881 s, PPO 631 s for 5 × 1M); Ant from a late
 # chunk of its GeDISC run (≈ 220 s for 12 iterations on 5 devices, docs/BENCHMARKS.md) and PPO as Walker2d's 1,090 s
-# scaled by Ant's 2.2 × dearer host step; status replaces them with each program's own rate once it has run.
+# scaled by Ant's 2.2 × dearer host step; GeDISC at num_envs=1 from its first 60 % (≈ 3,800 s to 401,408 steps,
+# 3,013 s more to 602,112); status replaces them with each program's own rate once it has run.
 # Order: hopper first (GeDISC trails there; the J_IS target is the lead): the Table II pair at this protocol;
 # then the pairs of HalfCheetah, Walker2d and Ant, each of which fits one stretch of the machine with other work
 # beside it (checkpoints do not outlive the working tree, so a program must finish where it started); then the
@@ -67,7 +68,7 @@ programs:
     estimate_s: 9300
   - name: hopper_gedisc_envs1
     args: [env=gym/Hopper-v5, algo=gedisc, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28, num_envs=1]
-    estimate_s: 8000
+    estimate_s: 12800
   - name: hopper_ppo_envs1
     args: [env=gym/Hopper-v5, algo=ppo, seeds=5, total_steps=1003520, eval_every=4096, chunks=35, checkpoint_every=28, num_envs=1]
     estimate_s: 5000

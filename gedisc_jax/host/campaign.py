@@ -181,6 +181,20 @@ def _run_steps(run_dir: Path) -> tuple[int, int]:
     return total, checkpointed_steps(run_dir, total, eval_every, chunks)
 
 
+def time_left(program: Program, record: dict, done: float = 0.0) -> float:
+    """Seconds the program still needs (``done``: the fraction its checkpoints already hold), the one rule
+    that both scheduling and ``status`` use: from the program's own measured rate where its attempts recorded
+    how far they took it (their wall time ÷ the fraction of the program their checkpoints gained, summed over
+    the attempts, so what resumes and chunks lost at a stop cost is in the rate), else from the plan's
+    estimate (``estimate``)."""
+    measured = [(a["wall_s"], a["progress_to"] - a["progress_from"]) for a in record.get("attempts", [])
+                if a.get("wall_s") is not None and "progress_from" in a and "progress_to" in a]
+    gained = sum(d for _, d in measured)
+    if gained > 0:
+        return sum(w for w, _ in measured) / gained * (1.0 - done)
+    return estimate(program, record, done)
+
+
 def estimate(program: Program, record: dict, done: float = 0.0) -> float:
     """Seconds the program still needs: the plan's estimate for what is left of it (``done``: the fraction
     its checkpoints already hold; a resume costs a compile, counted as 2 % of the estimate). A program that
@@ -214,6 +228,7 @@ class Running:
     t0: float
     logf: object
     commit: str = "unknown"
+    progress_from: float = 0.0  # the fraction of the program its checkpoints held when this attempt started
 
 
 def resumable_output(module: str, out: Path) -> str | None:
@@ -247,10 +262,11 @@ def start_program(program: Program, results: Path, log=print) -> Running:
         argv = [sys.executable, "-m", f"experiments.{program.module}", f"resume={out / sub}"]
         moved, mode = None, "a"
         log(f"[campaign] {program.name}: resuming {sub}")
+        held = progress(program, results)[0]
     else:
         moved = _move_aside(results, program.name)
         out.mkdir(parents=True)
-        argv, mode = program.argv(out), "w"
+        argv, mode, held = program.argv(out), "w", 0.0
     logf = open(out / "log.txt", mode)
     commit = source_commit()
     logf.write(f"# {time.strftime('%Y-%m-%dT%H:%M:%S')} commit {commit}: {' '.join(argv[1:])}\n")
@@ -260,7 +276,7 @@ def start_program(program: Program, results: Path, log=print) -> Running:
     proc = subprocess.Popen(argv, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
                             start_new_session=True)  # its own process group: a cut ends its children too
     (out / PID_FILE).write_text(f"{proc.pid}\n")
-    return Running(program, proc, argv, out, moved, time.monotonic(), logf, commit)
+    return Running(program, proc, argv, out, moved, time.monotonic(), logf, commit, held)
 
 
 def source_commit() -> str:
@@ -305,6 +321,9 @@ def finish_program(r: Running, cut: bool, log=print, stopped: str | None = None)
     else:
         attempt["status"] = "failed"
         attempt["error"] = _tail(r.out / "log.txt")
+    # how far the attempt took the program (its checkpoints'), for the measured rate of ``time_left``
+    attempt["progress_from"] = round(r.progress_from, 6)
+    attempt["progress_to"] = 1.0 if attempt["status"] == "finished" else round(progress(program, r.out.parent)[0], 6)
     log(f"[campaign] {program.name}: {attempt['status']} after {wall:.0f} s" + (f" (rc {rc})" if rc else ""))
     return attempt
 
@@ -550,7 +569,7 @@ class _Scheduler:
             slot_free = (min(self.planned_end) if self.dry_run else now) if free else None
             if slot_free is None:
                 break
-            need = estimate(p, self.records[p.name], progress(p, self.results)[0])
+            need = time_left(p, self.records[p.name], progress(p, self.results)[0])
             left = self.deadline - slot_free
             self.queue.remove(p)
             if need > left:
@@ -702,8 +721,8 @@ def pack(results: Path, dest: Path, checkpoints: bool = False) -> Path:
 
 def status_lines(programs: list[Program], results: Path) -> list[str]:
     """``PLAN.yaml status``: per program done / running / in progress (steps its checkpoints hold) / not
-    started, and the time the rest is estimated to take: for a program in progress, from its own rate so far (wall
-    time of its attempts ÷ the fraction done), else the plan's estimate."""
+    started, and the time the rest is estimated to take (``time_left``: the program's own measured rate where it
+    has one, else the plan's estimate)."""
     state = _load_state(results)
     lines, left_total = [], 0.0
     width = max(len(p.name) for p in programs)
@@ -716,12 +735,8 @@ def status_lines(programs: list[Program], results: Path) -> list[str]:
             lines.append(f"{p.name:<{width}}  done          {wall}  {done.get('dir', '')}")
             continue
         fraction, reached, planned = progress(p, results)
-        walls = attempt_walls(rec.get("attempts", []), _dir_started(rec.get("dir")))[0]
         pid = running_pid(results / p.name)
-        if fraction > 0 and sum(walls) > 0:
-            left = sum(walls) * (1.0 - fraction) / fraction
-        else:
-            left = estimate(p, rec, fraction)
+        left = time_left(p, rec, fraction)
         left_total += left
         what = "running" if pid is not None else ("in progress" if fraction > 0 else "not started")
         steps = f"{reached:,}/{planned:,} steps per seed checkpointed, " if planned else ""
