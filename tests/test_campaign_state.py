@@ -178,3 +178,26 @@ def test_time_left_is_the_measured_rate_over_the_attempts_else_the_plans_estimat
     assert C.time_left(p, {"attempts": [a(100.0, 0.0, 0.0)]}, 0.0) == C.estimate(p, {"attempts": [a(100.0, 0, 0)]})
     assert C.time_left(p, {"attempts": [a(2000.0, 0.0, 0.0)]}, 0.0) == 2500.0
     assert C.time_left(p, {}, 0.5) == pytest.approx(1000.0 * 0.5 + 20.0)  # plan's: what is left + 2 % compile
+
+
+def test_source_commit_never_writes_the_index(tmp_path, monkeypatch):
+    """The commit a program runs is read without taking .git/index.lock: a plain ``git status`` of a file whose
+    stat data changed rewrites the index under that lock, and a campaign killed meanwhile (the kill test does
+    it to the repository it runs in) would leave the lock behind and stop every later commit."""
+    repo = tmp_path / "repo"
+    repo.mkdir()
+    _git(repo, "init", "-q")
+    (repo / "f").write_text("a\n")
+    _git(repo, "add", "f")
+    _git(repo, "-c", "user.email=t@t", "-c", "user.name=t", "commit", "-qm", "x")
+    head = _git(repo, "rev-parse", "HEAD").strip()
+    time.sleep(1.1)
+    (repo / "f").touch()  # same content, new mtime: the index's stat data is stale
+    index = (repo / ".git" / "index").read_bytes()
+    monkeypatch.chdir(repo)
+    assert C.source_commit() == head
+    assert (repo / ".git" / "index").read_bytes() == index  # not rewritten: no lock was taken
+    _git(repo, "status", "--porcelain")  # a plain status does rewrite it (what this test guards against)
+    assert (repo / ".git" / "index").read_bytes() != index
+    (repo / "f").write_text("b\n")
+    assert C.source_commit() == head + "+dirty"

@@ -284,8 +284,10 @@ def source_commit() -> str:
     uncommitted changes to tracked files; 'unknown' outside a git checkout."""
     try:
         head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True,
-                               text=True, check=True).stdout.strip()
+        # --no-optional-locks: a status may otherwise rewrite the index under .git/index.lock, and a campaign
+        # killed meanwhile would leave that lock behind, which stops every later commit in the repository
+        dirty = subprocess.run(["git", "--no-optional-locks", "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return head + ("+dirty" if dirty else "")
