@@ -174,6 +174,10 @@ def test_time_left_is_the_measured_rate_over_the_attempts_else_the_plans_estimat
     # an unrecorded first attempt took it to 0.4; then 600 s for 0.4 -> 0.6 and 100 s lost at a stop
     rec = {"attempts": [{"status": "cut", "wall_s": 50.0}, a(600.0, 0.4, 0.6), a(100.0, 0.6, 0.6)]}
     assert C.time_left(p, rec, 0.6) == pytest.approx(700.0 / 0.2 * 0.4)
+    # only from the last fresh start on: an earlier directory (moved aside, maybe other arguments) is not counted
+    fresh = {**a(300.0, 0.0, 0.5), "command": ["-m", "experiments.compare", "algo=gedisc"]}
+    resumed = {**a(100.0, 0.5, 0.6), "command": ["-m", "experiments.compare", "resume=b/compare_1"]}
+    assert C.time_left(p, {"attempts": [a(9000.0, 0.0, 0.1), fresh, resumed]}, 0.6) == pytest.approx(400.0 / 0.6 * 0.4)
     # nothing gained yet: the plan's estimate (at least 1.25 x the longest cut attempt)
     assert C.time_left(p, {"attempts": [a(100.0, 0.0, 0.0)]}, 0.0) == C.estimate(p, {"attempts": [a(100.0, 0, 0)]})
     assert C.time_left(p, {"attempts": [a(2000.0, 0.0, 0.0)]}, 0.0) == 2500.0

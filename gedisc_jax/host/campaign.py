@@ -185,10 +185,14 @@ def time_left(program: Program, record: dict, done: float = 0.0) -> float:
     """Seconds the program still needs (``done``: the fraction its checkpoints already hold), the one rule
     that both scheduling and ``status`` use: from the program's own measured rate where its attempts recorded
     how far they took it (their wall time ÷ the fraction of the program their checkpoints gained, summed over
-    the attempts, so what resumes and chunks lost at a stop cost is in the rate), else from the plan's
-    estimate (``estimate``)."""
-    measured = [(a["wall_s"], a["progress_to"] - a["progress_from"]) for a in record.get("attempts", [])
-                if a.get("wall_s") is not None and "progress_from" in a and "progress_to" in a]
+    the attempts from its last fresh start on, so what resumes and chunks lost at a stop cost is in the rate;
+    an earlier directory may have had other arguments), else from the plan's estimate (``estimate``)."""
+    measured: list[tuple[float, float]] = []
+    for a in record.get("attempts", []):
+        if a.get("command") and not any(str(c).startswith("resume=") for c in a["command"]):
+            measured = []
+        if a.get("wall_s") is not None and "progress_from" in a and "progress_to" in a:
+            measured.append((a["wall_s"], a["progress_to"] - a["progress_from"]))
     gained = sum(d for _, d in measured)
     if gained > 0:
         return sum(w for w, _ in measured) / gained * (1.0 - done)
