@@ -181,6 +181,13 @@ def _run_steps(run_dir: Path) -> tuple[int, int]:
     return total, checkpointed_steps(run_dir, total, eval_every, chunks)
 
 
+def _fresh_start(attempt: dict) -> bool:
+    """Whether a recorded attempt started its program afresh (a command without ``resume=``): the attempts of a
+    program's current directory are those from its last fresh start on."""
+    command = attempt.get("command")
+    return bool(command) and not any(str(c).startswith("resume=") for c in command)
+
+
 def time_left(program: Program, record: dict, done: float = 0.0) -> float:
     """Seconds the program still needs (``done``: the fraction its checkpoints already hold), the one rule
     that both scheduling and ``status`` use: from the program's own measured rate where its attempts recorded
@@ -189,7 +196,7 @@ def time_left(program: Program, record: dict, done: float = 0.0) -> float:
     an earlier directory may have had other arguments), else from the plan's estimate (``estimate``)."""
     measured: list[tuple[float, float]] = []
     for a in record.get("attempts", []):
-        if a.get("command") and not any(str(c).startswith("resume=") for c in a["command"]):
+        if _fresh_start(a):
             measured = []
         if a.get("wall_s") is not None and "progress_from" in a and "progress_to" in a:
             measured.append((a["wall_s"], a["progress_to"] - a["progress_from"]))
@@ -646,7 +653,7 @@ def attempt_walls(attempts: list[dict], dir_started: str | None = None) -> tuple
     for a in attempts:
         if a.get("wall_s") is None or (earliest is not None and a.get("started", "") < earliest):
             continue
-        if a.get("command") and not any(str(c).startswith("resume=") for c in a["command"]):
+        if _fresh_start(a):
             walls, complete = [], True
         walls.append(a["wall_s"])
     return walls, complete
